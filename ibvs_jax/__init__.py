@@ -1,3 +1,37 @@
-"""ibvs_jax: a differentiable JAX simulator of direct IBVS contour following."""
+"""ibvs_jax: a differentiable JAX simulator of direct IBVS contour following.
+
+A 2-DOF planar arm, a fixed (eye-to-hand) camera, a PH-quintic-spline contour
+with a feed-rate interpolator, a tanh sliding-mode visual controller and a
+depth observer, as one jitted dual-rate ``lax.scan`` that vmaps over noise
+seeds and differentiates with ``jax.grad``::
+
+    import jax, ibvs_jax as ij
+    sc = ij.default_scenario()
+    roll = ij.simulate(sc, jax.random.key(0))
+    print(ij.evaluate(sc, roll).contour_rms)
+
+Components are importable on their own: ``ibvs_jax.contour``,
+``ph_spline``, ``feedrate``, ``interpolator``, ``camera``, ``observer``,
+``controllers``, ``robot``, ``metrics``.
+"""
 
 __version__ = "0.1.0"
+
+from . import camera, contour, controllers, feedrate, interpolator, metrics, observer, ph_spline, robot  # noqa: F401
+from .batch import loss, monte_carlo, seed_keys, sharded_value_and_grad  # noqa: F401
+from .camera import CameraParams, NoiseParams, make_camera, make_noise  # noqa: F401
+from .controllers import CONTROLLERS, PIGains, SMCGains, make_pi_gains, make_smc_gains  # noqa: F401
+from .metrics import Metrics, evaluate  # noqa: F401
+from .observer import ObserverGains, make_observer_gains  # noqa: F401
+from .robot import RobotParams, default_robot, make_robot  # noqa: F401
+from .sim import (  # noqa: F401
+    DEFAULTS,
+    Calibration,
+    FeedRate,
+    Rollout,
+    Scenario,
+    default_scenario,
+    make_calibration,
+    make_scenario,
+    simulate,
+)

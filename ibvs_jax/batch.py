@@ -1,0 +1,232 @@
+"""Many seeds at once: Monte Carlo, the training loss, device sharding (SPEC §4, §5).
+
+The seed axis is embarrassingly parallel. :func:`monte_carlo` vmaps the closed
+loop over PRNG keys, processes them in chunks (bounded memory) and shards each
+chunk over ``jax.devices()`` with a 1-D mesh — results are identical to one
+device. On a CPU, one XLA device runs a scan on about one core; to use every
+core, make each one a host device *before JAX initialises its backend*::
+
+    import jax
+    jax.config.update("jax_num_cpu_devices", 2)     # or
+    # XLA_FLAGS=--xla_force_host_platform_device_count=2 python ...
+
+The ``ibvs-jax`` CLI does this for you (``--devices``, default: all cores).
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from . import _io
+from . import metrics as _metrics
+from . import sim as _sim
+from .metrics import Metrics
+from .sim import Scenario
+
+
+def seed_keys(seed: int, n: int) -> jax.Array:
+    """``n`` independent PRNG keys derived from the integer ``seed``."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise TypeError(f"seed must be an integer; got {seed!r}.")
+    _check_count("n_seeds", n)
+    return jax.random.split(jax.random.key(int(seed)), int(n))
+
+
+def _check_count(name: str, n) -> int:
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"{name} must be an integer >= 1; got {n!r}.")
+    return int(n)
+
+
+def rollout_metrics(sc: Scenario, key: jax.Array) -> Metrics:
+    """Simulate and evaluate one seed (pure, not jitted: compose freely)."""
+    return _metrics._evaluate(sc, _sim._simulate(sc, key))
+
+
+_batched = jax.jit(jax.vmap(rollout_metrics, in_axes=(None, 0)))
+
+
+def seed_mesh(devices=None) -> Mesh:
+    """A 1-D mesh named ``"seed"`` over ``devices`` (default: all)."""
+    devs = jax.devices() if devices is None else list(devices)
+    return Mesh(np.array(devs), ("seed",))
+
+
+def _pad(keys: jax.Array, multiple: int) -> tuple[jax.Array, int]:
+    n = keys.shape[0]
+    m = -(-n // multiple) * multiple
+    if m == n:
+        return keys, n
+    return jnp.concatenate([keys, jnp.repeat(keys[-1:], m - n, axis=0)], axis=0), n
+
+
+def map_seeds(
+    fn: Callable[[Scenario, jax.Array], object],
+    sc: Scenario,
+    keys: jax.Array,
+    *,
+    chunk_size: int | None = None,
+    devices=None,
+    progress: bool = False,
+    desc: str = "seeds",
+    checkpoint_dir: str | os.PathLike | None = None,
+    result_type: type = Metrics,
+):
+    """Apply a jitted, key-vmapped ``fn(sc, keys)`` chunk by chunk, sharding
+    each chunk's key axis over ``devices``; returns the concatenated pytree.
+
+    With ``checkpoint_dir``, every finished chunk is written atomically
+    (``chunk_XXXXX.npz``, tagged with a fingerprint of the scenario, the keys
+    and the chunking) and chunks already there are loaded instead of
+    recomputed: an interrupted run resumes without losing finished work.
+    ``result_type`` is the NamedTuple type ``fn`` returns (for reloading).
+    """
+    mesh = seed_mesh(devices)
+    n_dev = mesh.devices.size
+    n = keys.shape[0]
+    chunk = n if chunk_size is None else _check_count("chunk_size", chunk_size)
+    chunk = -(-chunk // n_dev) * n_dev
+    sharding = NamedSharding(mesh, P("seed"))
+    outs = []
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=n, desc=desc, unit="seed")
+    tag = None
+    if checkpoint_dir is not None:
+        os.makedirs(checkpoint_dir, exist_ok=True)
+        tag = _io.fingerprint(sc, keys, np.asarray(chunk), np.frombuffer(getattr(fn, "__name__", "fn").encode(), np.uint8))
+    for i, start in enumerate(range(0, n, chunk)):
+        path = None if tag is None else os.path.join(checkpoint_dir, f"chunk_{i:05d}.npz")
+        res = _load_chunk(path, tag, result_type) if path else None
+        if res is None:
+            part, m = _pad(keys[start:start + chunk], n_dev)
+            part = jax.device_put(part, sharding)
+            res = fn(sc, part)
+            res = jax.tree_util.tree_map(lambda x: np.asarray(x)[:m], res)
+            if path:
+                _io.savez(path, _tag=np.asarray(tag), **res._asdict())
+        m = len(jax.tree_util.tree_leaves(res)[0])
+        outs.append(res)
+        if bar is not None:
+            bar.update(m)
+    if bar is not None:
+        bar.close()
+    return jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.concatenate(xs, axis=0)), *outs)
+
+
+def _load_chunk(path, tag, result_type):
+    if not os.path.exists(path):
+        return None
+    try:
+        with np.load(path) as z:
+            if str(z["_tag"]) != tag:
+                return None
+            return result_type(**{f: z[f] for f in result_type._fields})
+    except (OSError, KeyError, ValueError):
+        return None  # unreadable chunk: recompute it
+
+
+def monte_carlo(
+    sc: Scenario,
+    n_seeds: int = 256,
+    seed: int = 0,
+    *,
+    keys: jax.Array | None = None,
+    chunk_size: int | None = 256,
+    devices=None,
+    progress: bool = False,
+    checkpoint_dir: str | os.PathLike | None = None,
+) -> Metrics:
+    """Lap-2 :class:`~ibvs_jax.metrics.Metrics` for ``n_seeds`` noise seeds.
+
+    Args:
+      sc: scenario (validated here, before tracing).
+      n_seeds: number of seeds (ignored when ``keys`` is given).
+      seed: integer root seed; seed i uses ``jax.random.split(key(seed), n)[i]``.
+      chunk_size: seeds per compiled batch (bounds memory); rounded up to a
+        multiple of the device count. Results do not depend on it.
+      devices: devices to shard over (default ``jax.devices()``).
+      progress: show a tqdm bar over seeds.
+      checkpoint_dir: write each finished chunk there atomically and reuse
+        chunks found there (resume after an interruption).
+    Returns:
+      Metrics whose leaves have a leading axis of length ``n_seeds``.
+    """
+    _sim.validate_scenario(sc)
+    if keys is None:
+        keys = seed_keys(seed, _check_count("n_seeds", n_seeds))
+    return map_seeds(
+        _batched, sc, keys, chunk_size=chunk_size, devices=devices, progress=progress, desc="monte carlo",
+        checkpoint_dir=checkpoint_dir,
+    )
+
+
+def loss_from_metrics(sc: Scenario, m: Metrics) -> jax.Array:
+    """Scalar loss from per-seed metrics: mean lap-2 RMS contour error (px)
+    + ``sc.loss_w_tracking`` × mean RMS tracking error (px)
+    + ``sc.loss_w_chatter`` × mean chattering index (N·m per joint step)."""
+    L = jnp.mean(m.contour_rms)
+    if sc.loss_w_tracking:
+        L = L + sc.loss_w_tracking * jnp.mean(m.tracking_rms)
+    if sc.loss_w_chatter:
+        L = L + sc.loss_w_chatter * jnp.mean(m.chatter)
+    return L
+
+
+def _loss(sc: Scenario, keys: jax.Array) -> jax.Array:
+    return loss_from_metrics(sc, jax.vmap(rollout_metrics, in_axes=(None, 0))(sc, keys))
+
+
+_loss_jit = jax.jit(_loss)
+
+
+def loss(sc: Scenario, keys: jax.Array) -> jax.Array:
+    """Training loss: mean over ``keys`` of the lap-2 RMS contour error, px
+    (plus the optional weighted terms of :func:`loss_from_metrics`).
+
+    Differentiable: ``jax.grad(loss)(sc, keys)`` is a Scenario-shaped gradient
+    (reverse mode through the whole horizon; the inner joint scan is
+    rematerialised with ``jax.checkpoint`` so memory grows with visual steps,
+    not joint steps).
+    """
+    _sim.validate_scenario(sc)
+    return _loss_jit(sc, keys)
+
+
+def sharded_value_and_grad(sc: Scenario, keys: jax.Array, devices=None):
+    """(loss, grad) with the seed axis sharded over ``devices``.
+
+    With gains shared by all seeds, XLA sums their gradient across devices
+    inside the reverse scan, which serialises the devices. Instead the scenario
+    is broadcast to one copy per seed (sharded like the keys), per-seed
+    gradients are computed independently, and summed once at the end
+    (SPEC §5: 0.8 s vs 1.85 s in the prototype).
+    """
+    mesh = seed_mesh(devices)
+    n_dev = mesh.devices.size
+    n = keys.shape[0]
+    if n % n_dev:
+        raise ValueError(f"the number of seeds ({n}) must be a multiple of the device count ({n_dev}) for sharded gradients.")
+    sh = NamedSharding(mesh, P("seed"))
+    sc_b = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), sc)
+    sc_b = jax.device_put(sc_b, sh)
+    keys = jax.device_put(keys, sh)
+    val, g = _vg_per_seed(sc_b, keys)
+    return val / n, jax.tree_util.tree_map(lambda x: jnp.sum(x, axis=0) / n, g)
+
+
+@jax.jit
+def _vg_per_seed(sc_b, keys):
+    def f(sc_b):
+        m = jax.vmap(rollout_metrics, in_axes=(0, 0))(sc_b, keys)
+        return loss_from_metrics(jax.tree_util.tree_map(lambda x: x[0], sc_b), m) * keys.shape[0]
+
+    return jax.value_and_grad(f)(sc_b)

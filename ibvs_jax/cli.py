@@ -1,0 +1,274 @@
+"""``ibvs-jax`` command line: simulate, montecarlo, tune, reproduce.
+
+Bad arguments print one line on stderr and exit with status 2 (no traceback).
+By default every CPU core becomes an XLA host device so the seed axis is
+split over all cores (``--devices`` overrides); this must happen before JAX
+initialises its backend, hence the late imports.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2 (argparse prints usage otherwise)
+        sys.stderr.write(f"ibvs-jax: error: {message}\n")
+        sys.exit(2)
+
+
+class UsageError(Exception):
+    """Bad input detected after parsing; reported in one line, exit 2."""
+
+
+def _positive_float(name):
+    def conv(s):
+        try:
+            v = float(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number; got {s!r}") from None
+        if not (math.isfinite(v) and v > 0):
+            raise argparse.ArgumentTypeError(f"{name} must be a finite number > 0; got {s!r}")
+        return v
+
+    return conv
+
+
+def _nonneg_float(name):
+    def conv(s):
+        try:
+            v = float(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number; got {s!r}") from None
+        if not (math.isfinite(v) and v >= 0):
+            raise argparse.ArgumentTypeError(f"{name} must be a finite number >= 0; got {s!r}")
+        return v
+
+    return conv
+
+
+def _int_at_least(name, lo):
+    def conv(s):
+        try:
+            v = int(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer; got {s!r}") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"{name} must be >= {lo}; got {s!r}")
+        return v
+
+    return conv
+
+
+def _shared(p: argparse.ArgumentParser, seeds_default: int):
+    p.add_argument("--controller", choices=["p", "pi", "smc_sign", "smc_tanh"], default="smc_tanh",
+                   help="visual-loop controller (default: smc_tanh, paper eq. 27)")
+    p.add_argument("--depth", choices=["fixed", "observer"], default="observer",
+                   help="depth in the interaction matrix (default: observer, eq. 12-16)")
+    p.add_argument("--feed-rate", type=_positive_float("--feed-rate"), default=None, metavar="PX_PER_S",
+                   help="feed rate along the contour, px/s (default 60)")
+    p.add_argument("--noise", type=_nonneg_float("--noise"), default=None, metavar="PX",
+                   help="image noise std, px (default 0.5)")
+    p.add_argument("--delay", type=_int_at_least("--delay", 0), default=None, metavar="STEPS",
+                   help="measurement delay in visual steps (default 1)")
+    p.add_argument("--seeds", type=_int_at_least("--seeds", 1), default=seeds_default, metavar="N",
+                   help=f"number of noise seeds (default {seeds_default})")
+    p.add_argument("--seed", type=_int_at_least("--seed", 0), default=0, help="root PRNG seed (default 0)")
+    p.add_argument("--image", default=None, metavar="PATH", help="image of the object (default: built-in)")
+    p.add_argument("--out", default=None, metavar="DIR", help="write figures and JSON results here")
+    p.add_argument("--json", action="store_true", help="print the metrics as one JSON object on stdout")
+    p.add_argument("--devices", type=_int_at_least("--devices", 1), default=None, metavar="N",
+                   help="CPU host devices to shard seeds over (default: all cores)")
+    p.add_argument("--x64", action="store_true", help="run in float64 (default float32)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="ibvs-jax", description="Differentiable simulator of direct IBVS contour following.")
+    sub = p.add_subparsers(dest="cmd", parser_class=_Parser)
+    sub.required = True
+    s = sub.add_parser("simulate", help="one closed-loop run (figures with --out)")
+    _shared(s, 1)
+    m = sub.add_parser("montecarlo", help="metrics over many noise seeds")
+    _shared(m, 256)
+    m.add_argument("--chunk", type=_int_at_least("--chunk", 1), default=256, help="seeds per compiled batch")
+    m.add_argument("--resume", action="store_true", help="reuse finished chunks in --out (after an interruption)")
+    t = sub.add_parser("tune", help="gradient-based gain tuning (optax)")
+    _shared(t, 16)
+    t.add_argument("--steps", type=_int_at_least("--steps", 1), default=100, help="optimiser steps")
+    t.add_argument("--lr", type=_positive_float("--lr"), default=0.05, help="Adam learning rate (log-gains)")
+    t.add_argument("--val-seeds", type=_int_at_least("--val-seeds", 1), default=32, help="held-out seeds")
+    t.add_argument("--laps", type=_int_at_least("--laps", 1), default=None, help="laps per training rollout")
+    t.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
+    r = sub.add_parser("reproduce", help="regenerate every experiment, figure and the report")
+    r.add_argument("--out", default="results", metavar="DIR", help="output directory (default results/)")
+    r.add_argument("--quick", action="store_true", help="fewer seeds and shorter studies (~2 min)")
+    r.add_argument("--devices", type=_int_at_least("--devices", 1), default=None, metavar="N")
+    r.add_argument("--json", action="store_true", help="print the report's numbers as JSON on stdout")
+    return p
+
+
+def _setup_devices(n: int | None) -> None:
+    n = n or os.cpu_count() or 1
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+    import jax
+
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except Exception:  # older JAX: the XLA flag above does it
+        pass
+
+
+def _scenario(args, **extra):
+    import ibvs_jax as ij
+
+    kw = dict(controller=args.controller, depth_mode=args.depth, **extra)
+    if args.feed_rate is not None:
+        kw["feed_rate"] = args.feed_rate
+    if args.noise is not None or args.delay is not None:
+        kw["noise"] = ij.make_noise(
+            sigma_px=ij.DEFAULTS["sigma_px"] if args.noise is None else args.noise,
+            delay_steps=ij.DEFAULTS["delay_steps"] if args.delay is None else args.delay,
+        )
+    if args.image is not None:
+        if not os.path.exists(args.image):
+            raise UsageError(f"--image: no such file: {args.image!r}")
+        kw["image"] = args.image
+    return ij.default_scenario(**kw)
+
+
+def _summary(m) -> dict:
+    import numpy as np
+
+    out = {}
+    for k, v in m._asdict().items():
+        a = np.asarray(v, dtype=np.float64)
+        if a.ndim == 0:
+            out[k] = float(a)
+        else:
+            n = a.shape[0]
+            out[k] = {
+                "mean": float(a.mean()),
+                "std": float(a.std(ddof=1)) if n > 1 else 0.0,
+                "ci95": float(1.96 * a.std(ddof=1) / math.sqrt(n)) if n > 1 else 0.0,
+                "min": float(a.min()),
+                "max": float(a.max()),
+            }
+    return out
+
+
+def _print_table(summary: dict, file=sys.stderr) -> None:
+    keys = ["tracking_mean", "tracking_rms", "tracking_max", "contour_mean", "contour_rms", "contour_max",
+            "depth_err_mean", "tau_peak", "chatter"]
+    for k in keys:
+        v = summary.get(k)
+        if isinstance(v, dict):
+            print(f"  {k:15s} {v['mean']:10.4f} ± {v['ci95']:.4f} (95% CI)  [{v['min']:.4f}, {v['max']:.4f}]", file=file)
+        elif v is not None:
+            print(f"  {k:15s} {v:10.4f}", file=file)
+
+
+def cmd_simulate(args) -> int:
+    import jax
+    import ibvs_jax as ij
+    from ibvs_jax import _io, plots
+
+    sc = _scenario(args)
+    t0 = time.perf_counter()
+    key = ij.seed_keys(args.seed, max(args.seeds, 1))
+    roll = ij.simulate(sc, key[0])
+    m = ij.evaluate(sc, roll)
+    jax.block_until_ready(m)
+    elapsed = time.perf_counter() - t0
+    result = {"command": "simulate", "controller": sc.controller, "depth": sc.depth_mode, "seed": args.seed,
+              "metrics": _summary(m), "wall_s": elapsed}
+    if args.seeds > 1:
+        mb = ij.monte_carlo(sc, keys=key, progress=not args.json)
+        result["seeds"] = args.seeds
+        result["metrics_over_seeds"] = _summary(mb)
+    if args.out:
+        result["figures"] = plots.rollout_figures(sc, roll, args.out)
+        _io.write_json(os.path.join(args.out, "simulate.json"), result)
+    if args.json:
+        print(json.dumps(_io.to_jsonable(result)))
+    else:
+        print(f"simulate: {sc.controller}, depth {sc.depth_mode}, seed {args.seed}, {elapsed:.1f} s (incl. compile)",
+              file=sys.stderr)
+        _print_table(result["metrics"])
+        if args.out:
+            print(f"figures and simulate.json in {args.out}/", file=sys.stderr)
+    return 0
+
+
+def cmd_montecarlo(args) -> int:
+    import jax
+    import ibvs_jax as ij
+    from ibvs_jax import _io
+
+    sc = _scenario(args)
+    ckpt = os.path.join(args.out, "montecarlo_chunks") if args.out else None
+    if args.resume and not args.out:
+        raise UsageError("--resume needs --out DIR (where the finished chunks are)")
+    if ckpt and not args.resume and os.path.isdir(ckpt):
+        import shutil
+
+        shutil.rmtree(ckpt)
+    t0 = time.perf_counter()
+    mb = ij.monte_carlo(sc, n_seeds=args.seeds, seed=args.seed, chunk_size=args.chunk,
+                        progress=not args.json, checkpoint_dir=ckpt)
+    jax.block_until_ready(mb)
+    elapsed = time.perf_counter() - t0
+    result = {"command": "montecarlo", "controller": sc.controller, "depth": sc.depth_mode, "seeds": args.seeds,
+              "seed": args.seed, "devices": len(jax.devices()), "metrics": _summary(mb), "wall_s": elapsed}
+    if args.out:
+        _io.write_json(os.path.join(args.out, "montecarlo.json"), result)
+        _io.savez(os.path.join(args.out, "montecarlo_metrics.npz"), **mb._asdict())
+    if args.json:
+        print(json.dumps(_io.to_jsonable(result)))
+    else:
+        print(f"montecarlo: {args.seeds} seeds on {len(jax.devices())} devices, {elapsed:.1f} s", file=sys.stderr)
+        _print_table(result["metrics"])
+    return 0
+
+
+def cmd_tune(args) -> int:
+    from ibvs_jax import tune as _tune
+
+    return _tune.cli(args, _scenario, _summary)
+
+
+def cmd_reproduce(args) -> int:
+    from ibvs_jax import reproduce as _rep
+
+    return _rep.cli(args)
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if getattr(args, "x64", False):
+            import jax
+
+            jax.config.update("jax_enable_x64", True)
+        _setup_devices(args.devices)
+        return {"simulate": cmd_simulate, "montecarlo": cmd_montecarlo, "tune": cmd_tune,
+                "reproduce": cmd_reproduce}[args.cmd](args)
+    except (UsageError, ValueError, TypeError, FileNotFoundError) as exc:
+        if os.environ.get("IBVS_JAX_DEBUG"):
+            raise
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        sys.stderr.write(f"ibvs-jax: error: {msg}\n")
+        return 2
+    except KeyboardInterrupt:
+        sys.stderr.write("ibvs-jax: interrupted; finished work is saved (rerun with --resume)\n")
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

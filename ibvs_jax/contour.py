@@ -1,0 +1,764 @@
+"""Contour extraction from an image (SPEC §2.1; paper Fig. 5) and the built-in object.
+
+Offline numpy + OpenCV code: it runs once, before the simulation, and is never
+traced by JAX. Everything here is float64 numpy whatever ``jax_enable_x64`` says.
+
+Conventions
+-----------
+* **Pixels.** ``(u, v)`` = (column, row); pixel ``(u, v)`` is the unit square
+  centred on integer ``(u, v)``, so the image spans ``[-0.5, W-0.5] × [-0.5, H-0.5]``
+  (OpenCV's convention, and the one :func:`ibvs_jax.camera.project` uses).
+* **Image orientation.** :func:`from_image` returns the contour with a
+  *positive* shoelace area computed in ``(u, v)``:
+  ``A = ½ Σ (u_i v_{i+1} − u_{i+1} v_i) > 0``. This is "counter-clockwise" in the
+  algebraic sense (the traversal turns from +u towards +v, as x→y in a
+  right-handed frame). Because v points *down* on a screen, it looks
+  **clockwise on a displayed image**: at the rightmost point the contour moves
+  towards +v (down), and the object interior is always on the right-hand side
+  when walking along the points on screen (on the left in the algebraic frame).
+  With the default camera (image v ≈ world −y) this is clockwise seen from
+  above the robot plane.
+* **Start point** (deterministic, depends on the image only): the rightmost
+  crossing of the contour with the horizontal line ``v = v_c`` through the
+  centroid of the area the contour encloses ("three o'clock"). In
+  ``mode="all_pixels"`` it is the chain pixel on row ``round(v_c)`` with the
+  largest ``u``; in ``mode="smooth"`` it is the exact (interpolated) crossing.
+* **World orientation.** :func:`default_object` is counter-clockwise seen from
+  above (positive shoelace area in world ``(x, y)``); its image therefore has a
+  negative ``(u, v)`` area, and :func:`from_image` walks it the other way.
+* **Polarity.** :func:`default_image` draws a dark object (gray 40) on a light
+  background (gray 210), like a part on a white table. :func:`from_image` finds
+  the polarity automatically: the background is the threshold class that holds
+  the majority of the image-border pixels (the object is the region that does not
+  touch the border; on a tie, the minority class of the whole image).
+
+Default mode: ``"smooth"``
+--------------------------
+The paper passes its PH spline through *all* contour pixels (``mode="all_pixels"``,
+kept). A pixel chain is a staircase: consecutive points turn by 45° or 90° every
+one or two pixels, so an interpolating spline through them has curvature spikes of
+order 1 px⁻¹ everywhere, even on straight edges — the feed-rate interpolator and
+the controller's feed-forward then see that jitter. ``mode="smooth"`` removes it:
+
+1. resample the closed pixel chain at uniform arc length (0.5 px);
+2. periodic Gaussian smoothing (``smoothing`` px of arc length, FFT);
+3. sub-pixel refinement (``subpixel=True``): move every point along its normal
+   to where the gray level crosses the local mid-level between the object and
+   background gray values sampled ±3 px away (bilinear interpolation). This
+   undoes both the ~0.35–0.5 px inward bias of OpenCV's boundary-pixel centres
+   and the shrinkage of step 2 at corners;
+4. a lighter smoothing (``smoothing / 2``) against residual noise;
+5. resampling at uniform arc length, ``spacing_px`` = 1.2 px by default (the
+   default object's 1040 px lap then has ≈ 867 points, like the paper's 868
+   command points per lap), starting at the start point above.
+
+On anti-aliased images the smooth contour is within ~0.1 px of the true outline
+(see the tests), against ~0.5–0.9 px for the pixel chain.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+__all__ = [
+    "DEFAULT_OBJECT_CENTRE",
+    "DEFAULT_OBJECT_CIRCLES",
+    "DEFAULT_BACKGROUND_GRAY",
+    "DEFAULT_OBJECT_GRAY",
+    "arc_outline",
+    "check_in_workspace",
+    "default_image",
+    "default_object",
+    "from_image",
+    "render_polygon",
+    "signed_area",
+]
+
+#: Centre of the built-in object in the world (robot base) frame, m. The default
+#: camera looks at the same point (``camera.DEFAULT_TARGET``).
+DEFAULT_OBJECT_CENTRE = (0.35, 0.0)
+
+#: The built-in object as a "belt around pulleys" (see :func:`arc_outline`):
+#: circles ``(x, y, r)`` in m relative to :data:`DEFAULT_OBJECT_CENTRE`, in
+#: counter-clockwise order; ``r > 0`` convex arc, ``r < 0`` concave arc.
+#: A rounded, slightly wedge-shaped plate with a concave bay in its lower edge:
+#: two sharp corners (r = 7 and 8 mm, ≈ 12 and 13 px in the image), a medium
+#: corner (16 mm), a round end (49 mm), a concave bay (−36 mm), a gentle top arc
+#: (269 mm) and straight edges. Scaled so the image perimeter through
+#: ``camera.default_camera()`` is 1040 px (paper: 17.36 s × 60 px/s); world
+#: perimeter ≈ 0.633 m; distance from the arm base 0.24–0.46 m.
+DEFAULT_OBJECT_CIRCLES = (
+    (0.058, 0.000, 0.049),  # round right end
+    (0.094, 0.054, 0.007),  # sharp top-right corner
+    (0.000, -0.206, 0.269),  # gentle top arc
+    (-0.103, 0.054, 0.008),  # sharp top-left corner
+    (-0.090, -0.045, 0.016),  # medium bottom-left corner
+    (-0.018, -0.067, -0.036),  # concave bay in the lower edge
+)
+
+DEFAULT_OBJECT_GRAY = 40
+DEFAULT_BACKGROUND_GRAY = 210
+#: Default rendering degradations of :func:`default_image`: Gaussian blur σ (px,
+#: a slightly soft lens) and additive Gaussian noise std (gray levels).
+DEFAULT_BLUR_SIGMA = 0.8
+DEFAULT_NOISE_STD = 2.0
+
+_MODES = ("smooth", "all_pixels")
+_PRE_SPACING = 0.5  # px, resampling step used internally by the smoothing
+_PROFILE_HALF = 3.0  # px, half length of the normal gray-level profile
+_PROFILE_STEP = 0.25  # px
+_MAX_SHIFT = 2.0  # px, largest accepted sub-pixel correction
+_REFINE_BLUR = 1.0  # px
+_POST_FACTOR = 0.5
+
+
+# --------------------------------------------------------------------------- geometry helpers
+
+
+def signed_area(points: np.ndarray) -> float:
+    """Shoelace signed area of a closed polygon ``(N, 2)``: ½ Σ (x_i y_{i+1} − x_{i+1} y_i).
+
+    Positive for counter-clockwise in the algebraic sense of the two coordinates
+    (see the module docstring for what that means in image coordinates).
+    """
+    p = np.asarray(points, dtype=np.float64)
+    x, y = p[:, 0], p[:, 1]
+    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+
+
+def _centroid(points: np.ndarray) -> np.ndarray:
+    """Centroid of the area enclosed by a closed polygon (shoelace moments)."""
+    x, y = points[:, 0], points[:, 1]
+    xn, yn = np.roll(x, -1), np.roll(y, -1)
+    cross = x * yn - xn * y
+    a = 0.5 * np.sum(cross)
+    if abs(a) < 1e-12:
+        return points.mean(axis=0)
+    return np.array([np.sum((x + xn) * cross), np.sum((y + yn) * cross)]) / (6.0 * a)
+
+
+def _closed_arclength(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """Cumulative arc length at each vertex (starting at 0) and the total length."""
+    seg = np.linalg.norm(np.roll(points, -1, axis=0) - points, axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    return cum[:-1], float(cum[-1])
+
+
+def _resample_closed(points: np.ndarray, n: int, s0: float = 0.0) -> np.ndarray:
+    """``n`` points at uniform arc length along a closed polyline, the first at arc length ``s0``."""
+    s, length = _closed_arclength(points)
+    closed = np.vstack([points, points[:1]])
+    knots = np.concatenate([s, [length]])
+    t = (s0 + np.arange(n) * (length / n)) % length
+    return np.stack([np.interp(t, knots, closed[:, 0]), np.interp(t, knots, closed[:, 1])], axis=-1)
+
+
+def _gaussian_smooth_closed(points: np.ndarray, sigma_samples: float) -> np.ndarray:
+    """Periodic Gaussian smoothing of a closed, uniformly sampled curve (exact, via FFT)."""
+    if sigma_samples <= 0:
+        return points.copy()
+    n = len(points)
+    freq = np.fft.fftfreq(n)
+    gain = np.exp(-0.5 * (2.0 * np.pi * freq * sigma_samples) ** 2)
+    return np.real(np.fft.ifft(np.fft.fft(points, axis=0) * gain[:, None], axis=0))
+
+
+def _dedupe_closed(points: np.ndarray) -> np.ndarray:
+    """Drop consecutive repeated points (including last == first)."""
+    keep = np.any(points != np.roll(points, 1, axis=0), axis=1)
+    if not keep.any():
+        return points[:1]
+    return points[keep]
+
+
+def arc_outline(circles: Sequence[Sequence[float]], n: int = 2048) -> tuple[np.ndarray, np.ndarray]:
+    """A closed G1 outline made of circular arcs joined by tangent lines.
+
+    The "belt around pulleys" construction: the outline wraps each circle
+    ``(x, y, r)`` in turn (counter-clockwise order), convex circles (``r > 0``) on
+    the inside of the belt, concave ones (``r < 0``) on the outside; consecutive
+    circles are joined by their common tangent. With the belt's unit direction
+    ``d`` and left normal ``n``, the tangent points are ``c_i − r_i n`` and
+    ``n · (c_{i+1} − c_i) = r_{i+1} − r_i``. Curvature is ``1/r`` on the arcs and
+    0 on the lines (piecewise constant, like a machined part).
+
+    Args:
+      circles: ``M ≥ 2`` rows ``(x, y, r)``, units of length (e.g. m).
+      n: number of output points, uniform in arc length.
+
+    Returns:
+      ``(points (n, 2), curvature (n,))`` — counter-clockwise (positive signed
+      area), starting where the first arc begins; curvature signed (> 0 convex).
+
+    Raises:
+      ValueError: if two consecutive circles admit no such tangent or the belt
+        does not turn exactly once (a circle that does not poke out of the hull).
+    """
+    c = np.asarray(circles, dtype=np.float64)
+    if c.ndim != 2 or c.shape[1] != 3 or len(c) < 2 or not np.all(np.isfinite(c)):
+        raise ValueError(f"circles must be a finite (M >= 2, 3) array of (x, y, r); got shape {c.shape}.")
+    if np.any(c[:, 2] == 0):
+        raise ValueError("circles: every radius must be non-zero (> 0 convex, < 0 concave).")
+    if isinstance(n, bool) or int(n) != n or n < 8:
+        raise ValueError(f"n must be an integer >= 8; got {n!r}.")
+    centre, rad = c[:, :2], c[:, 2]
+    m = len(rad)
+    heading = np.empty(m)  # direction of the tangent line from circle i to circle i+1
+    for i in range(m):
+        j = (i + 1) % m
+        dvec = centre[j] - centre[i]
+        dist = float(np.hypot(*dvec))
+        sin_off = (rad[j] - rad[i]) / dist if dist > 0 else np.inf
+        if not abs(sin_off) < 1.0:
+            raise ValueError(
+                f"circles {i} and {j}: no common tangent (centre distance {dist:.6g} <= |r_j - r_i| = "
+                f"{abs(rad[j] - rad[i]):.6g})."
+            )
+        heading[i] = math.atan2(dvec[1], dvec[0]) - math.asin(sin_off)
+    pieces = []  # (kind, params, length)
+    turn = 0.0
+    for i in range(m):
+        h_in, h_out = heading[i - 1], heading[i]
+        sweep = (h_out - h_in) % (2.0 * np.pi)  # heading change on this arc
+        if rad[i] < 0:
+            sweep -= 2.0 * np.pi
+        turn += sweep
+        pieces.append(("arc", (centre[i], rad[i], h_in, sweep), abs(rad[i] * sweep)))
+        j = (i + 1) % m
+        nrm = np.array([-math.sin(h_out), math.cos(h_out)])
+        p1, p2 = centre[i] - rad[i] * nrm, centre[j] - rad[j] * nrm
+        pieces.append(("line", (p1, p2), float(np.hypot(*(p2 - p1)))))
+    if abs(turn - 2.0 * np.pi) > 1e-6:
+        raise ValueError(
+            f"circles: the outline turns by {turn / (2 * np.pi):.3f} turns, not 1 "
+            "(a circle does not poke out of its neighbours' tangent line, or the order is not CCW)."
+        )
+    lengths = np.array([p[2] for p in pieces])
+    cum = np.concatenate([[0.0], np.cumsum(lengths)])
+    s = np.arange(n) * (cum[-1] / n)
+    idx = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(pieces) - 1)
+    pts = np.empty((n, 2))
+    kappa = np.zeros(n)
+    for k, (kind, par, length) in enumerate(pieces):
+        sel = idx == k
+        t = s[sel] - cum[k]
+        if kind == "arc":
+            cc, rr, h_in, sweep = par
+            h = h_in + np.sign(sweep) * t / abs(rr)
+            pts[sel] = cc - rr * np.stack([-np.sin(h), np.cos(h)], axis=-1)
+            kappa[sel] = 1.0 / rr
+        else:
+            p1, p2 = par
+            frac = t / length if length > 0 else np.zeros_like(t)
+            pts[sel] = p1 + (p2 - p1) * frac[:, None]
+    return pts, kappa
+
+
+# --------------------------------------------------------------------------- built-in object
+
+
+def default_object(n: int = 2048, *, centre: Sequence[float] = DEFAULT_OBJECT_CENTRE) -> np.ndarray:
+    """Outline of the built-in object on the robot plane z = 0 (world frame, m).
+
+    A non-convex rounded plate (:data:`DEFAULT_OBJECT_CIRCLES`): sharp corners of
+    7 and 8 mm radius, a 16 mm corner, a 49 mm round end, a −36 mm concave bay, a
+    269 mm top arc and straight edges, so curvature spans 0 … 143 m⁻¹. Seen through
+    ``camera.default_camera()`` its image perimeter is ≈ 1040 px (the paper's lap:
+    17.36 s at 60 px/s) and it spans u ∈ [137, 499], v ∈ [156, 355] px. All points
+    are 0.24–0.46 m from the arm base (reach 0.05–0.55 m).
+
+    Args:
+      n: number of points, uniform in arc length (spacing ≈ 0.633 m / n).
+      centre: world (x, y) of the design origin, m.
+
+    Returns:
+      (n, 2) float64 world (x, y), m; counter-clockwise seen from above
+      (positive signed area), first point where the round right end's arc begins.
+    """
+    ctr = np.asarray(centre, dtype=np.float64)
+    if ctr.shape != (2,) or not np.all(np.isfinite(ctr)):
+        raise ValueError(f"centre must be a finite (x, y) pair in m; got {centre!r}.")
+    pts, _ = arc_outline(DEFAULT_OBJECT_CIRCLES, n)
+    return pts + ctr
+
+
+def _project_np(cam, p_world: np.ndarray) -> np.ndarray:
+    """float64 numpy version of :func:`ibvs_jax.camera.project` for planar points (…, 2)."""
+    R = np.asarray(cam.R_wc, dtype=np.float64)
+    t = np.asarray(cam.t_wc, dtype=np.float64)
+    p = np.asarray(p_world, dtype=np.float64)
+    p3 = np.concatenate([p, np.zeros(p.shape[:-1] + (1,))], axis=-1)
+    pc = (p3 - t) @ R
+    mu, u0, v0 = (float(np.asarray(x)) for x in (cam.mu, cam.u0, cam.v0))
+    return np.stack([mu * pc[..., 0] / pc[..., 2] + u0, mu * pc[..., 1] / pc[..., 2] + v0], axis=-1)
+
+
+def _back_project_np(cam, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """float64 numpy back-projection of pixels onto z = 0: (world xy (…, 2), ray parameter (…))."""
+    R = np.asarray(cam.R_wc, dtype=np.float64)
+    t = np.asarray(cam.t_wc, dtype=np.float64)
+    mu, u0, v0 = (float(np.asarray(x)) for x in (cam.mu, cam.u0, cam.v0))
+    ray_c = np.stack([(f[..., 0] - u0) / mu, (f[..., 1] - v0) / mu, np.ones(f.shape[:-1])], axis=-1)
+    ray_w = ray_c @ R.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = -t[2] / ray_w[..., 2]
+    p = t + lam[..., None] * ray_w
+    return p[..., :2], lam
+
+
+def render_polygon(
+    polygon_px: np.ndarray,
+    width: int = 640,
+    height: int = 512,
+    *,
+    object_gray: float = DEFAULT_OBJECT_GRAY,
+    background_gray: float = DEFAULT_BACKGROUND_GRAY,
+    supersample: int = 8,
+    blur_sigma: float = DEFAULT_BLUR_SIGMA,
+    noise_std: float = DEFAULT_NOISE_STD,
+    seed: int = 0,
+) -> np.ndarray:
+    """Render a filled polygon, anti-aliased, into an 8-bit grayscale image.
+
+    Area-coverage anti-aliasing: the polygon is filled on a canvas
+    ``supersample`` times finer (``cv2.fillPoly`` with 4 fractional bits), and
+    box-averaged back with ``cv2.INTER_AREA``, so each pixel's gray level is
+    ``background + (object − background) × coverage`` (coverage quantised to
+    1/supersample²). Then a Gaussian blur (σ ``blur_sigma`` px; 0 = none) and
+    Gaussian noise (std ``noise_std`` gray levels) from
+    ``np.random.default_rng(seed)``; rounded and clipped to uint8. Deterministic.
+
+    Args:
+      polygon_px: (N, 2) outline in pixels (u, v), either orientation; pixel
+        centres at integer coordinates.
+      width, height: image size, px.
+
+    Returns:
+      (height, width) uint8.
+    """
+    poly = np.asarray(polygon_px, dtype=np.float64)
+    if poly.ndim != 2 or poly.shape[1] != 2 or len(poly) < 3 or not np.all(np.isfinite(poly)):
+        raise ValueError(f"polygon_px must be a finite (N >= 3, 2) array; got shape {poly.shape}.")
+    for name, val in (("width", width), ("height", height), ("supersample", supersample)):
+        if isinstance(val, bool) or int(val) != val or val < 1:
+            raise ValueError(f"{name} must be a positive integer; got {val!r}.")
+    for name, val in (("blur_sigma", blur_sigma), ("noise_std", noise_std)):
+        if not (np.isfinite(val) and val >= 0):
+            raise ValueError(f"{name} must be finite and >= 0; got {val!r}.")
+    width, height, ss = int(width), int(height), int(supersample)
+    # Supersample only the polygon's bounding box (with a margin), aligned to pixels.
+    lo = np.floor(poly.min(axis=0)).astype(int) - 2
+    hi = np.ceil(poly.max(axis=0)).astype(int) + 3
+    lo = np.maximum(lo, 0)
+    hi = np.minimum(hi, [width, height])
+    coverage = np.zeros((height, width), dtype=np.float64)
+    if np.all(hi > lo):
+        shift = 4
+        # Fine-canvas coordinate of a point: (x + 0.5) * ss - 0.5, x relative to the crop.
+        fine = ((poly - lo + 0.5) * ss - 0.5) * (1 << shift)
+        canvas = np.zeros(((hi[1] - lo[1]) * ss, (hi[0] - lo[0]) * ss), dtype=np.uint8)
+        cv2.fillPoly(canvas, [np.round(fine).astype(np.int32).reshape(-1, 1, 2)], 255, cv2.LINE_8, shift)
+        small = cv2.resize(canvas.astype(np.float32), (hi[0] - lo[0], hi[1] - lo[1]), interpolation=cv2.INTER_AREA)
+        coverage[lo[1] : hi[1], lo[0] : hi[0]] = small / 255.0
+    img = background_gray + (object_gray - background_gray) * coverage
+    if blur_sigma > 0:
+        img = cv2.GaussianBlur(img, (0, 0), sigmaX=float(blur_sigma), borderType=cv2.BORDER_REPLICATE)
+    if noise_std > 0:
+        img = img + np.random.default_rng(seed).normal(0.0, float(noise_std), img.shape)
+    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
+def default_image(
+    camera=None,
+    *,
+    seed: int = 0,
+    blur_sigma: float = DEFAULT_BLUR_SIGMA,
+    noise_std: float = DEFAULT_NOISE_STD,
+    n: int = 8192,
+) -> np.ndarray:
+    """The built-in object seen by the camera: a 8-bit grayscale image.
+
+    :func:`default_object` (``n`` points) projected through ``camera`` (default
+    ``camera.default_camera()``), rendered by :func:`render_polygon`: dark object
+    (gray 40) on a light background (gray 210), area-coverage anti-aliasing, mild
+    Gaussian blur (σ = 0.8 px) and noise (std 2 gray levels, ``seed``).
+
+    Returns:
+      (camera.height, camera.width) uint8 — 512 × 640 by default. Deterministic
+      for a given ``seed``.
+    """
+    if camera is None:
+        from . import camera as _camera
+
+        camera = _camera.default_camera()
+    poly_px = _project_np(camera, default_object(n))
+    return render_polygon(
+        poly_px, int(camera.width), int(camera.height), blur_sigma=blur_sigma, noise_std=noise_std, seed=seed
+    )
+
+
+# --------------------------------------------------------------------------- image input
+
+
+def _load_gray(image) -> np.ndarray:
+    """Validate and convert the input to an H×W uint8 grayscale array."""
+    if image is None:
+        raise ValueError("image is None: pass an H×W / H×W×3 uint8 array or an image file path.")
+    if isinstance(image, (str, os.PathLike)):
+        path = os.fspath(image)
+        img = cv2.imread(path, cv2.IMREAD_GRAYSCALE) if os.path.isfile(path) else None
+        if img is None:
+            raise ValueError(f"cannot read image file {path!r} (missing, or not an image OpenCV can decode).")
+        return img
+    arr = np.asarray(image)
+    if arr.size == 0:
+        raise ValueError(f"image is empty (shape {arr.shape}).")
+    if arr.ndim == 3 and arr.shape[2] == 1:
+        arr = arr[:, :, 0]
+    if not (arr.ndim == 2 or (arr.ndim == 3 and arr.shape[2] == 3)):
+        raise ValueError(
+            f"image must be H×W (grayscale) or H×W×3 (BGR); got shape {arr.shape}"
+            + (" (4 channels: drop the alpha channel first)." if arr.ndim == 3 and arr.shape[2] == 4 else ".")
+        )
+    if arr.dtype == np.bool_:
+        arr = arr.astype(np.uint8) * 255
+    elif np.issubdtype(arr.dtype, np.floating):
+        if not np.all(np.isfinite(arr)):
+            raise ValueError("float image holds NaN or inf.")
+        lo, hi = float(arr.min()), float(arr.max())
+        if lo < 0.0 or hi > 1.0:
+            raise ValueError(f"float images must lie in [0, 1]; got values in [{lo:.4g}, {hi:.4g}].")
+        arr = np.round(arr.astype(np.float64) * 255.0).astype(np.uint8)
+    elif arr.dtype != np.uint8:
+        raise ValueError(
+            f"image dtype {arr.dtype} is not supported: use uint8 (0..255), bool, or float in [0, 1]."
+        )
+    if arr.ndim == 3:
+        arr = cv2.cvtColor(np.ascontiguousarray(arr), cv2.COLOR_BGR2GRAY)
+    return np.ascontiguousarray(arr)
+
+
+def _check_int(name: str, val, lo: int) -> int:
+    if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < lo:
+        raise ValueError(f"{name} must be an integer >= {lo}; got {val!r}.")
+    return int(val)
+
+
+def _check_nonneg(name: str, val, strict: bool = False) -> float:
+    try:
+        x = float(val)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number; got {val!r}.") from None
+    if isinstance(val, bool) or not np.isfinite(x) or x < 0 or (strict and x == 0):
+        raise ValueError(f"{name} must be finite and {'>' if strict else '>='} 0 px; got {val!r}.")
+    return x
+
+
+# --------------------------------------------------------------------------- extraction
+
+
+def _sample_profiles(gray: np.ndarray, pts: np.ndarray, normals: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Bilinear gray levels at ``pts + d * normals`` for every offset d: (N, len(offsets))."""
+    q = pts[:, None, :] + offsets[None, :, None] * normals[:, None, :]
+    coords = np.stack([q[..., 1].ravel(), q[..., 0].ravel()])  # (row, col)
+    vals = ndimage.map_coordinates(gray, coords, order=1, mode="nearest")
+    return vals.reshape(q.shape[:2])
+
+
+def _refine_subpixel(gray: np.ndarray, pts: np.ndarray, dark_object: bool, contrast: float) -> np.ndarray:
+    """Move each point along its outward normal to the local mid-level gray crossing.
+
+    Points whose local contrast is under 30 % of the global class contrast, or
+    whose crossing lies farther than ``_MAX_SHIFT`` px, stay where they are.
+    """
+    tang = np.roll(pts, -1, axis=0) - np.roll(pts, 1, axis=0)
+    tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-12)
+    normals = np.stack([tang[:, 1], -tang[:, 0]], axis=-1)  # outward for positive (u, v) area
+    offsets = np.arange(-_PROFILE_HALF, _PROFILE_HALF + 1e-9, _PROFILE_STEP)
+    prof = _sample_profiles(gray, pts, normals, offsets)
+    inner = prof[:, offsets <= -_PROFILE_HALF + 0.75].mean(axis=1)
+    outer = prof[:, offsets >= _PROFILE_HALF - 0.75].mean(axis=1)
+    local = outer - inner
+    sign = 1.0 if dark_object else -1.0  # outside is brighter for a dark object
+    ok = sign * local > 0.3 * contrast
+    g = prof - 0.5 * (inner + outer)[:, None]
+    # Crossings between consecutive samples; keep the one nearest the current point.
+    s0, s1 = g[:, :-1], g[:, 1:]
+    cross = (np.sign(s0) != np.sign(s1)) & ((s0 != 0) | (s1 != 0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        frac = np.where(cross, s0 / (s0 - s1), np.nan)
+    d = offsets[:-1] + frac * _PROFILE_STEP
+    dist = np.where(cross, np.abs(d), np.inf)
+    best = np.argmin(dist, axis=1)
+    shift = d[np.arange(len(pts)), best]
+    ok &= np.isfinite(dist[np.arange(len(pts)), best]) & (np.abs(shift) <= _MAX_SHIFT)
+    shift = np.where(ok, shift, 0.0)
+    return pts + shift[:, None] * normals
+
+
+def _start_index_pixels(chain: np.ndarray) -> int:
+    """Index of the chain pixel on row round(v_c) with the largest u (first occurrence)."""
+    vc = _centroid(chain)[1]
+    dv = np.abs(chain[:, 1] - np.floor(vc + 0.5))
+    rows = np.flatnonzero(dv == dv.min())
+    return int(rows[np.argmax(chain[rows, 0])])
+
+
+def _start_arclength(pts: np.ndarray) -> float:
+    """Arc length (from pts[0]) of the rightmost crossing of the closed curve with v = v_c."""
+    vc = _centroid(pts)[1]
+    s, _ = _closed_arclength(pts)
+    a, b = pts, np.roll(pts, -1, axis=0)
+    da, db = a[:, 1] - vc, b[:, 1] - vc
+    hit = (da <= 0) & (db > 0) | (da >= 0) & (db < 0)
+    if not hit.any():  # degenerate: fall back to the point nearest the line
+        i = int(np.argmin(np.abs(da) - 1e-9 * a[:, 0]))
+        return float(s[i])
+    idx = np.flatnonzero(hit)
+    t = da[idx] / (da[idx] - db[idx])
+    u = a[idx, 0] + t * (b[idx, 0] - a[idx, 0])
+    k = int(np.argmax(u))
+    seg = np.linalg.norm(b[idx[k]] - a[idx[k]])
+    return float(s[idx[k]] + t[k] * seg)
+
+
+def from_image(
+    image,
+    *,
+    mode: str = "smooth",
+    threshold: str | int = "otsu",
+    invert: bool | None = None,
+    morph_kernel: int = 3,
+    smoothing: float = 1.5,
+    spacing_px: float = 1.2,
+    n_points: int | None = None,
+    subpixel: bool = True,
+    min_points: int = 32,
+    min_margin: int = 1,
+) -> np.ndarray:
+    """Exterior contour of the object in an image (SPEC §2.1, paper Fig. 5).
+
+    Threshold (Otsu by default) → morphological opening then closing (elliptic
+    ``morph_kernel`` × ``morph_kernel``; removes specks and pin-holes) →
+    ``cv2.findContours(RETR_EXTERNAL, CHAIN_APPROX_NONE)`` → the largest exterior
+    contour (by enclosed area; holes and smaller objects are ignored) → oriented
+    with positive ``(u, v)`` shoelace area, started at "three o'clock" (module
+    docstring) → ``mode``.
+
+    Args:
+      image: H×W uint8 grayscale, H×W×3 uint8 BGR (OpenCV order; converted
+        with ``cv2.COLOR_BGR2GRAY``), H×W×1, bool (a mask), or float in [0, 1]
+        (scaled by 255 and rounded); or a path (``str`` / ``os.PathLike``) read
+        with ``cv2.imread(..., IMREAD_GRAYSCALE)``.
+      mode: ``"smooth"`` (default: smoothed, sub-pixel, uniformly resampled) or
+        ``"all_pixels"`` (the paper: every pixel of the OpenCV chain, integer
+        coordinates, consecutive repeats removed).
+      threshold: ``"otsu"`` or an integer gray level 0..255; pixels ``> threshold``
+        form the bright class.
+      invert: ``None`` (auto polarity, see module docstring), ``False`` (the object
+        is the bright class, like ``THRESH_BINARY``) or ``True`` (the object is the
+        dark class, ``THRESH_BINARY_INV``).
+      morph_kernel: clean-up kernel size, px (0 or 1: none).
+      smoothing: ``"smooth"`` mode: σ of the periodic Gaussian, px of arc length
+        (halved after the sub-pixel step; 0: none).
+      spacing_px: ``"smooth"`` mode: arc-length spacing of the output, px (the
+        exact spacing is ``length / round(length / spacing_px)``).
+      n_points: ``"smooth"`` mode: exact number of output points instead of
+        ``spacing_px``.
+      subpixel: ``"smooth"`` mode: refine along normals with the gray levels.
+      min_points: fewest chain pixels (and output points) accepted.
+      min_margin: contour pixels closer than this to the image edge (``u <
+        min_margin`` or ``u > W − 1 − min_margin``, same for v) mean the object
+        touches the border (0: no check).
+
+    Returns:
+      (N, 2) float64 contour points (u, v), px; closed (the last point connects
+      to the first, which is not repeated); positive ``(u, v)`` signed area.
+
+    Raises:
+      ValueError: bad input or options; blank image; no object after
+        thresholding; object touching the border; contour too short.
+    """
+    if mode not in _MODES:
+        raise ValueError(f"mode must be one of {_MODES}; got {mode!r}.")
+    if invert is not None and not isinstance(invert, (bool, np.bool_)):
+        raise ValueError(f"invert must be None, True or False; got {invert!r}.")
+    morph_kernel = _check_int("morph_kernel", morph_kernel, 0)
+    min_points = _check_int("min_points", min_points, 3)
+    min_margin = _check_int("min_margin", min_margin, 0)
+    smoothing = _check_nonneg("smoothing", smoothing)
+    spacing_px = _check_nonneg("spacing_px", spacing_px, strict=True)
+    if n_points is not None:
+        n_points = _check_int("n_points", n_points, 3)
+
+    gray = _load_gray(image)
+    h, w = gray.shape
+    gmin, gmax = int(gray.min()), int(gray.max())
+    if gmin == gmax:
+        raise ValueError(f"image is blank (all pixels {gmin}).")
+
+    if isinstance(threshold, str):
+        if threshold != "otsu":
+            raise ValueError(f"threshold must be 'otsu' or an integer 0..255; got {threshold!r}.")
+        t, _ = cv2.threshold(gray, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+        t = int(t)
+    else:
+        t = _check_int("threshold", threshold, 0)
+        if t > 255:
+            raise ValueError(f"threshold must be 'otsu' or an integer 0..255; got {threshold!r}.")
+    bright = gray > t
+
+    if invert is None:
+        border = np.concatenate([bright[0], bright[-1], bright[1:-1, 0], bright[1:-1, -1]])
+        frac = float(border.mean())
+        if frac != 0.5:
+            dark_object = frac > 0.5  # the background owns most of the border
+        else:
+            dark_object = bright.mean() > 0.5  # tie: the object is the minority class
+    else:
+        dark_object = bool(invert)
+    mask = (~bright if dark_object else bright).astype(np.uint8)
+
+    if morph_kernel > 1:
+        kern = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (morph_kernel, morph_kernel))
+        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, kern)
+        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kern)
+    polarity = "dark" if dark_object else "bright"
+    if not mask.any():
+        raise ValueError(
+            f"no object found after thresholding (threshold {t}, {polarity} object, "
+            f"gray levels {gmin}..{gmax}, morph_kernel {morph_kernel})."
+        )
+
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    best = max(contours, key=lambda c: (abs(cv2.contourArea(c)), len(c)))
+    chain = best.reshape(-1, 2).astype(np.float64)
+
+    if min_margin > 0:
+        out = (
+            (chain[:, 0] < min_margin)
+            | (chain[:, 0] > w - 1 - min_margin)
+            | (chain[:, 1] < min_margin)
+            | (chain[:, 1] > h - 1 - min_margin)
+        )
+        if out.any():
+            u, v = chain[np.flatnonzero(out)[0]]
+            raise ValueError(
+                f"object touches the image border: contour is cut (pixel ({u:.0f}, {v:.0f}) is within "
+                f"min_margin={min_margin} px of the {w}×{h} image edge)."
+            )
+
+    chain = _dedupe_closed(chain)
+    if len(chain) < min_points:
+        raise ValueError(f"contour too short: {len(chain)} pixels < min_points={min_points}.")
+    if signed_area(chain) < 0:
+        chain = chain[::-1].copy()
+
+    if mode == "all_pixels":
+        return np.ascontiguousarray(np.roll(chain, -_start_index_pixels(chain), axis=0))
+
+    # ---- mode "smooth"
+    _, length = _closed_arclength(chain)
+    n0 = max(int(math.ceil(length / _PRE_SPACING)), 8)
+    pts = _resample_closed(chain, n0)
+    ds = length / n0
+    pts = _gaussian_smooth_closed(pts, smoothing / ds)
+    if subpixel:
+        cls_dark = gray[~bright].mean()
+        cls_bright = gray[bright].mean()
+        g = gray.astype(np.float64)
+        if _REFINE_BLUR > 0:
+            g = cv2.GaussianBlur(g, (0, 0), _REFINE_BLUR, borderType=cv2.BORDER_REPLICATE)
+        pts = _refine_subpixel(g, pts, dark_object, float(cls_bright - cls_dark))
+        _, length = _closed_arclength(pts)
+        n0 = max(int(math.ceil(length / _PRE_SPACING)), 8)
+        pts = _resample_closed(pts, n0)
+        pts = _gaussian_smooth_closed(pts, _POST_FACTOR * smoothing / (length / n0))
+    _, length = _closed_arclength(pts)
+    n_out = n_points if n_points is not None else max(int(round(length / spacing_px)), 3)
+    if n_out < min_points:
+        raise ValueError(
+            f"contour too short: {n_out} output points (length {length:.1f} px, spacing "
+            f"{length / n_out:.3g} px) < min_points={min_points}."
+        )
+    return np.ascontiguousarray(_resample_closed(pts, n_out, _start_arclength(pts)))
+
+
+# --------------------------------------------------------------------------- workspace check
+
+
+def check_in_workspace(
+    points_px: np.ndarray,
+    camera,
+    *,
+    reach_min: float = 0.05,
+    reach_max: float = 0.55,
+    base_xy: Sequence[float] = (0.0, 0.0),
+    margin_px: float = 0.0,
+) -> np.ndarray:
+    """Check that an image contour is in view and reachable by the arm; return it on the plane.
+
+    Each pixel is back-projected onto the robot plane z = 0 (the ray of pixel
+    ``(u, v)`` intersected with the plane); its distance from the arm base must
+    lie in ``[reach_min, reach_max]`` — for a 2-link arm ``|l1 − l2|`` and
+    ``l1 + l2`` (defaults: links 0.30 and 0.25 m).
+
+    Args:
+      points_px: (N, 2) pixels (u, v).
+      camera: :class:`ibvs_jax.camera.CameraParams`.
+      reach_min, reach_max: reachable annulus around ``base_xy``, m.
+      margin_px: required distance from the image edge, px.
+
+    Returns:
+      (N, 2) float64 world (x, y) on z = 0, m.
+
+    Raises:
+      ValueError: a point outside the field of view (or its ray misses the plane
+        in front of the camera), or outside the reachable annulus; the message
+        names the first offending point.
+    """
+    p = np.asarray(points_px, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 2 or len(p) == 0:
+        raise ValueError(f"points_px must be a non-empty (N, 2) array; got shape {p.shape}.")
+    if not np.all(np.isfinite(p)):
+        raise ValueError("points_px holds NaN or inf.")
+    rmin = _check_nonneg("reach_min", reach_min)
+    rmax = _check_nonneg("reach_max", reach_max, strict=True)
+    if not rmin < rmax:
+        raise ValueError(f"reach_min must be < reach_max; got {reach_min!r} >= {reach_max!r} m.")
+    margin = _check_nonneg("margin_px", margin_px)
+    base = np.asarray(base_xy, dtype=np.float64)
+    if base.shape != (2,) or not np.all(np.isfinite(base)):
+        raise ValueError(f"base_xy must be a finite (x, y) pair in m; got {base_xy!r}.")
+    w, h = int(camera.width), int(camera.height)
+    outside = (p[:, 0] < margin) | (p[:, 0] > w - 1 - margin) | (p[:, 1] < margin) | (p[:, 1] > h - 1 - margin)
+    if outside.any():
+        i = int(np.flatnonzero(outside)[0])
+        raise ValueError(
+            f"contour leaves the field of view: point {i} at ({p[i, 0]:.1f}, {p[i, 1]:.1f}) px is outside "
+            f"the {w}×{h} image (margin {margin:g} px)."
+        )
+    world, lam = _back_project_np(camera, p)
+    behind = ~(lam > 0)
+    if behind.any():
+        i = int(np.flatnonzero(behind)[0])
+        raise ValueError(
+            f"contour leaves the robot plane: the ray of point {i} at ({p[i, 0]:.1f}, {p[i, 1]:.1f}) px "
+            "does not hit z = 0 in front of the camera."
+        )
+    radius = np.linalg.norm(world - base, axis=1)
+    bad = (radius < rmin) | (radius > rmax)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(
+            f"contour leaves the robot's reachable workspace: point {i} at ({p[i, 0]:.1f}, {p[i, 1]:.1f}) px "
+            f"is at world ({world[i, 0]:.4f}, {world[i, 1]:.4f}) m, {radius[i]:.4f} m from the base, "
+            f"outside [{rmin:g}, {rmax:g}] m."
+        )
+    return world

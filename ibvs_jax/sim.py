@@ -1,0 +1,684 @@
+"""The closed loop: one jitted, dual-rate ``lax.scan`` (SPEC §1, §2.6, §3).
+
+::
+
+    contour → PH spline → feed-rate profile → interpolator ξ(t): f*(t), ḟ*(t)   (precomputed, same jit)
+    outer scan, visual rate Tv = 20 ms:
+        encoders → tip → camera → f_meas (noise, drops, outliers, delay d)
+        e = f_meas − f*(t − d Tv) → controller → v_c → ṙ = J_I(f, Ẑ)⁻¹ v_c → q̇_cmd = J_R⁻¹ ṙ (DLS)
+        depth Ẑ: fixed, or the observer (eq. 12–16) driven by encoder velocities
+        inner scan, joint rate Tj = 1 ms (×20, q̇_cmd held): joint PI → τ (saturated) → dynamics
+
+:func:`default_scenario` is the one documented place for every default of
+SPEC §3. A :class:`Scenario` is a frozen-dataclass pytree: continuous
+parameters are leaves (traced, differentiable), strings and sizes are static.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import camera as _camera
+from . import contour as _contour
+from . import controllers as _ctrl
+from . import feedrate as _feedrate
+from . import interpolator as _interp
+from . import observer as _observer
+from . import ph_spline as _ph
+from . import robot as _robot
+from ._pytree import (
+    as_float,
+    check_choice,
+    check_finite,
+    check_nonnegative,
+    check_positive,
+    pytree_dataclass,
+    static_field,
+)
+from .camera import CameraParams, NoiseParams
+from .controllers import CONTROLLERS, PIGains, SMCGains
+from .observer import ObserverGains
+from .robot import RobotParams
+
+DEPTH_MODES = ("fixed", "observer")
+OBSERVER_INPUTS = ("command", "measured")
+PROFILES = ("scurve", "trapezoid")
+INTEGRATORS = ("euler", "rk4")
+
+
+@pytree_dataclass
+class FeedRate:
+    """Feed-rate limits along the image path (SPEC §2.3).
+
+    Attributes:
+      v: () feed rate, px/s (paper: 60).  a: () px/s².  j: () px/s³ (S-curve only).
+      profile: "scurve" or "trapezoid" (static).  laps: laps of the contour (static).
+    """
+
+    v: jax.Array
+    a: jax.Array
+    j: jax.Array
+    profile: str = static_field(default="scurve")
+    laps: int = static_field(default=2)
+
+
+@pytree_dataclass
+class Calibration:
+    """Errors of the controller's model with respect to the true plant.
+
+    The controller, the observer and the Jacobians use the *model* camera and
+    link lengths; the simulated plant uses the true ones.
+
+    Attributes:
+      mu_scale: () model focal length / true focal length.
+      cam_rot: (3,) small-angle rotation error of the model camera (rotation
+        vector, rad, applied in the camera frame).
+      cam_pos: (3,) position error of the model camera centre, m (world).
+      l_scale: (2,) model link lengths / true link lengths.
+    """
+
+    mu_scale: jax.Array
+    cam_rot: jax.Array
+    cam_pos: jax.Array
+    l_scale: jax.Array
+
+
+def make_calibration(mu_scale=1.0, cam_rot=(0.0, 0.0, 0.0), cam_pos=(0.0, 0.0, 0.0), l_scale=(1.0, 1.0)) -> Calibration:
+    """Validated :class:`Calibration` (scales > 0, angles and offsets finite)."""
+    rot = check_finite("calib.cam_rot", cam_rot)
+    pos = check_finite("calib.cam_pos", cam_pos)
+    if rot.shape != (3,):
+        raise ValueError(f"calib.cam_rot must have shape (3,); got {rot.shape}.")
+    if pos.shape != (3,):
+        raise ValueError(f"calib.cam_pos must have shape (3,); got {pos.shape}.")
+    return Calibration(
+        mu_scale=as_float(check_positive("calib.mu_scale", mu_scale)),
+        cam_rot=as_float(rot),
+        cam_pos=as_float(pos),
+        l_scale=as_float(check_positive("calib.l_scale", l_scale, shape=(2,))),
+    )
+
+
+@pytree_dataclass
+class Scenario:
+    """Everything one closed-loop run needs. Build it with :func:`default_scenario`
+    or :func:`make_scenario`; derive variants with ``.replace(...)`` /
+    :func:`dataclasses.replace` (then call :func:`validate_scenario` or
+    :func:`make_scenario` again if you changed feed-rate limits: ``n_steps``
+    is derived from them).
+
+    Leaves (differentiable):
+      robot, camera (the true plant), calib (model errors), smc, pi, p_gain (λ, 1/s),
+      observer (k1, k2, k3), fixed_depth (m, used when ``depth_mode="fixed"``),
+      observer_z0 (initial observer depth, m), noise, feed, path (the desired
+      contour, a :class:`~ibvs_jax.ph_spline.PHSpline` in pixels),
+      init_offset_px (2,) initial tip offset from the first contour point, px,
+      e_int_limit () visual integrator clamp, px·s (inf: off),
+      dls_w0 () manipulability below which DLS damping starts, m²; dls_lambda () m.
+
+    Static:
+      controller ∈ CONTROLLERS, depth_mode ∈ DEPTH_MODES, observer_input ∈
+      OBSERVER_INPUTS ("command": paper eq. 16), interp_method ∈
+      interpolator.METHODS, integrator ∈ INTEGRATORS, quantize_encoders,
+      compare_delayed (compare the delayed measurement with the equally delayed
+      command), p_feedforward, elbow ("up"/"down"), Tv, Tj (s), n_steps
+      (visual steps simulated), joint_substeps (dynamics substeps per joint
+      step), observer_substeps, loss_w_tracking, loss_w_chatter.
+    """
+
+    robot: RobotParams
+    camera: CameraParams
+    calib: Calibration
+    smc: SMCGains
+    pi: PIGains
+    p_gain: jax.Array
+    observer: ObserverGains
+    fixed_depth: jax.Array
+    observer_z0: jax.Array
+    noise: NoiseParams
+    feed: FeedRate
+    path: _ph.PHSpline
+    init_offset_px: jax.Array
+    e_int_limit: jax.Array
+    dls_w0: jax.Array
+    dls_lambda: jax.Array
+    controller: str = static_field(default="smc_tanh")
+    depth_mode: str = static_field(default="observer")
+    observer_input: str = static_field(default="command")
+    interp_method: str = static_field(default="exact")
+    integrator: str = static_field(default="euler")
+    quantize_encoders: bool = static_field(default=True)
+    compare_delayed: bool = static_field(default=True)
+    p_feedforward: bool = static_field(default=True)
+    elbow: str = static_field(default="up")
+    Tv: float = static_field(default=0.02)
+    Tj: float = static_field(default=0.001)
+    n_steps: int = static_field(default=0)
+    joint_substeps: int = static_field(default=1)
+    observer_substeps: int = static_field(default=1)
+    loss_w_tracking: float = static_field(default=0.0)
+    loss_w_chatter: float = static_field(default=0.0)
+
+    @property
+    def joint_steps_per_visual(self) -> int:
+        return int(round(self.Tv / self.Tj))
+
+    @property
+    def lap_segments(self) -> int:
+        return self.path.n_segments
+
+
+# --------------------------------------------------------------------------- defaults
+
+#: The default scenario's numbers (SPEC §3), in one place. Units in the keys' comments.
+DEFAULTS = dict(
+    feed_rate=60.0,  # px/s, paper
+    feed_acc=300.0,  # px/s², assumed (0.2 s to full feed rate)
+    feed_jerk=3000.0,  # px/s³, assumed
+    laps=2,  # paper: metrics on lap 2
+    sigma_px=0.5,  # px, assumed image noise
+    delay_steps=1,  # visual steps, assumed
+    tilt_deg=15.0,  # camera tilt about the image x axis, assumed
+    distance=1.0,  # m, camera to target along the optical axis
+    fixed_depth_factor=0.85,  # fixed depth = 0.85 × nominal (15 % calibration error)
+    Tv=0.02,  # s, 50 Hz visual loop (paper)
+    Tj=0.001,  # s, 1 kHz joint loop (assumed)
+)
+
+
+def _default_path() -> _ph.PHSpline:
+    return _ph.fit_closed(_contour.from_image(_contour.default_image()))
+
+
+_PATH_CACHE: dict = {}
+
+
+def default_path() -> _ph.PHSpline:
+    """PH spline through the contour extracted from the built-in image (cached per dtype)."""
+    key = bool(jax.config.jax_enable_x64)
+    if key not in _PATH_CACHE:
+        _PATH_CACHE[key] = _default_path()
+    return _PATH_CACHE[key]
+
+
+def default_scenario(**overrides) -> Scenario:
+    """The default scenario of SPEC §3 (see :data:`DEFAULTS` and the factories
+    ``robot.default_robot``, ``camera.default_camera``, ``controllers.make_*``,
+    ``observer.make_observer_gains``). Keyword overrides go to :func:`make_scenario`."""
+    return make_scenario(**overrides)
+
+
+def make_scenario(
+    *,
+    path: _ph.PHSpline | None = None,
+    image=None,
+    robot: RobotParams | None = None,
+    camera: CameraParams | None = None,
+    calib: Calibration | None = None,
+    smc: SMCGains | None = None,
+    pi: PIGains | None = None,
+    p_gain: float = 4.0,
+    observer: ObserverGains | None = None,
+    fixed_depth: float | None = None,
+    observer_z0: float | None = None,
+    noise: NoiseParams | None = None,
+    sigma_px: float | None = None,
+    feed_rate: float | None = None,
+    feed_acc: float | None = None,
+    feed_jerk: float | None = None,
+    profile: str = "scurve",
+    laps: int | None = None,
+    init_offset_px=(0.0, 0.0),
+    e_int_limit: float = math.inf,
+    dls_w0: float = 2e-3,
+    dls_lambda: float = 0.02,
+    controller: str = "smc_tanh",
+    depth_mode: str = "observer",
+    observer_input: str = "command",
+    interp_method: str = "exact",
+    integrator: str = "euler",
+    quantize_encoders: bool = True,
+    compare_delayed: bool = True,
+    p_feedforward: bool = True,
+    elbow: str = "up",
+    Tv: float | None = None,
+    Tj: float | None = None,
+    settle_s: float = 0.5,
+    joint_substeps: int = 1,
+    observer_substeps: int = 1,
+    loss_w_tracking: float = 0.0,
+    loss_w_chatter: float = 0.0,
+) -> Scenario:
+    """Build and validate a :class:`Scenario` (every check runs here, before tracing).
+
+    ``image`` (array or file path) replaces the built-in object: its contour is
+    extracted and fitted. ``n_steps`` covers the feed-rate profile plus
+    ``settle_s`` seconds at rest.
+    """
+    check_choice("controller", controller, CONTROLLERS)
+    check_choice("depth_mode", depth_mode, DEPTH_MODES)
+    check_choice("observer_input", observer_input, OBSERVER_INPUTS)
+    check_choice("interp_method", interp_method, _interp.METHODS)
+    check_choice("integrator", integrator, INTEGRATORS)
+    check_choice("profile", profile, PROFILES)
+    check_choice("elbow", elbow, ("up", "down"))
+    for name, flag in (("quantize_encoders", quantize_encoders), ("compare_delayed", compare_delayed),
+                       ("p_feedforward", p_feedforward)):
+        if not isinstance(flag, (bool, np.bool_)):
+            raise TypeError(f"{name} must be a bool; got {flag!r}.")
+    Tv = DEFAULTS["Tv"] if Tv is None else float(check_positive("Tv", Tv, "s"))
+    Tj = DEFAULTS["Tj"] if Tj is None else float(check_positive("Tj", Tj, "s"))
+    ratio = Tv / Tj
+    if Tj > Tv or abs(ratio - round(ratio)) > 1e-9 * ratio:
+        raise ValueError(f"Tv must be an integer multiple of Tj; got Tv={Tv!r} s, Tj={Tj!r} s (ratio {ratio:.6g}).")
+    laps = DEFAULTS["laps"] if laps is None else laps
+    if isinstance(laps, bool) or not isinstance(laps, (int, np.integer)) or not 1 <= laps <= 20:
+        raise ValueError(f"laps must be an integer in [1, 20]; got {laps!r}.")
+    for name, val in (("joint_substeps", joint_substeps), ("observer_substeps", observer_substeps)):
+        if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or not 1 <= val <= 100:
+            raise ValueError(f"{name} must be an integer in [1, 100]; got {val!r}.")
+    check_nonnegative("settle_s", settle_s, "s")
+    check_nonnegative("loss_w_tracking", loss_w_tracking)
+    check_nonnegative("loss_w_chatter", loss_w_chatter)
+
+    camera = _camera.default_camera(tilt_deg=DEFAULTS["tilt_deg"], distance=DEFAULTS["distance"]) if camera is None else camera
+    if not isinstance(camera, CameraParams):
+        raise TypeError(f"camera must be a CameraParams; got {type(camera).__name__}.")
+    robot = _robot.default_robot() if robot is None else robot
+    if not isinstance(robot, RobotParams):
+        raise TypeError(f"robot must be a RobotParams; got {type(robot).__name__}.")
+    if path is None:
+        if image is None:
+            path = default_path()
+        else:
+            pts = _contour.from_image(image)
+            _contour.check_in_workspace(pts, camera, robot)
+            path = _ph.fit_closed(pts)
+    elif image is not None:
+        raise ValueError("give either path or image, not both.")
+    if not isinstance(path, _ph.PHSpline):
+        raise TypeError(f"path must be a PHSpline (ibvs_jax.ph_spline.fit_closed); got {type(path).__name__}.")
+
+    nominal_depth = float(_camera.depth(camera, _camera.back_project(camera, jnp.array([camera.u0, camera.v0]))))
+    fixed_depth = DEFAULTS["fixed_depth_factor"] * nominal_depth if fixed_depth is None else fixed_depth
+    fixed_depth = float(check_positive("fixed_depth", fixed_depth, "m"))
+    observer_z0 = fixed_depth if observer_z0 is None else float(check_positive("observer_z0", observer_z0, "m"))
+
+    if noise is None:
+        noise = _camera.make_noise(
+            sigma_px=DEFAULTS["sigma_px"] if sigma_px is None else sigma_px, delay_steps=DEFAULTS["delay_steps"]
+        )
+    elif sigma_px is not None:
+        noise = noise.replace(sigma_px=as_float(check_nonnegative("sigma_px", sigma_px, "px")))
+    v = DEFAULTS["feed_rate"] if feed_rate is None else feed_rate
+    a = DEFAULTS["feed_acc"] if feed_acc is None else feed_acc
+    j = DEFAULTS["feed_jerk"] if feed_jerk is None else feed_jerk
+    feed = FeedRate(
+        v=as_float(check_positive("feed_rate", v, "px/s")),
+        a=as_float(check_positive("feed_acc", a, "px/s²")),
+        j=as_float(check_positive("feed_jerk", j, "px/s³")),
+        profile=profile,
+        laps=int(laps),
+    )
+    duration = float(_profile(feed, path).duration)
+    n_steps = int(math.ceil((duration + settle_s) / Tv)) + 1
+
+    sc = Scenario(
+        robot=robot,
+        camera=camera,
+        calib=make_calibration() if calib is None else calib,
+        smc=_ctrl.make_smc_gains() if smc is None else smc,
+        pi=_ctrl.make_pi_gains() if pi is None else pi,
+        p_gain=as_float(check_positive("p_gain", p_gain, "1/s")),
+        observer=_observer.make_observer_gains() if observer is None else observer,
+        fixed_depth=as_float(fixed_depth),
+        observer_z0=as_float(observer_z0),
+        noise=noise,
+        feed=feed,
+        path=path,
+        init_offset_px=as_float(_check_shape("init_offset_px", check_finite("init_offset_px", init_offset_px), (2,))),
+        e_int_limit=as_float(check_positive("e_int_limit", e_int_limit, "px·s") if not math.isinf(e_int_limit) else math.inf),
+        dls_w0=as_float(check_positive("dls_w0", dls_w0, "m²")),
+        dls_lambda=as_float(check_nonnegative("dls_lambda", dls_lambda, "m")),
+        controller=controller,
+        depth_mode=depth_mode,
+        observer_input=observer_input,
+        interp_method=interp_method,
+        integrator=integrator,
+        quantize_encoders=bool(quantize_encoders),
+        compare_delayed=bool(compare_delayed),
+        p_feedforward=bool(p_feedforward),
+        elbow=elbow,
+        Tv=Tv,
+        Tj=Tj,
+        n_steps=n_steps,
+        joint_substeps=int(joint_substeps),
+        observer_substeps=int(observer_substeps),
+        loss_w_tracking=float(loss_w_tracking),
+        loss_w_chatter=float(loss_w_chatter),
+    )
+    _check_start_reachable(sc)
+    return sc
+
+
+def _check_shape(name, arr, shape):
+    if arr.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}; got shape {arr.shape}.")
+    return arr
+
+
+def _check_start_reachable(sc: Scenario) -> None:
+    start = np.asarray(_camera.back_project(sc.camera, sc.path.point(jnp.asarray(0.0)) + sc.init_offset_px))
+    r = float(np.hypot(*start))
+    l = np.asarray(sc.robot.l)
+    if not (abs(l[0] - l[1]) < r < l[0] + l[1]):
+        raise ValueError(
+            f"the start point {start.round(4).tolist()} m (first contour point + init_offset_px) is outside the arm's "
+            f"reach ({abs(l[0] - l[1]):.3f} m < r < {l[0] + l[1]:.3f} m); got r = {r:.4f} m."
+        )
+
+
+def validate_scenario(sc: Scenario) -> Scenario:
+    """Re-run the static checks on a (possibly ``.replace``-d) scenario: static
+    choices, concrete leaves finite, ``n_steps`` long enough. Returns ``sc``."""
+    if not isinstance(sc, Scenario):
+        raise TypeError(f"expected a Scenario; got {type(sc).__name__}.")
+    check_choice("controller", sc.controller, CONTROLLERS)
+    check_choice("depth_mode", sc.depth_mode, DEPTH_MODES)
+    check_choice("observer_input", sc.observer_input, OBSERVER_INPUTS)
+    check_choice("interp_method", sc.interp_method, _interp.METHODS)
+    check_choice("integrator", sc.integrator, INTEGRATORS)
+    check_choice("profile", sc.feed.profile, PROFILES)
+    leaves = jax.tree_util.tree_leaves_with_path(sc)
+    if any(isinstance(x, jax.core.Tracer) for _, x in leaves):
+        return sc
+    for kp, x in leaves:
+        arr = np.asarray(x)
+        if arr.dtype.kind == "f" and not np.all(np.isfinite(arr) | np.isposinf(arr)):
+            raise ValueError(f"scenario{jax.tree_util.keystr(kp)} must be finite; got {arr!r}.")
+    duration = float(_profile(sc.feed, sc.path).duration)
+    if sc.n_steps * sc.Tv < duration:
+        raise ValueError(
+            f"n_steps = {sc.n_steps} visual steps ({sc.n_steps * sc.Tv:.2f} s) is shorter than the feed-rate profile "
+            f"({duration:.2f} s); rebuild the scenario with make_scenario(...) after changing the feed rate."
+        )
+    return sc
+
+
+# --------------------------------------------------------------------------- model pieces
+
+
+def _profile(feed: FeedRate, path: _ph.PHSpline):
+    total = feed.laps * path.length
+    if feed.profile == "trapezoid":
+        return _feedrate.trapezoid(total, feed.v, feed.a)
+    return _feedrate.scurve(total, feed.v, feed.a, feed.j)
+
+
+def profile(sc: Scenario):
+    """The scenario's feed-rate profile over ``laps`` laps of the path."""
+    return _profile(sc.feed, sc.path)
+
+
+def _rodrigues(w: jax.Array) -> jax.Array:
+    """Rotation matrix of a rotation vector (3,), gradient-safe at 0."""
+    th2 = jnp.sum(w * w)
+    small = th2 < 1e-12
+    th2s = jnp.where(small, 1.0, th2)
+    th = jnp.sqrt(th2s)
+    a = jnp.where(small, 1.0 - th2 / 6.0, jnp.sin(th) / th)
+    b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / th2s)
+    K = jnp.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]], dtype=w.dtype)
+    return jnp.eye(3, dtype=w.dtype) + a * K + b * (K @ K)
+
+
+def model_camera(sc: Scenario) -> CameraParams:
+    """The camera the controller believes in: true camera with ``calib`` errors."""
+    c = sc.calib
+    return sc.camera.replace(
+        mu=sc.camera.mu * c.mu_scale,
+        R_wc=sc.camera.R_wc @ _rodrigues(c.cam_rot),
+        t_wc=sc.camera.t_wc + c.cam_pos,
+    )
+
+
+def model_robot(sc: Scenario) -> RobotParams:
+    """The arm the controller believes in (link lengths scaled by ``calib.l_scale``)."""
+    return sc.robot.replace(l=sc.robot.l * sc.calib.l_scale)
+
+
+# --------------------------------------------------------------------------- rollout
+
+
+class Rollout(NamedTuple):
+    """Time series at the visual rate; leading axis T = ``n_steps`` (a seed axis
+    comes first under :func:`jax.vmap`). Pixels unless stated.
+
+    t [T] s; f [T,2] true (noise-free) projected tip; f_star [T,2] command;
+    f_star_dot [T,2] px/s; f_meas [T,2] measurement used by the controller
+    (delayed); f_ref [T,2] command it was compared with; e [T,2] = f_meas − f_ref;
+    v_c [T,2] px/s; q, qd [T,2] rad, rad/s (true, at the start of the visual
+    step); qd_cmd [T,2] rad/s; tau [T,2] N·m (mean over the 20 joint steps);
+    tau_peak [T,2] max |τ| within the step; dtau [T] Σ|Δτ| over the joint steps
+    (chattering); z_hat [T] m depth used in J_I; z_true [T] m true tip depth;
+    xi [T] interpolator parameter (unwrapped: lap 2 is ξ ∈ [N, 2N)); dropped,
+    outlier, out_of_view, near_singular [T] bool; saturated [T] int joint steps
+    with a saturated torque; finite [T] bool all state finite.
+    """
+
+    t: jax.Array
+    f: jax.Array
+    f_star: jax.Array
+    f_star_dot: jax.Array
+    f_meas: jax.Array
+    f_ref: jax.Array
+    e: jax.Array
+    v_c: jax.Array
+    q: jax.Array
+    qd: jax.Array
+    qd_cmd: jax.Array
+    tau: jax.Array
+    tau_peak: jax.Array
+    dtau: jax.Array
+    z_hat: jax.Array
+    z_true: jax.Array
+    xi: jax.Array
+    dropped: jax.Array
+    outlier: jax.Array
+    out_of_view: jax.Array
+    near_singular: jax.Array
+    saturated: jax.Array
+    finite: jax.Array
+
+
+class _Carry(NamedTuple):
+    joint: _robot.JointState
+    tau_prev: jax.Array
+    e_int: jax.Array
+    x_hat: jax.Array
+    f_last: jax.Array
+    meas_buf: jax.Array
+
+
+def command_trajectory(sc: Scenario) -> _interp.InterpolatedPath:
+    """The interpolator's output over the whole horizon (``n_steps`` visual steps)."""
+    return _interp.interpolate(sc.path, profile(sc), sc.Tv, sc.n_steps, sc.interp_method)
+
+
+def initial_joint_angles(sc: Scenario) -> jax.Array:
+    """IK of the world point under the first contour pixel (+ ``init_offset_px``)."""
+    start_px = sc.path.point(jnp.zeros((), sc.init_offset_px.dtype)) + sc.init_offset_px
+    return _robot.inverse_kinematics(sc.robot, _camera.back_project(sc.camera, start_px), elbow=sc.elbow)
+
+
+def _simulate(sc: Scenario, key: jax.Array) -> Rollout:
+    dtype = sc.fixed_depth.dtype
+    T = sc.n_steps
+    n_sub = sc.joint_steps_per_visual
+    d = sc.noise.delay_steps
+    cmd = command_trajectory(sc)
+    draws = _camera.draw_measurement(key, T, dtype)
+    f_ref_all = cmd.f_star
+    if sc.compare_delayed and d > 0:
+        f_ref_all = jnp.concatenate([jnp.repeat(cmd.f_star[:1], d, axis=0), cmd.f_star[:-d]], axis=0)
+
+    cam_m = model_camera(sc)
+    rob_m = model_robot(sc)
+    c0m = jnp.stack([cam_m.u0, cam_m.v0])
+
+    q0 = initial_joint_angles(sc)
+    js0 = _robot.init_joint_state(sc.robot, q0)
+    f0 = _camera.project(sc.camera, _robot.forward_kinematics(sc.robot, q0))
+    y0 = cmd.f_star[0] if sc.observer_input == "command" else f0
+    x_hat0 = _observer.observer_init(y0 - c0m, sc.observer_z0)
+    carry0 = _Carry(
+        joint=js0,
+        tau_prev=jnp.zeros(2, dtype),
+        e_int=jnp.zeros(2, dtype),
+        x_hat=x_hat0,
+        f_last=f0,
+        meas_buf=jnp.repeat(f0[None], max(d, 1), axis=0),
+    )
+
+    def inner(js, tau_prev, qd_cmd):
+        def body(c, _):
+            js, tau_prev = c
+            js, out = _robot.joint_step(
+                sc.robot, js, qd_cmd, sc.Tj, method=sc.integrator,
+                quantize_encoders=sc.quantize_encoders, substeps=sc.joint_substeps,
+            )
+            tau = out.tau
+            sat = jnp.any(jnp.abs(tau) >= sc.robot.tau_max * (1.0 - 1e-6))
+            return (js, tau), (tau, jnp.abs(tau - tau_prev).sum(), sat)
+
+        (js, tau_last), (taus, dtaus, sats) = jax.lax.scan(body, (js, tau_prev), None, length=n_sub)
+        return js, tau_last, taus.mean(0), jnp.abs(taus).max(0), dtaus.sum(), sats.sum()
+
+    inner = jax.checkpoint(inner)
+
+    def outer(c: _Carry, xs):
+        k, f_star, f_star_dot, f_ref, draw = xs
+        js = c.joint
+        q_m = _robot.quantize(sc.robot, js.q) if sc.quantize_encoders else js.q
+        p_tip = _robot.forward_kinematics(sc.robot, js.q)
+        f_true = _camera.project(sc.camera, p_tip)
+        z_true = _camera.depth(sc.camera, p_tip)
+        m = _camera.measure(sc.camera, sc.noise, f_true, c.f_last, draw)
+        if d > 0:
+            f_used = c.meas_buf[0]
+            meas_buf = jnp.concatenate([c.meas_buf[1:], m.f_meas[None]], axis=0)
+        else:
+            f_used = m.f_meas
+            meas_buf = c.meas_buf
+        e = f_used - f_ref
+        e_int = jnp.clip(c.e_int + e * sc.Tv, -sc.e_int_limit, sc.e_int_limit)
+        v_c = _ctrl.visual_control(
+            sc.controller, e, e_int, f_star_dot, smc=sc.smc, pi=sc.pi, p_gain=sc.p_gain,
+            feedforward=sc.p_feedforward,
+        )
+        if sc.depth_mode == "observer":
+            z_hat = _observer.depth_estimate(c.x_hat)
+        else:
+            z_hat = sc.fixed_depth
+        r_dot = _ctrl.feature_to_tip_velocity(cam_m, f_used, z_hat, v_c)
+        J_m = _robot.jacobian(rob_m, q_m)
+        qd_cmd, near_sing = _ctrl.dls_solve(J_m, r_dot, sc.dls_w0, sc.dls_lambda)
+        if sc.depth_mode == "observer":
+            p_dot = J_m @ js.qd_est
+            V_c = _camera.camera_velocity(cam_m, p_dot)
+            y = (f_star if sc.observer_input == "command" else f_used) - c0m
+            x_hat = _observer.observer_step(
+                sc.observer, c.x_hat, y, V_c, cam_m.mu, sc.Tv, substeps=sc.observer_substeps
+            )
+        else:
+            x_hat = c.x_hat
+        js_new, tau_last, tau_mean, tau_peak, dtau, nsat = inner(js, c.tau_prev, qd_cmd)
+        finite = jnp.all(jnp.isfinite(js_new.q)) & jnp.all(jnp.isfinite(js_new.qd)) & jnp.all(jnp.isfinite(x_hat))
+        out = Rollout(
+            t=k.astype(dtype) * sc.Tv, f=f_true, f_star=f_star, f_star_dot=f_star_dot, f_meas=f_used, f_ref=f_ref,
+            e=e, v_c=v_c, q=js.q, qd=js.qd, qd_cmd=qd_cmd, tau=tau_mean, tau_peak=tau_peak, dtau=dtau,
+            z_hat=z_hat, z_true=z_true, xi=jnp.zeros((), dtype), dropped=m.dropped, outlier=m.outlier,
+            out_of_view=m.out_of_view, near_singular=near_sing, saturated=nsat, finite=finite,
+        )
+        new = _Carry(joint=js_new, tau_prev=tau_last, e_int=e_int, x_hat=x_hat, f_last=m.f_meas, meas_buf=meas_buf)
+        return new, out
+
+    xs = (jnp.arange(T), cmd.f_star, cmd.f_star_dot, f_ref_all, draws)
+    _, roll = jax.lax.scan(outer, carry0, xs)
+    return roll._replace(xi=cmd.xi)
+
+
+_simulate_jit = jax.jit(_simulate)
+
+
+def simulate(sc: Scenario, key: jax.Array) -> Rollout:
+    """Run the closed loop once (jitted; retraces only when static fields change).
+
+    Args:
+      sc: the scenario.
+      key: a PRNG key (``jax.random.key(seed)`` or ``PRNGKey``) for the image noise.
+    Returns:
+      :class:`Rollout` with leading axis T = ``sc.n_steps``.
+    """
+    validate_scenario(sc)
+    return _simulate_jit(sc, key)
+
+
+# --------------------------------------------------------------------------- uncertainty
+
+
+@pytree_dataclass
+class Uncertainty:
+    """Per-seed randomisation of the plant/model mismatch (robust tuning and
+    robustness studies). Standard deviations; zero disables a term.
+
+    Attributes:
+      mu_scale: () relative focal-length calibration error (model μ̂ = μ (1 + σ n)).
+      cam_rot: () camera orientation error, rad (per axis).
+      cam_pos: () camera position error, m (per axis).
+      l_scale: () relative link-length calibration error.
+      depth_scale: () relative error of the fixed depth / observer initial depth.
+      friction_scale: () log-normal spread of the true friction (B, Tc).
+    """
+
+    mu_scale: jax.Array
+    cam_rot: jax.Array
+    cam_pos: jax.Array
+    l_scale: jax.Array
+    depth_scale: jax.Array
+    friction_scale: jax.Array
+
+
+def make_uncertainty(mu_scale=0.0, cam_rot=0.0, cam_pos=0.0, l_scale=0.0, depth_scale=0.0, friction_scale=0.0) -> Uncertainty:
+    """Validated :class:`Uncertainty` (all ≥ 0; relative terms < 0.5)."""
+    vals = dict(mu_scale=mu_scale, cam_rot=cam_rot, cam_pos=cam_pos, l_scale=l_scale, depth_scale=depth_scale,
+                friction_scale=friction_scale)
+    for k, v in vals.items():
+        check_nonnegative(f"uncertainty.{k}", v)
+    for k in ("mu_scale", "l_scale", "depth_scale"):
+        if float(vals[k]) >= 0.5:
+            raise ValueError(f"uncertainty.{k} must be < 0.5 (a relative std); got {vals[k]!r}.")
+    return Uncertainty(**{k: as_float(v) for k, v in vals.items()})
+
+
+def perturb_scenario(sc: Scenario, unc: Uncertainty, key: jax.Array) -> Scenario:
+    """One random draw of the model/plant mismatch around ``sc`` (pure; vmap over keys)."""
+    dtype = sc.fixed_depth.dtype
+    n = jax.random.normal(key, (11,), dtype)
+    c = sc.calib
+    calib = c.replace(
+        mu_scale=c.mu_scale * (1.0 + unc.mu_scale * n[0]),
+        cam_rot=c.cam_rot + unc.cam_rot * n[1:4],
+        cam_pos=c.cam_pos + unc.cam_pos * n[4:7],
+        l_scale=c.l_scale * (1.0 + unc.l_scale * n[7:9]),
+    )
+    dz = 1.0 + unc.depth_scale * n[9]
+    fr = jnp.exp(unc.friction_scale * n[10])
+    robot = sc.robot.replace(B=sc.robot.B * fr, Tc=sc.robot.Tc * fr)
+    return sc.replace(calib=calib, fixed_depth=sc.fixed_depth * dz, observer_z0=sc.observer_z0 * dz, robot=robot)

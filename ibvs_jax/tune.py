@@ -1,0 +1,445 @@
+"""Gradient-based gain tuning with optax (SPEC §4–§6).
+
+The gains are optimised in log space (``g = exp θ``: always positive) with an
+optax optimiser (Adam by default) behind global-norm gradient clipping, on the
+loss of :func:`ibvs_jax.batch.loss_from_metrics` (lap-2 RMS contour error,
+optionally + tracking error / chattering), averaged — or CVaR-ed — over the
+training seeds. Three disjoint seed streams:
+
+* training: fresh seeds every step (``fresh_seeds=True``, default; an
+  unbiased stochastic gradient of the expected loss) or one fixed set;
+* validation: a fixed set, evaluated every ``val_every`` steps; the gains with
+  the best validation loss are returned (early stopping on it);
+* test: a fixed set used only for ``TuneResult.before`` / ``.after``.
+
+With an :class:`~ibvs_jax.sim.Uncertainty`, each training/validation/test
+seed also draws its own calibration error (robust tuning).
+
+Long runs lose nothing: a checkpoint (parameters, optimiser state, history,
+best-so-far) is written atomically every ``checkpoint_every`` steps and
+``resume=True`` continues from it to the same result as an uninterrupted run
+(training seeds are a pure function of ``(seed, step)``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from . import _io
+from . import batch as _batch
+from . import sim as _sim
+from .metrics import Metrics
+from .sim import Scenario, Uncertainty
+
+#: Tunable gains (dotted paths into the Scenario) and their units.
+GAINS = {
+    "smc.k": "1/s", "smc.Ks": "px/s", "smc.Kb": "1/px",
+    "pi.Kp": "1/s", "pi.Ki": "1/s²", "p_gain": "1/s",
+    "observer.k1": "1/s", "observer.k2": "1/s", "observer.k3": "(see observer)",
+}
+
+
+def default_gains(sc: Scenario) -> tuple[str, ...]:
+    """Gains tuned by default: the visual controller's, plus the observer's
+    when ``depth_mode == "observer"``."""
+    names = {"smc_tanh": ("smc.k", "smc.Ks", "smc.Kb"), "smc_sign": ("smc.k", "smc.Ks"),
+             "pi": ("pi.Kp", "pi.Ki"), "p": ("p_gain",)}[sc.controller]
+    if sc.depth_mode == "observer":
+        names += ("observer.k1", "observer.k2", "observer.k3")
+    return names
+
+
+def get_path(tree, path: str):
+    for part in path.split("."):
+        tree = getattr(tree, part)
+    return tree
+
+
+def set_path(tree, path: str, value):
+    head, _, rest = path.partition(".")
+    if not rest:
+        return dataclasses.replace(tree, **{head: value})
+    return dataclasses.replace(tree, **{head: set_path(getattr(tree, head), rest, value)})
+
+
+def gains_of(sc: Scenario, names: Sequence[str]) -> dict[str, np.ndarray]:
+    return {n: np.asarray(get_path(sc, n)) for n in names}
+
+
+def with_log_gains(sc: Scenario, theta: dict) -> Scenario:
+    """Scenario with ``exp(theta[name])`` written at each dotted path."""
+    for name, th in theta.items():
+        sc = set_path(sc, name, jnp.exp(th).astype(get_path(sc, name).dtype))
+    return sc
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneResult:
+    """Outcome of :func:`tune`.
+
+    Attributes:
+      scenario: the input scenario with the best-by-validation gains.
+      history: dict of per-step lists: ``step``, ``loss`` (training), ``grad_norm``,
+        and per validation: ``val_step``, ``val_loss``.
+      before, after: :class:`Metrics` on the test seeds (leading seed axis).
+      gains_before, gains_after: name → value.
+      best_step: step whose gains were returned; steps_done; stopped_early; wall_s.
+    """
+
+    scenario: Scenario
+    history: dict
+    before: Metrics
+    after: Metrics
+    gains_before: dict
+    gains_after: dict
+    best_step: int
+    steps_done: int
+    stopped_early: bool
+    wall_s: float
+
+
+def _check_int(name, v, lo):
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+        raise ValueError(f"{name} must be an integer >= {lo}; got {v!r}.")
+    return int(v)
+
+
+def _per_seed_loss(sc: Scenario, m: Metrics) -> jax.Array:
+    L = m.contour_rms
+    if sc.loss_w_tracking:
+        L = L + sc.loss_w_tracking * m.tracking_rms
+    if sc.loss_w_chatter:
+        L = L + sc.loss_w_chatter * m.chatter
+    return L
+
+
+def _aggregate(per_seed: jax.Array, risk: str, cvar_alpha: float) -> jax.Array:
+    if risk == "mean":
+        return jnp.mean(per_seed)
+    k = max(1, int(round(cvar_alpha * per_seed.shape[0])))
+    return jnp.mean(jax.lax.top_k(per_seed, k)[0])  # CVaR_α: mean of the worst α fraction
+
+
+def _seed_scenarios(sc: Scenario, unc: Uncertainty | None, ukeys: jax.Array, n: int) -> Scenario:
+    if unc is None:
+        return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), sc)
+    return jax.vmap(_sim.perturb_scenario, in_axes=(None, None, 0))(sc, unc, ukeys)
+
+
+def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, risk: str, cvar_alpha: float,
+                   devices=None):
+    """Jitted ``(theta, keys, ukeys) -> (loss, (per-seed metrics))`` and its value-and-grad.
+
+    Per-seed copies of the scenario (sharded like the keys) keep the gradient
+    of shared gains from being all-reduced inside the reverse scan (SPEC §5);
+    their per-seed gradients are summed once at the end.
+    """
+
+    mesh = _batch.seed_mesh(devices)
+    n_dev = mesh.devices.size
+    seed_sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seed"))
+
+    def per_seed_objective(theta_b, keys, ukeys):
+        n = keys.shape[0]
+        sc_b = _seed_scenarios(sc, unc, ukeys, n)
+        for name in names:
+            sc_b = set_path(sc_b, name, jnp.exp(theta_b[name]).astype(get_path(sc_b, name).dtype))
+        m = jax.vmap(_batch.rollout_metrics, in_axes=(0, 0))(sc_b, keys)
+        return _aggregate(_per_seed_loss(sc, m), risk, cvar_alpha), m
+
+    def value_and_grad(theta, keys, ukeys):
+        n = keys.shape[0]
+        theta_b = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), theta)
+        if n_dev > 1 and n % n_dev == 0:
+            theta_b = jax.lax.with_sharding_constraint(theta_b, seed_sharding)
+        (val, m), g = jax.value_and_grad(per_seed_objective, has_aux=True)(theta_b, keys, ukeys)
+        return val, jax.tree_util.tree_map(lambda x: jnp.sum(x, axis=0), g), m
+
+    def evaluate(theta, keys, ukeys):
+        n = keys.shape[0]
+        theta_b = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), theta)
+        return per_seed_objective(theta_b, keys, ukeys)
+
+    return jax.jit(value_and_grad), jax.jit(evaluate)
+
+
+def _shard(x, devices):
+    mesh = _batch.seed_mesh(devices)
+    n_dev = mesh.devices.size
+    if n_dev == 1 or x.shape[0] % n_dev:
+        return x
+    return jax.device_put(x, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seed")))
+
+
+def _save_checkpoint(path, step, theta, opt_state, best_theta, best_val, best_step, history, bad_evals, meta):
+    leaves = jax.tree_util.tree_leaves(opt_state)
+    arrays = {f"opt_{i}": np.asarray(x) for i, x in enumerate(leaves)}
+    arrays.update({f"theta/{k}": np.asarray(v) for k, v in theta.items()})
+    arrays.update({f"best/{k}": np.asarray(v) for k, v in best_theta.items()})
+    state = dict(step=step, best_val=best_val, best_step=best_step, history=history, bad_evals=bad_evals, meta=meta)
+    arrays["state_json"] = np.frombuffer(json.dumps(_io.to_jsonable(state)).encode(), dtype=np.uint8)
+    _io.savez(path, **arrays)
+
+
+def _load_checkpoint(path, opt_state_template, theta_template):
+    with np.load(path) as z:
+        state = json.loads(bytes(z["state_json"]).decode())
+        treedef = jax.tree_util.tree_structure(opt_state_template)
+        n = treedef.num_leaves
+        opt_state = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(z[f"opt_{i}"]) for i in range(n)])
+        theta = {k: jnp.asarray(z[f"theta/{k}"], dtype=v.dtype) for k, v in theta_template.items()}
+        best = {k: jnp.asarray(z[f"best/{k}"], dtype=v.dtype) for k, v in theta_template.items()}
+    return state, theta, opt_state, best
+
+
+def tune(
+    sc: Scenario,
+    steps: int = 100,
+    n_seeds: int = 16,
+    *,
+    gains: Sequence[str] | None = None,
+    optimizer: optax.GradientTransformation | None = None,
+    lr: float = 0.05,
+    clip_norm: float = 1.0,
+    val_seeds: int = 32,
+    test_seeds: int | None = None,
+    val_every: int = 5,
+    patience: int | None = None,
+    fresh_seeds: bool = True,
+    uncertainty: Uncertainty | None = None,
+    risk: str = "mean",
+    cvar_alpha: float = 0.25,
+    seed: int = 0,
+    checkpoint_path: str | os.PathLike | None = None,
+    checkpoint_every: int = 10,
+    resume: bool = False,
+    progress: bool = True,
+    devices=None,
+    stop_after: int | None = None,
+) -> TuneResult:
+    """Tune gains by gradient descent on the closed-loop loss.
+
+    Args:
+      sc: starting scenario (its gains are the starting point).
+      steps: optimiser steps (≥ 1).
+      n_seeds: training seeds per step (≥ 1).
+      gains: dotted names from :data:`GAINS` (default :func:`default_gains`).
+      optimizer: any ``optax.GradientTransformation`` (default Adam(lr)); it is
+        chained after ``clip_by_global_norm(clip_norm)``.
+      lr: learning rate of the default Adam, in log-gain units per step.
+      val_seeds / test_seeds: sizes of the held-out validation / test sets
+        (test defaults to val_seeds).
+      val_every: validate every this many steps (and at the last step).
+      patience: stop after this many validations without improvement (None: never).
+      fresh_seeds: new training seeds every step (True) or one fixed set.
+      uncertainty: per-seed calibration randomisation (robust tuning).
+      risk: "mean" or "cvar" (mean of the worst ``cvar_alpha`` fraction of seeds).
+      checkpoint_path: ``.npz`` written atomically every ``checkpoint_every`` steps.
+      resume: continue from ``checkpoint_path`` if it exists.
+      stop_after: stop (as if interrupted) after this many steps — for tests.
+    Returns:
+      :class:`TuneResult`.
+    """
+    _sim.validate_scenario(sc)
+    steps = _check_int("steps", steps, 1)
+    n_seeds = _check_int("n_seeds", n_seeds, 1)
+    val_seeds = _check_int("val_seeds", val_seeds, 1)
+    test_seeds = val_seeds if test_seeds is None else _check_int("test_seeds", test_seeds, 1)
+    val_every = _check_int("val_every", val_every, 1)
+    checkpoint_every = _check_int("checkpoint_every", checkpoint_every, 1)
+    if patience is not None:
+        patience = _check_int("patience", patience, 1)
+    if risk not in ("mean", "cvar"):
+        raise ValueError(f"risk must be 'mean' or 'cvar'; got {risk!r}.")
+    if not 0.0 < float(cvar_alpha) <= 1.0:
+        raise ValueError(f"cvar_alpha must be in (0, 1]; got {cvar_alpha!r}.")
+    if not (isinstance(lr, (int, float)) and np.isfinite(lr) and lr > 0):
+        raise ValueError(f"lr (learning rate) must be a finite number > 0; got {lr!r}.")
+    if not (isinstance(clip_norm, (int, float)) and np.isfinite(clip_norm) and clip_norm > 0):
+        raise ValueError(f"clip_norm must be a finite number > 0; got {clip_norm!r}.")
+    names = tuple(default_gains(sc) if gains is None else gains)
+    if not names:
+        raise ValueError("gains must name at least one gain.")
+    unknown = [n for n in names if n not in GAINS]
+    if unknown:
+        raise ValueError(f"unknown gain name(s) {unknown}; valid: {', '.join(GAINS)}.")
+    if len(set(names)) != len(names):
+        raise ValueError(f"gains must not repeat names; got {list(names)}.")
+    for n in names:
+        if np.any(np.asarray(get_path(sc, n)) <= 0):
+            raise ValueError(f"gain {n} must be > 0 to be tuned in log space; got {np.asarray(get_path(sc, n))}.")
+    if resume and checkpoint_path is None:
+        raise ValueError("resume=True needs checkpoint_path.")
+    if optimizer is not None and not isinstance(optimizer, optax.GradientTransformation):
+        raise TypeError(f"optimizer must be an optax.GradientTransformation; got {type(optimizer).__name__}.")
+
+    t_start = time.perf_counter()
+    opt = optax.chain(optax.clip_by_global_norm(clip_norm), optimizer or optax.adam(lr))
+    theta0 = {n: jnp.log(get_path(sc, n)) for n in names}
+    vg, ev = make_objective(sc, names, uncertainty, risk, cvar_alpha, devices)
+
+    root = jax.random.key(seed)
+    k_train, k_val, k_test, k_unc = jax.random.split(root, 4)
+    val_keys = _shard(jax.random.split(k_val, val_seeds), devices)
+    test_keys = _shard(jax.random.split(k_test, test_seeds), devices)
+    u_val = jax.random.split(jax.random.fold_in(k_unc, 1), val_seeds)
+    u_test = jax.random.split(jax.random.fold_in(k_unc, 2), test_seeds)
+
+    def train_keys(step):
+        kk = jax.random.fold_in(k_train, step if fresh_seeds else 0)
+        ku = jax.random.fold_in(k_unc, 1000 + (step if fresh_seeds else 0))
+        return _shard(jax.random.split(kk, n_seeds), devices), jax.random.split(ku, n_seeds)
+
+    theta = theta0
+    opt_state = opt.init(theta)
+    history = {"step": [], "loss": [], "grad_norm": [], "val_step": [], "val_loss": []}
+    best_theta, best_val, best_step, bad_evals, start = theta0, float("inf"), 0, 0, 0
+    meta = dict(names=list(names), steps=steps, n_seeds=n_seeds, seed=seed, fresh_seeds=fresh_seeds, risk=risk,
+                scenario=_io.fingerprint(sc))
+    if resume and os.path.exists(checkpoint_path):
+        state, theta, opt_state, best_theta = _load_checkpoint(checkpoint_path, opt_state, theta0)
+        if state["meta"] != _io.to_jsonable(meta):
+            raise ValueError(f"checkpoint {os.fspath(checkpoint_path)!r} belongs to a different tuning run "
+                             f"(settings differ); delete it or choose another path.")
+        start, best_val, best_step = state["step"], state["best_val"], state["best_step"]
+        best_val = float("inf") if best_val is None else best_val
+        history, bad_evals = state["history"], state["bad_evals"]
+
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=steps, initial=start, desc="tune", unit="step")
+    stopped_early = False
+    step = start
+    for step in range(start, steps):
+        if stop_after is not None and step >= stop_after:
+            break
+        keys, ukeys = train_keys(step)
+        val, g, _ = vg(theta, keys, ukeys)
+        gnorm = float(optax.global_norm(g))
+        updates, opt_state = opt.update(g, opt_state, theta)
+        # Only apply finite updates: one bad seed must not destroy the run.
+        finite = bool(np.isfinite(float(val)) and np.isfinite(gnorm))
+        if finite:
+            theta = optax.apply_updates(theta, updates)
+        history["step"].append(step)
+        history["loss"].append(float(val))
+        history["grad_norm"].append(gnorm)
+        done = step + 1
+        if done % val_every == 0 or done == steps:
+            v, _ = ev(theta, val_keys, u_val)
+            v = float(v)
+            history["val_step"].append(done)
+            history["val_loss"].append(v)
+            if np.isfinite(v) and v < best_val:
+                best_val, best_theta, best_step, bad_evals = v, theta, done, 0
+            else:
+                bad_evals += 1
+        if bar is not None:
+            bar.set_postfix(loss=f"{float(val):.3f}", val=f"{best_val:.3f}")
+            bar.update(1)
+        if checkpoint_path is not None and (done % checkpoint_every == 0 or done == steps):
+            _save_checkpoint(checkpoint_path, done, theta, opt_state, best_theta, best_val, best_step, history,
+                             bad_evals, meta)
+        if patience is not None and bad_evals >= patience:
+            stopped_early = True
+            step = done
+            break
+        step = done
+    if bar is not None:
+        bar.close()
+    steps_done = step
+    if not np.isfinite(best_val):  # no validation yet: validate the current gains and the start
+        v0 = float(ev(theta0, val_keys, u_val)[0])
+        v1 = float(ev(theta, val_keys, u_val)[0])
+        best_theta, best_step = (theta, steps_done) if v1 < v0 else (theta0, 0)
+    tuned = with_log_gains(sc, best_theta)
+    _, before = ev(theta0, test_keys, u_test)
+    _, after = ev(best_theta, test_keys, u_test)
+    before = jax.tree_util.tree_map(np.asarray, before)
+    after = jax.tree_util.tree_map(np.asarray, after)
+    return TuneResult(
+        scenario=tuned, history=history, before=before, after=after,
+        gains_before=gains_of(sc, names), gains_after=gains_of(tuned, names), best_step=best_step,
+        steps_done=steps_done, stopped_early=stopped_early, wall_s=time.perf_counter() - t_start,
+    )
+
+
+def loss_curve_figure(res: TuneResult, path: str, title: str = "") -> str:
+    """Training loss per step and validation loss, written to ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    h = res.history
+    fig, ax = plt.subplots(figsize=(7.5, 4))
+    ax.plot(np.asarray(h["step"]) + 1, h["loss"], color="0.6", lw=1, label="training loss (fresh seeds)")
+    ax.plot(h["val_step"], h["val_loss"], "o-", color="#1b9e77", ms=3.5, lw=1.5, label="validation loss (held out)")
+    if res.best_step:
+        ax.axvline(res.best_step, color="#1b9e77", ls=":", lw=1, label=f"best (step {res.best_step})")
+    ax.set_xlabel("optimiser step")
+    ax.set_ylabel("lap-2 RMS contour error (px)")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    ax.set_title(title or "gradient-based gain tuning")
+    _io.savefig(fig, path)
+    plt.close(fig)
+    return path
+
+
+def result_dict(res: TuneResult, sc: Scenario, summary) -> dict:
+    """JSON-ready dict of a tuning run."""
+    return {
+        "gains_before": res.gains_before, "gains_after": res.gains_after,
+        "before": summary(res.before), "after": summary(res.after),
+        "improvement_contour_rms": float(1 - np.mean(res.after.contour_rms) / np.mean(res.before.contour_rms)),
+        "history": res.history, "best_step": res.best_step, "steps_done": res.steps_done,
+        "stopped_early": res.stopped_early, "wall_s": res.wall_s,
+        "settings": {"controller": sc.controller, "depth_mode": sc.depth_mode, "laps": sc.feed.laps,
+                     "feed_rate": float(sc.feed.v), "sigma_px": float(sc.noise.sigma_px)},
+    }
+
+
+def cli(args, scenario_fn, summary) -> int:
+    """``ibvs-jax tune`` (see ``ibvs-jax tune --help``)."""
+    import sys
+
+    extra = {}
+    if args.laps is not None:
+        extra["laps"] = args.laps
+    sc = scenario_fn(args, **extra)
+    out = args.out
+    ckpt = os.path.join(out, "tune_checkpoint.npz") if out else None
+    if args.resume and not out:
+        raise ValueError("--resume needs --out DIR (where the checkpoint is)")
+    if ckpt and not args.resume and os.path.exists(ckpt):
+        os.remove(ckpt)
+    res = tune(sc, steps=args.steps, n_seeds=args.seeds, lr=args.lr, val_seeds=args.val_seeds, seed=args.seed,
+               checkpoint_path=ckpt, resume=args.resume, progress=not args.json)
+    d = result_dict(res, sc, summary)
+    if out:
+        d["figure"] = loss_curve_figure(res, os.path.join(out, "tune_loss.png"))
+        _io.write_json(os.path.join(out, "tune.json"), d)
+    if args.json:
+        print(json.dumps(_io.to_jsonable(d)))
+    else:
+        b, a = d["before"]["contour_rms"]["mean"], d["after"]["contour_rms"]["mean"]
+        print(f"tune: {res.steps_done} steps, best at step {res.best_step}, {res.wall_s:.0f} s", file=sys.stderr)
+        print(f"  held-out lap-2 RMS contour error: {b:.4f} -> {a:.4f} px ({100 * (1 - a / b):.1f} % lower)",
+              file=sys.stderr)
+        for k, v in res.gains_after.items():
+            print(f"  {k:12s} {np.asarray(res.gains_before[k]).round(5).tolist()} -> {np.asarray(v).round(5).tolist()}",
+                  file=sys.stderr)
+    return 0
