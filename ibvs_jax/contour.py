@@ -40,20 +40,27 @@ one or two pixels, so an interpolating spline through them has curvature spikes 
 order 1 px⁻¹ everywhere, even on straight edges — the feed-rate interpolator and
 the controller's feed-forward then see that jitter. ``mode="smooth"`` removes it:
 
-1. resample the closed pixel chain at uniform arc length (0.5 px);
-2. periodic Gaussian smoothing (``smoothing`` px of arc length, FFT);
-3. sub-pixel refinement (``subpixel=True``): move every point along its normal
+1. resample the closed pixel chain at uniform arc length (0.5 px) and smooth
+   it lightly (periodic Gaussian, σ = 1.5 px of arc length, by FFT) — only to get
+   normals and a starting guess;
+2. sub-pixel refinement (``subpixel=True``): move every point along its normal
    to where the gray level crosses the local mid-level between the object and
-   background gray values sampled ±3 px away (bilinear interpolation). This
-   undoes both the ~0.35–0.5 px inward bias of OpenCV's boundary-pixel centres
-   and the shrinkage of step 2 at corners;
-4. a lighter smoothing (``smoothing / 2``) against residual noise;
-5. resampling at uniform arc length, ``spacing_px`` = 1.2 px by default (the
+   background gray values read ±3 px away (bilinear interpolation; two passes,
+   the second window centred on the first crossing). This undoes the 0–1 px
+   inward offset of OpenCV's boundary-pixel centres (mean ≈ 0.4 px);
+3. smooth with a periodic "twiced" Gaussian (gain ``1 − (1 − g)²``, σ =
+   ``smoothing`` = 3 px): it removes the residual noise (image noise, bilinear
+   interpolation) without the κσ²/2 inward shrinkage of a plain Gaussian at
+   sharp corners (0.3–0.8 px at a 12 px radius for σ = 3, measured);
+4. resample at uniform arc length, ``spacing_px`` = 1.2 px by default (the
    default object's 1040 px lap then has ≈ 867 points, like the paper's 868
    command points per lap), starting at the start point above.
 
-On anti-aliased images the smooth contour is within ~0.1 px of the true outline
-(see the tests), against ~0.5–0.9 px for the pixel chain.
+On the anti-aliased test images (blur σ 0.8 px, noise std 2) the smooth contour
+is within ~0.05–0.13 px of the true outline (Hausdorff), against ~0.9–1.0 px for
+the pixel chain, and the curvature of a periodic spline through it is within
+~0.005 px⁻¹ (RMS) of the true curvature, where the pixel chain gives spikes of
+2 px⁻¹ (see ``tests/test_contour.py``).
 """
 
 from __future__ import annotations
@@ -114,8 +121,7 @@ _PRE_SPACING = 0.5  # px, resampling step used internally by the smoothing
 _PROFILE_HALF = 3.0  # px, half length of the normal gray-level profile
 _PROFILE_STEP = 0.25  # px
 _MAX_SHIFT = 2.0  # px, largest accepted sub-pixel correction
-_REFINE_BLUR = 1.0  # px
-_POST_FACTOR = 0.5
+_PRE_SIGMA = 1.5  # px, Gaussian on the pixel chain before the sub-pixel step (normals, start)
 
 
 # --------------------------------------------------------------------------- geometry helpers
@@ -159,13 +165,21 @@ def _resample_closed(points: np.ndarray, n: int, s0: float = 0.0) -> np.ndarray:
     return np.stack([np.interp(t, knots, closed[:, 0]), np.interp(t, knots, closed[:, 1])], axis=-1)
 
 
-def _gaussian_smooth_closed(points: np.ndarray, sigma_samples: float) -> np.ndarray:
-    """Periodic Gaussian smoothing of a closed, uniformly sampled curve (exact, via FFT)."""
+def _gaussian_smooth_closed(points: np.ndarray, sigma_samples: float, twice: bool = False) -> np.ndarray:
+    """Periodic Gaussian smoothing of a closed, uniformly sampled curve (exact, via FFT).
+
+    ``twice=True`` applies Tukey's "twicing" of the Gaussian, gain ``1 − (1 − g)²``:
+    flat to fourth order at low frequency, so it does not shrink curved parts
+    (plain Gaussian smoothing moves a curve inward by ≈ κσ²/2), while it still
+    removes high-frequency noise.
+    """
     if sigma_samples <= 0:
         return points.copy()
     n = len(points)
     freq = np.fft.fftfreq(n)
     gain = np.exp(-0.5 * (2.0 * np.pi * freq * sigma_samples) ** 2)
+    if twice:
+        gain = 1.0 - (1.0 - gain) ** 2
     return np.real(np.fft.ifft(np.fft.fft(points, axis=0) * gain[:, None], axis=0))
 
 
@@ -359,6 +373,13 @@ def render_polygon(
     hi = np.minimum(hi, [width, height])
     coverage = np.zeros((height, width), dtype=np.float64)
     if np.all(hi > lo):
+        # cv2.fillPoly also fills the fine pixels the outline merely touches: an
+        # outward bias of ~half a fine pixel, removed by moving the vertices
+        # inward by that much (along the vertex normals).
+        tang = np.roll(poly, -1, axis=0) - np.roll(poly, 1, axis=0)
+        left = np.stack([-tang[:, 1], tang[:, 0]], axis=-1)
+        left /= np.maximum(np.linalg.norm(left, axis=1, keepdims=True), 1e-12)
+        poly = poly + (0.5 / ss) * np.sign(signed_area(poly)) * left
         shift = 4
         # Fine-canvas coordinate of a point: (x + 0.5) * ss - 0.5, x relative to the crop.
         fine = ((poly - lo + 0.5) * ss - 0.5) * (1 << shift)
@@ -474,30 +495,41 @@ def _sample_profiles(gray: np.ndarray, pts: np.ndarray, normals: np.ndarray, off
 def _refine_subpixel(gray: np.ndarray, pts: np.ndarray, dark_object: bool, contrast: float) -> np.ndarray:
     """Move each point along its outward normal to the local mid-level gray crossing.
 
-    Points whose local contrast is under 30 % of the global class contrast, or
-    whose crossing lies farther than ``_MAX_SHIFT`` px, stay where they are.
+    The mid-level is the mean of the object and background gray levels read at
+    the two ends of a ±``_PROFILE_HALF`` px normal profile. Two passes: the
+    second profile is centred on the first crossing, so that both ends sit on
+    the plateaus even when the start point is ~1 px off a blurred edge (a window
+    centred off the edge reads a biased mid-level). Points whose local contrast
+    is under 30 % of the global class contrast, or whose crossing lies farther
+    than ``_MAX_SHIFT`` px, stay where they are.
     """
+    n = len(pts)
     tang = np.roll(pts, -1, axis=0) - np.roll(pts, 1, axis=0)
     tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-12)
     normals = np.stack([tang[:, 1], -tang[:, 0]], axis=-1)  # outward for positive (u, v) area
     offsets = np.arange(-_PROFILE_HALF, _PROFILE_HALF + 1e-9, _PROFILE_STEP)
-    prof = _sample_profiles(gray, pts, normals, offsets)
-    inner = prof[:, offsets <= -_PROFILE_HALF + 0.75].mean(axis=1)
-    outer = prof[:, offsets >= _PROFILE_HALF - 0.75].mean(axis=1)
-    local = outer - inner
+    ends = 0.75  # px of profile averaged at each end
     sign = 1.0 if dark_object else -1.0  # outside is brighter for a dark object
-    ok = sign * local > 0.3 * contrast
-    g = prof - 0.5 * (inner + outer)[:, None]
-    # Crossings between consecutive samples; keep the one nearest the current point.
-    s0, s1 = g[:, :-1], g[:, 1:]
-    cross = (np.sign(s0) != np.sign(s1)) & ((s0 != 0) | (s1 != 0))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        frac = np.where(cross, s0 / (s0 - s1), np.nan)
-    d = offsets[:-1] + frac * _PROFILE_STEP
-    dist = np.where(cross, np.abs(d), np.inf)
-    best = np.argmin(dist, axis=1)
-    shift = d[np.arange(len(pts)), best]
-    ok &= np.isfinite(dist[np.arange(len(pts)), best]) & (np.abs(shift) <= _MAX_SHIFT)
+    shift = np.zeros(n)
+    ok = np.ones(n, dtype=bool)
+    for _ in range(2):
+        prof = _sample_profiles(gray, pts + shift[:, None] * normals, normals, offsets)
+        inner = prof[:, offsets <= -_PROFILE_HALF + ends].mean(axis=1)
+        outer = prof[:, offsets >= _PROFILE_HALF - ends].mean(axis=1)
+        ok &= sign * (outer - inner) > 0.3 * contrast
+        g = prof - 0.5 * (inner + outer)[:, None]
+        # Crossings between consecutive samples; keep the one nearest the window centre.
+        s0, s1 = g[:, :-1], g[:, 1:]
+        cross = (np.sign(s0) != np.sign(s1)) & ((s0 != 0) | (s1 != 0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            frac = np.where(cross, s0 / (s0 - s1), np.nan)
+        d = offsets[:-1] + frac * _PROFILE_STEP
+        dist = np.where(cross, np.abs(d), np.inf)
+        best = np.argmin(dist, axis=1)
+        found = np.isfinite(dist[np.arange(n), best])
+        ok &= found
+        shift = shift + np.where(found, d[np.arange(n), best], 0.0)
+    ok &= np.abs(shift) <= _MAX_SHIFT
     shift = np.where(ok, shift, 0.0)
     return pts + shift[:, None] * normals
 
@@ -535,7 +567,7 @@ def from_image(
     threshold: str | int = "otsu",
     invert: bool | None = None,
     morph_kernel: int = 3,
-    smoothing: float = 1.5,
+    smoothing: float = 3.0,
     spacing_px: float = 1.2,
     n_points: int | None = None,
     subpixel: bool = True,
@@ -565,8 +597,8 @@ def from_image(
         is the bright class, like ``THRESH_BINARY``) or ``True`` (the object is the
         dark class, ``THRESH_BINARY_INV``).
       morph_kernel: clean-up kernel size, px (0 or 1: none).
-      smoothing: ``"smooth"`` mode: σ of the periodic Gaussian, px of arc length
-        (halved after the sub-pixel step; 0: none).
+      smoothing: ``"smooth"`` mode: σ of the final (twiced) periodic Gaussian,
+        px of arc length (0: none).
       spacing_px: ``"smooth"`` mode: arc-length spacing of the output, px (the
         exact spacing is ``length / round(length / spacing_px)``).
       n_points: ``"smooth"`` mode: exact number of output points instead of
@@ -667,19 +699,14 @@ def from_image(
     _, length = _closed_arclength(chain)
     n0 = max(int(math.ceil(length / _PRE_SPACING)), 8)
     pts = _resample_closed(chain, n0)
-    ds = length / n0
-    pts = _gaussian_smooth_closed(pts, smoothing / ds)
     if subpixel:
-        cls_dark = gray[~bright].mean()
-        cls_bright = gray[bright].mean()
-        g = gray.astype(np.float64)
-        if _REFINE_BLUR > 0:
-            g = cv2.GaussianBlur(g, (0, 0), _REFINE_BLUR, borderType=cv2.BORDER_REPLICATE)
-        pts = _refine_subpixel(g, pts, dark_object, float(cls_bright - cls_dark))
+        pts = _gaussian_smooth_closed(pts, _PRE_SIGMA / (length / n0))
+        contrast = float(gray[bright].mean() - gray[~bright].mean())
+        pts = _refine_subpixel(gray.astype(np.float64), pts, dark_object, contrast)
         _, length = _closed_arclength(pts)
         n0 = max(int(math.ceil(length / _PRE_SPACING)), 8)
         pts = _resample_closed(pts, n0)
-        pts = _gaussian_smooth_closed(pts, _POST_FACTOR * smoothing / (length / n0))
+    pts = _gaussian_smooth_closed(pts, smoothing / (length / n0), twice=True)
     _, length = _closed_arclength(pts)
     n_out = n_points if n_points is not None else max(int(round(length / spacing_px)), 3)
     if n_out < min_points:

@@ -35,6 +35,7 @@ concrete, i.e. before tracing.
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Any
 
 import jax
@@ -101,9 +102,7 @@ class Profile:
         1: a and v reached; 2: v reached, a not (S-curve only); 3: a reached,
         v not (triangular trapezoid); 4: neither (S-curve only).
         """
-        if self.kind == "trapezoid":
-            return jnp.where(_trapezoid_reaches_v(self.length, self.v, self.a), 1, 3)
-        return _scurve_case(self.length, self.v, self.a, self.j)
+        return _case(self)
 
     @property
     def peak_velocity(self) -> jax.Array:
@@ -116,11 +115,11 @@ class Profile:
 
         0 for ``t ≤ 0``, ``length`` for ``t ≥ duration``.
         """
-        return self._evaluate(t)[0]
+        return _evaluate(self, t, 0)
 
     def velocity(self, t: Any) -> jax.Array:
         """Feed rate ``V(t) = ds/dt``, px/s; same shape as ``t``; 0 outside."""
-        return self._evaluate(t)[1]
+        return _evaluate(self, t, 1)
 
     def acceleration(self, t: Any) -> jax.Array:
         """``A(t) = dV/dt``, px/s²; same shape as ``t``; 0 outside ``[0, T]``.
@@ -129,7 +128,7 @@ class Profile:
         is the one of the phase that starts at ``t`` (right-continuous in the
         first half, left-continuous in the mirrored second half).
         """
-        return self._evaluate(t)[2]
+        return _evaluate(self, t, 2)
 
     def jerk(self, t: Any) -> jax.Array:
         """``dA/dt``, px/s³; same shape as ``t``; 0 outside ``[0, T]``.
@@ -138,9 +137,9 @@ class Profile:
         everywhere (its jerk is a sum of Dirac impulses at the switch times,
         which are not represented).
         """
-        return self._evaluate(t)[3]
+        return _evaluate(self, t, 3)
 
-    def _evaluate(self, t: Any) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    def _states(self, t: Any) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
         """(s, V, A, jerk) at ``t``, using the point symmetry about ``T/2``."""
         t = jnp.asarray(t)
         if not jnp.issubdtype(t.dtype, jnp.floating):
@@ -204,6 +203,20 @@ class Profile:
         vel = v_k[k] + tau * (ak + tau * jk_ / 2)
         acc = ak + tau * jk_
         return p, vel, acc, jk_
+
+
+# Module-level jitted entry points: eager calls are one dispatch (not one per
+# primitive); inside an outer jit/vmap/grad they are simply inlined.
+@jax.jit
+def _case(p: Profile) -> jax.Array:
+    if p.kind == "trapezoid":
+        return jnp.where(_trapezoid_reaches_v(p.length, p.v, p.a), 1, 3)
+    return _scurve_case(p.length, p.v, p.a, p.j)
+
+
+@partial(jax.jit, static_argnums=2)
+def _evaluate(p: Profile, t: Any, which: int) -> jax.Array:
+    return p._states(t)[which]
 
 
 # ---------------------------------------------------------------------- helpers
@@ -300,7 +313,11 @@ def trapezoid(length: Any, v: Any, a: Any) -> Profile:
         (:class:`FeedrateTypeError`, also a ``TypeError``, for wrong types).
     """
     lim = _prepare(length=length, v=v, a=a)
-    length, v, a = lim["length"], lim["v"], lim["a"]
+    return _trapezoid(lim["length"], lim["v"], lim["a"])
+
+
+@jax.jit
+def _trapezoid(length: jax.Array, v: jax.Array, a: jax.Array) -> Profile:
     v_peak = jnp.minimum(v, _safe_sqrt(length * a))
     t_acc = v_peak / a
     t_cruise = _nonneg(length / v_peak - v_peak / a)
@@ -361,7 +378,11 @@ def scurve(length: Any, v: Any, a: Any, j: Any) -> Profile:
         (:class:`FeedrateTypeError`, also a ``TypeError``, for wrong types).
     """
     lim = _prepare(length=length, v=v, a=a, j=j)
-    length, v, a, j = lim["length"], lim["v"], lim["a"], lim["j"]
+    return _scurve(lim["length"], lim["v"], lim["a"], lim["j"])
+
+
+@jax.jit
+def _scurve(length: jax.Array, v: jax.Array, a: jax.Array, j: jax.Array) -> Profile:
     case = _scurve_case(length, v, a, j)
     zero = jnp.zeros_like(length)
     a_j = a / j

@@ -39,7 +39,9 @@ image velocity over one step. ``method="rk4"`` (any ``substeps``) integrates the
 held-input ODE more accurately, but a held ``y`` lags the moving feature by
 ``dt/2`` and that lag biases the depth estimate (measured in
 ``docs/camera_observer.md``); it is kept for comparison and for very high
-gains, where explicit Euler loses stability.
+gains, where explicit Euler loses stability. The 50 Hz Euler observer is
+stable (linearised, Jury test) iff ``k1 dt < 2``, ``k2 dt < 2`` and
+``k3 ‖a‖²_max dt < k1``; beyond that x̂3 runs into the clamp but stays finite.
 """
 
 from __future__ import annotations

@@ -42,10 +42,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from ._trig import sincos
 from ._pytree import (
     as_float,
     check_choice,
-    check_finite,
     check_nonnegative,
     check_positive,
     pytree_dataclass,
@@ -161,8 +161,9 @@ def pi_gains_for_crossover(
         Kp_i = J_i ω_c,    Ki_i = Kp_i ω_c / zero_ratio
 
     giving a continuous-time phase margin ``atan(zero_ratio)`` (76° for 4),
-    less ≈ ``ω_c·(Tj + τ_filter)`` rad for the 1 kHz sampling/differencing delay
-    and the velocity filter (≈ 22° at 30 Hz with the defaults).
+    less the 1 kHz sample/difference delay and the velocity filter: the
+    discrete decoupled model gives 61° at a 31–33 Hz crossover and a 53–58 Hz
+    closed-loop bandwidth with the defaults (docs/robot.md).
 
     Returns:
       (Kp (2,), Ki (2,)) in N·m·s/rad and N·m/rad.
@@ -240,7 +241,7 @@ def default_robot() -> RobotParams:
     Jm = (2.77e-5, 1.77e-5) kg·m², G = 50, B = (1.0e-4, 0.6e-4) N·m·s/rad,
     Tc = (0.020, 0.010) N·m (motor side), tau_max = (63.5, 32.0) N·m,
     PI designed for a 30 Hz crossover with the integral zero 4× lower
-    (Kp ≈ (49.4, 13.1) N·m·s/rad, Ki ≈ (2328, 615) N·m/rad), Tt = 5 ms,
+    (Kp ≈ (49.43, 13.05) N·m·s/rad, Ki ≈ (2329.5, 615.1) N·m/rad), Tt = 5 ms,
     ε = 0.01 rad/s, velocity filter 1 ms, 10,000 pulses/rev.
     """
     return make_robot()
@@ -273,8 +274,10 @@ def forward_kinematics(p: RobotParams, q: jax.Array) -> jax.Array:
     """
     q1, q2 = q[..., 0], q[..., 1]
     q12 = q1 + q2
-    x = p.l[0] * jnp.cos(q1) + p.l[1] * jnp.cos(q12)
-    y = p.l[0] * jnp.sin(q1) + p.l[1] * jnp.sin(q12)
+    s1, c1 = sincos(q1)
+    s12, c12 = sincos(q12)
+    x = p.l[0] * c1 + p.l[1] * c12
+    y = p.l[0] * s1 + p.l[1] * s12
     return jnp.stack([x, y], axis=-1)
 
 
@@ -288,7 +291,7 @@ def jacobian(p: RobotParams, q: jax.Array) -> jax.Array:
     """
     q1, q2 = q[..., 0], q[..., 1]
     q12 = q1 + q2
-    s1, c1, s12, c12 = jnp.sin(q1), jnp.cos(q1), jnp.sin(q12), jnp.cos(q12)
+    (s1, c1), (s12, c12) = sincos(q1), sincos(q12)
     l1, l2 = p.l[0], p.l[1]
     row0 = jnp.stack([-l1 * s1 - l2 * s12, -l2 * s12], axis=-1)
     row1 = jnp.stack([l1 * c1 + l2 * c12, l2 * c12], axis=-1)
@@ -365,8 +368,9 @@ def inverse_kinematics(p: RobotParams, x: jax.Array, elbow: str = "up") -> jax.A
 # --------------------------------------------------------------------------- #
 
 
-def _mass_entries(p: RobotParams, q):
-    c2 = jnp.cos(q[..., 1])
+def _mass_entries(p: RobotParams, q, c2=None):
+    if c2 is None:
+        c2 = sincos(q[..., 1])[1]
     m2, l1, lc2, I2 = p.m[1], p.l[0], p.lc[1], p.I[1]
     base1 = p.I[0] + p.m[0] * p.lc[0] ** 2 + I2 + m2 * (l1 * l1 + lc2 * lc2) + p.G[0] ** 2 * p.Jm[0]
     k = m2 * l1 * lc2
@@ -418,7 +422,11 @@ def coriolis(p: RobotParams, q: jax.Array, qd: jax.Array) -> jax.Array:
     Returns:
       (..., 2) N·m.
     """
-    h = p.m[1] * p.l[0] * p.lc[1] * jnp.sin(q[..., 1])
+    return _coriolis(p, qd, sincos(q[..., 1])[0])
+
+
+def _coriolis(p: RobotParams, qd, s2):
+    h = p.m[1] * p.l[0] * p.lc[1] * s2
     qd1, qd2 = qd[..., 0], qd[..., 1]
     return jnp.stack([-h * (2.0 * qd1 * qd2 + qd2 * qd2), h * qd1 * qd1], -1)
 
@@ -447,8 +455,10 @@ def forward_dynamics(p: RobotParams, q: jax.Array, qd: jax.Array, tau: jax.Array
     Returns:
       (..., 2) rad/s².
     """
-    m11, m12, m22 = _mass_entries(p, q)
-    rhs = tau - coriolis(p, q, qd) - friction(p, qd)
+    # One sincos of the elbow angle serves M and C: trig dominates the joint step's cost.
+    s2, c2 = sincos(q[..., 1])
+    m11, m12, m22 = _mass_entries(p, q, c2)
+    rhs = tau - _coriolis(p, qd, s2) - friction(p, qd)
     r1, r2 = rhs[..., 0], rhs[..., 1]
     inv_det = 1.0 / (m11 * m22 - m12 * m12)  # > 0: M is positive definite
     return jnp.stack([(m22 * r1 - m12 * r2) * inv_det, (m11 * r2 - m12 * r1) * inv_det], -1)
@@ -513,7 +523,9 @@ def quantize(p: RobotParams, q: jax.Array) -> jax.Array:
     """
     res = _pj(joint_resolution(p), q).astype(jnp.result_type(q, p.G))
     c = q / res
-    return res * (c + lax.stop_gradient(jnp.round(c) - c))
+    # floor(c + ½) (round half up) rather than jnp.round (half to even): same
+    # counts except on exact ties, and several times cheaper on XLA:CPU.
+    return res * (c + lax.stop_gradient(jnp.floor(c + 0.5) - c))
 
 
 def joint_pi(

@@ -547,23 +547,28 @@ def _simulate(sc: Scenario, key: jax.Array) -> Rollout:
     )
 
     def inner(js, tau_prev, qd_cmd):
+        # Statistics are accumulated in the carry rather than stacked as scan
+        # outputs: no per-joint-step stores.
         def body(c, _):
-            js, tau_prev = c
+            js, tau_prev, tau_sum, tau_peak, dtau, nsat = c
             js, out = _robot.joint_step(
                 sc.robot, js, qd_cmd, sc.Tj, method=sc.integrator,
                 quantize_encoders=sc.quantize_encoders, substeps=sc.joint_substeps,
             )
             tau = out.tau
-            sat = jnp.any(jnp.abs(tau) >= sc.robot.tau_max * (1.0 - 1e-6))
-            return (js, tau), (tau, jnp.abs(tau - tau_prev).sum(), sat)
+            sat = jnp.any(jnp.abs(tau) >= sc.robot.tau_max * (1.0 - 1e-6)).astype(dtype)
+            return (js, tau, tau_sum + tau, jnp.maximum(tau_peak, jnp.abs(tau)),
+                    dtau + jnp.abs(tau - tau_prev).sum(), nsat + sat), None
 
-        (js, tau_last), (taus, dtaus, sats) = jax.lax.scan(body, (js, tau_prev), None, length=n_sub)
-        return js, tau_last, taus.mean(0), jnp.abs(taus).max(0), dtaus.sum(), sats.sum()
+        z2 = jnp.zeros(2, dtype)
+        init = (js, tau_prev, z2, z2, jnp.zeros((), dtype), jnp.zeros((), dtype))
+        (js, tau_last, tau_sum, tau_peak, dtau, nsat), _ = jax.lax.scan(body, init, None, length=n_sub)
+        return js, tau_last, tau_sum / n_sub, tau_peak, dtau, nsat
 
     inner = jax.checkpoint(inner)
 
     def outer(c: _Carry, xs):
-        k, f_star, f_star_dot, f_ref, draw = xs
+        f_star, f_star_dot, f_ref, draw = xs
         js = c.joint
         q_m = _robot.quantize(sc.robot, js.q) if sc.quantize_encoders else js.q
         p_tip = _robot.forward_kinematics(sc.robot, js.q)
@@ -600,18 +605,46 @@ def _simulate(sc: Scenario, key: jax.Array) -> Rollout:
             x_hat = c.x_hat
         js_new, tau_last, tau_mean, tau_peak, dtau, nsat = inner(js, c.tau_prev, qd_cmd)
         finite = jnp.all(jnp.isfinite(js_new.q)) & jnp.all(jnp.isfinite(js_new.qd)) & jnp.all(jnp.isfinite(x_hat))
-        out = Rollout(
-            t=k.astype(dtype) * sc.Tv, f=f_true, f_star=f_star, f_star_dot=f_star_dot, f_meas=f_used, f_ref=f_ref,
-            e=e, v_c=v_c, q=js.q, qd=js.qd, qd_cmd=qd_cmd, tau=tau_mean, tau_peak=tau_peak, dtau=dtau,
-            z_hat=z_hat, z_true=z_true, xi=jnp.zeros((), dtype), dropped=m.dropped, outlier=m.outlier,
-            out_of_view=m.out_of_view, near_singular=near_sing, saturated=nsat, finite=finite,
+        # Only state-dependent signals leave the scan, packed into one vector per
+        # step: one dynamic-update-slice instead of ~20 (measurably cheaper on CPU).
+        out = dict(
+            f=f_true, f_meas=f_used, v_c=v_c, q=js.q, qd=js.qd, qd_cmd=qd_cmd, tau=tau_mean, tau_peak=tau_peak,
+            dtau=dtau, z_hat=z_hat, z_true=z_true, dropped=m.dropped, outlier=m.outlier, out_of_view=m.out_of_view,
+            near_singular=near_sing, saturated=nsat, finite=finite,
         )
         new = _Carry(joint=js_new, tau_prev=tau_last, e_int=e_int, x_hat=x_hat, f_last=m.f_meas, meas_buf=meas_buf)
-        return new, out
+        return new, _pack(out, dtype)
 
-    xs = (jnp.arange(T), cmd.f_star, cmd.f_star_dot, f_ref_all, draws)
-    _, roll = jax.lax.scan(outer, carry0, xs)
-    return roll._replace(xi=cmd.xi)
+    xs = (cmd.f_star, cmd.f_star_dot, f_ref_all, draws)
+    _, packed = jax.lax.scan(outer, carry0, xs)
+    sig = _unpack(packed, _SIGNAL_SIZES)
+    return Rollout(
+        t=jnp.arange(T, dtype=dtype) * sc.Tv, f_star=cmd.f_star, f_star_dot=cmd.f_star_dot, f_ref=f_ref_all,
+        e=sig["f_meas"] - f_ref_all, xi=cmd.xi, **sig,
+    )
+
+
+_BOOL_SIGNALS = ("dropped", "outlier", "out_of_view", "near_singular", "finite")
+_INT_SIGNALS = ("saturated",)
+_SIGNAL_SIZES = dict(f=2, f_meas=2, v_c=2, q=2, qd=2, qd_cmd=2, tau=2, tau_peak=2, dtau=1, z_hat=1, z_true=1,
+                     dropped=1, outlier=1, out_of_view=1, near_singular=1, saturated=1, finite=1)
+
+
+def _pack(out: dict, dtype) -> jax.Array:
+    return jnp.concatenate([jnp.reshape(out[k], (-1,)).astype(dtype) for k in _SIGNAL_SIZES])
+
+
+def _unpack(packed: jax.Array, sizes: dict) -> dict:
+    res, i = {}, 0
+    for k, n in sizes.items():
+        x = packed[:, i:i + n] if n > 1 else packed[:, i]
+        if k in _BOOL_SIGNALS:
+            x = x > 0.5
+        elif k in _INT_SIGNALS:
+            x = jnp.round(x).astype(jnp.int32)
+        res[k] = x
+        i += n
+    return res
 
 
 _simulate_jit = jax.jit(_simulate)

@@ -72,7 +72,9 @@ def test_point_interaction_matrix_golden_values():
     np.testing.assert_allclose(L, golden, rtol=1e-10, atol=1e-8)
 
 
-@pytest.mark.parametrize("f_bar, Z", [((80.0, 44.0), 1.0), ((-150.0, 200.0), 0.7), ((0.0, 0.0), 2.0), ((310.0, -250.0), 1.3)])
+@pytest.mark.parametrize(
+    "f_bar, Z", [((80.0, 44.0), 1.0), ((-150.0, 200.0), 0.7), ((0.0, 0.0), 2.0), ((310.0, -250.0), 1.3)]
+)
 def test_point_interaction_matrix_textbook_form(f_bar, Z):
     mu = cm.DEFAULT_MU
     L = cm.point_interaction_matrix(mu, jnp.asarray(f_bar), jnp.asarray(Z))
@@ -128,7 +130,8 @@ def test_camera_velocity_consistent_with_interaction_matrices(name):
         # V_c in the camera frame: −R_wcᵀ (ṗ, 0)
         np.testing.assert_allclose(Vc, -np.asarray(cam.R_wc).T @ np.r_[pd, 0.0], rtol=1e-14, atol=1e-16)
     # 3-vector input (with a z component) is accepted and linear
-    np.testing.assert_allclose(cm.camera_velocity(cam, jnp.array([1.0, 2.0, 3.0])), -np.asarray(cam.R_wc).T @ [1.0, 2.0, 3.0])
+    v3 = np.array([1.0, 2.0, 3.0])
+    np.testing.assert_allclose(cm.camera_velocity(cam, jnp.asarray(v3)), -np.asarray(cam.R_wc).T @ v3)
 
 
 @pytest.mark.parametrize("name", list(CAMS))
@@ -175,7 +178,7 @@ def test_tilt_rows_farther_up_are_deeper():
     f = np.stack([np.full_like(v, 319.5), v], axis=-1)
     z = np.asarray(cm.depth(cam, cm.back_project(cam, f)))
     assert np.all(np.diff(z) < 0)  # larger v (lower in the image) → closer
-    assert z[0] - z[-1] > 0.05  # ≈ 0.09 m over the image height at 15°
+    assert z[0] - z[-1] > 0.05  # 1.043 m at the top row, 0.961 m at the bottom
     # columns do not change the depth (tilt about the image x axis)
     f_row = np.stack([np.array([10.0, 319.5, 630.0]), np.full(3, 100.0)], axis=-1)
     z_row = np.asarray(cm.depth(cam, cm.back_project(cam, f_row)))
@@ -354,7 +357,9 @@ def test_make_noise_bad_inputs(kwargs, field):
         cm.make_noise(**kwargs)
 
 
-@pytest.mark.parametrize("kwargs", [dict(tilt_deg=85.0), dict(distance=0.0), dict(distance=-1.0), dict(tilt_deg=float("nan"))])
+@pytest.mark.parametrize(
+    "kwargs", [dict(tilt_deg=85.0), dict(distance=0.0), dict(distance=-1.0), dict(tilt_deg=float("nan"))]
+)
 def test_default_camera_bad_inputs(kwargs):
     with pytest.raises(ValueError, match="camera"):
         cm.default_camera(**kwargs)

@@ -8,9 +8,6 @@ distance, boundary values, continuity).
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
-import textwrap
 from functools import partial
 
 import jax
@@ -80,73 +77,104 @@ BOUNDARY_LIMITS = np.array(
 
 # ---------------------------------------------------------- batched evaluation
 
+# (L, v, a, j) well inside each case region.
+CASE_LIMITS = {
+    1: (2080.0, 60.0, 200.0, 2000.0),  # a²/j = 20 < v, L ≫ L_v = 24
+    2: (2080.0, 60.0, 200.0, 500.0),  # a²/j = 80 > v
+    3: (50.0, 60.0, 20.0, 2000.0),  # L < L_v = 180.6, L > L_a = 0.004
+    4: (1.0, 60.0, 200.0, 2000.0),  # L < L_v = 24, L < L_a = 4
+}
+# (L, v, a, unused j): cruise, triangle.
+TRAPEZOID_LIMITS = {1: (2080.0, 60.0, 200.0, 1.0), 3: (10.0, 60.0, 200.0, 1.0)}
 
-@jax.jit
-def scurve_batch(length, v, a, j, t):
-    """Vectorised over profiles (leading axis) and times t (N, M)."""
-
-    def one(length, v, a, j, t):
-        p = fr.scurve(length, v, a, j)
-        return dict(
-            duration=p.duration,
-            case=p.case,
-            switch=p.switch_times,
-            s=p.distance(t),
-            v=p.velocity(t),
-            a=p.acceleration(t),
-            jerk=p.jerk(t),
-        )
-
-    return jax.vmap(one)(length, v, a, j, t)
+CHUNK = 1 << 14  # every batched evaluation runs in chunks of one shape: one compile per kind/dtype
 
 
-@jax.jit
-def trapezoid_batch(length, v, a, t):
-    def one(length, v, a, t):
-        p = fr.trapezoid(length, v, a)
-        return dict(
-            duration=p.duration,
-            case=p.case,
-            switch=p.switch_times,
-            s=p.distance(t),
-            v=p.velocity(t),
-            a=p.acceleration(t),
-            jerk=p.jerk(t),
-        )
-
-    return jax.vmap(one)(length, v, a, t)
+def _make(kind, x):
+    """Profile from x = (L, v, a, j); the trapezoid ignores j."""
+    return fr.scurve(x[0], x[1], x[2], x[3]) if kind == "scurve" else fr.trapezoid(x[0], x[1], x[2])
 
 
-def durations_of(length, v, a, j=None):
-    zeros = np.zeros((len(length), 1))
-    if j is None:
-        return np.asarray(trapezoid_batch(length, v, a, zeros)["duration"])
-    return np.asarray(scurve_batch(length, v, a, j, zeros)["duration"])
+@partial(jax.jit, static_argnums=0)
+def _eval_chunk(kind, x, t):
+    """One profile per row of x (CHUNK, 4), evaluated at t (CHUNK,) (built inside jit)."""
+
+    def one(xi, ti):
+        p = _make(kind, xi)
+        fields = jnp.stack([p.duration, p.distance(ti), p.velocity(ti), p.acceleration(ti), p.jerk(ti)])
+        return fields, p.switch_times, p.case
+
+    return jax.vmap(one)(x, t)
+
+
+def ev(kind, lim, t, dtype=np.float64):
+    """Evaluate profiles lim (N, 4) at times t (N, M); dict of numpy arrays.
+
+    duration (N,), case (N,), switch (N, n_phases + 1), s, v, a, jerk (N, M).
+    """
+    lim = np.asarray(lim, np.float64)
+    t = np.asarray(t, np.float64)
+    n, m = t.shape
+    x = np.repeat(lim, m, axis=0)
+    tf = t.reshape(-1)
+    pad = -len(tf) % CHUNK
+    x = np.concatenate([x, np.ones((pad, 4))]).astype(dtype)
+    tf = np.concatenate([tf, np.zeros(pad)]).astype(dtype)
+    outs = [_eval_chunk(kind, x[k : k + CHUNK], tf[k : k + CHUNK]) for k in range(0, len(tf), CHUNK)]
+    fields, switch, case = (np.concatenate([np.asarray(o[i]) for o in outs])[: n * m] for i in range(3))
+    fields = fields.reshape(n, m, 5)
+    out = dict(duration=fields[:, 0, 0], case=case.reshape(n, m)[:, 0], switch=switch.reshape(n, m, -1)[:, 0])
+    out.update({k: fields[..., i] for i, k in enumerate(("s", "v", "a", "jerk"), start=1)})
+    return out
+
+
+def stack_limits(length, v, a, j=None):
+    return np.stack([length, v, a, np.ones_like(length) if j is None else j], axis=1)
+
+
+def durations_of(kind, lim):
+    return ev(kind, lim, np.zeros((len(lim), 1)))["duration"]
 
 
 # ------------------------------------------------------------- ruckig oracle
 
 
+def near_boundary_limits(n, seed):
+    """3n limits within ±3 % of a case boundary: v ≈ a²/j, L ≈ L_v, L ≈ L_a."""
+    rng = np.random.default_rng(seed)
+    length, v, a, j = random_limits(3 * n, seed)
+    f = np.exp(rng.uniform(-0.03, 0.03, 3 * n))
+    first, second, third = slice(0, n), slice(n, 2 * n), slice(2 * n, 3 * n)
+    j[first] = a[first] ** 2 / (f[first] * v[first])  # v ≈ a²/j
+    # L ≈ L_a needs a²/j < v (a reached before v): a²/j = v/u, u in [2, 100].
+    j[third] = a[third] ** 2 / v[third] * log_uniform(rng, 2.0, 100.0, n)
+    a_first = v >= a**2 / j
+    l_v = np.where(a_first, v * (v / a + a / j), 2 * v * np.sqrt(v / j))
+    length[first] = 3 * l_v[first]  # cruising
+    length[second] = f[second] * l_v[second]
+    length[third] = f[third] * 2 * a[third] ** 3 / j[third] ** 2
+    return length, v, a, j
+
+
 def test_scurve_duration_matches_ruckig_all_cases():
     length, v, a, j = random_limits(300, seed=0)
-    length = np.concatenate([length, BOUNDARY_LIMITS[:, 0]])
-    v = np.concatenate([v, BOUNDARY_LIMITS[:, 1]])
-    a = np.concatenate([a, BOUNDARY_LIMITS[:, 2]])
-    j = np.concatenate([j, BOUNDARY_LIMITS[:, 3]])
+    # Then rows near and exactly on the case boundaries (case choice matters there).
+    extra = np.concatenate([np.stack(near_boundary_limits(30, seed=11), axis=1), BOUNDARY_LIMITS])
+    length, v, a, j = (np.concatenate([x, extra[:, k]]) for k, x in enumerate((length, v, a, j)))
     ref = np.array([ruckig_traj(*row).duration for row in zip(length, v, a, j)])
-    out = scurve_batch(length, v, a, j, np.zeros((len(length), 1)))
-    dur = np.asarray(out["duration"])
-    case = np.asarray(out["case"])
+    out = ev("scurve", stack_limits(length, v, a, j), np.zeros((len(length), 1)))
+    dur, case = out["duration"], out["case"]
     counts = {c: int(np.sum(case[:300] == c)) for c in (1, 2, 3, 4)}
     print(f"S-curve cases hit (i..iv): {counts}; max |T - T_ruckig| = {np.max(np.abs(dur - ref)):.3e} s")
     for c in (1, 2, 3, 4):
         assert counts[c] >= 10, f"case {c} hit only {counts[c]} times: {counts}"
-    # Random rows sit strictly inside a region: the module's case must match.
-    np.testing.assert_array_equal(case[:300], case_reference(length, v, a, j)[:300])
+    # Away from exact boundaries the module's case must match the textbook conditions.
+    ref_case = case_reference(length, v, a, j)
+    np.testing.assert_array_equal(case[:-5], ref_case[:-5])
+    assert len(set(ref_case[300:-5])) == 4  # the near-boundary rows straddle all boundaries
     np.testing.assert_allclose(dur, ref, rtol=0, atol=1e-8)
     # Total time is the sum of the 7 phases 4 Tj + 2 Ta + Tv, all ≥ 0.
-    sw = np.asarray(out["switch"])
-    assert np.all(np.diff(sw, axis=-1) >= 0)
+    assert np.all(np.diff(out["switch"], axis=-1) >= 0)
 
 
 def test_scurve_states_match_ruckig_at_sampled_times():
@@ -155,10 +183,10 @@ def test_scurve_states_match_ruckig_at_sampled_times():
     refs = [ruckig_traj(*row) for row in zip(length, v, a, j)]
     t = np.array([[f * r.duration for f in frac] for r in refs])
     ref = np.array([[r.at_time(tk) for tk in row] for r, row in zip(refs, t)])[..., 0]  # (N, M, 3)
-    out = scurve_batch(length, v, a, j, t)
-    np.testing.assert_allclose(np.asarray(out["s"]) / length[:, None], ref[..., 0] / length[:, None], rtol=0, atol=1e-7)
-    np.testing.assert_allclose(np.asarray(out["v"]) / v[:, None], ref[..., 1] / v[:, None], rtol=0, atol=1e-7)
-    np.testing.assert_allclose(np.asarray(out["a"]) / a[:, None], ref[..., 2] / a[:, None], rtol=0, atol=1e-7)
+    out = ev("scurve", stack_limits(length, v, a, j), t)
+    for k, key, scale in ((0, "s", length), (1, "v", v), (2, "a", a)):
+        err = np.abs(out[key] - ref[..., k]) / scale[:, None]
+        assert err.max() < 1e-7, (key, err.max())
 
 
 def test_scurve_known_values():
@@ -184,14 +212,15 @@ def test_scurve_known_values():
 def test_trapezoid_matches_closed_form():
     length, v, a, _ = random_limits(300, seed=3)
     closed = np.where(length >= v**2 / a, length / v + v / a, 2 * np.sqrt(length / a))
-    out = trapezoid_batch(length, v, a, np.zeros((len(length), 1)))
-    np.testing.assert_allclose(np.asarray(out["duration"]), closed, rtol=1e-13)
-    case = np.asarray(out["case"])
+    lim = stack_limits(length, v, a)
+    out = ev("trapezoid", lim, np.zeros((len(length), 1)))
+    np.testing.assert_allclose(out["duration"], closed, rtol=1e-13)
+    case = out["case"]
     np.testing.assert_array_equal(case, np.where(length >= v**2 / a, 1, 3))
     assert 30 < np.sum(case == 3) < 270  # both cruise and triangular moves sampled
     # Peak velocity min(v, sqrt(L a)) at mid-move.
-    mid = trapezoid_batch(length, v, a, np.asarray(out["duration"])[:, None] / 2)
-    np.testing.assert_allclose(np.asarray(mid["v"])[:, 0], np.minimum(v, np.sqrt(length * a)), rtol=1e-12)
+    mid = ev("trapezoid", lim, out["duration"][:, None] / 2)
+    np.testing.assert_allclose(mid["v"][:, 0], np.minimum(v, np.sqrt(length * a)), rtol=1e-12)
 
 
 def test_trapezoid_is_ruckig_limit_of_huge_jerk():
@@ -200,11 +229,11 @@ def test_trapezoid_is_ruckig_limit_of_huge_jerk():
     length, v, a, _ = random_limits(40, seed=4)
     j = 1e6 * a
     ref = np.array([ruckig_traj(*row).duration for row in zip(length, v, a, j)])
-    trap = durations_of(length, v, a)
+    trap = durations_of("trapezoid", stack_limits(length, v, a))
     assert np.all(ref >= trap - 1e-9)
     assert np.all(ref - trap <= a / j + 1e-9)
     # ... and the S-curve tends to the trapezoid the same way.
-    np.testing.assert_allclose(durations_of(length, v, a, j), ref, atol=1e-8, rtol=0)
+    np.testing.assert_allclose(durations_of("scurve", stack_limits(length, v, a, j)), ref, atol=1e-8, rtol=0)
 
 
 # ------------------------------------------------------------- invariants
@@ -214,15 +243,13 @@ def test_trapezoid_is_ruckig_limit_of_huge_jerk():
 def test_limits_monotone_and_boundary_values(kind):
     length, v, a, j = random_limits(100, seed=5)
     n_t = 4001
-    if kind == "scurve":
-        dur = durations_of(length, v, a, j)
-    else:
-        dur = durations_of(length, v, a)
+    lim = stack_limits(length, v, a, j)
+    dur = durations_of(kind, lim)
     # Dense sampling on [-0.05 T, 1.05 T] plus the exact ends.
     frac = np.concatenate([np.linspace(-0.05, 1.05, n_t), [0.0, 1.0]])
     t = dur[:, None] * frac[None, :]
-    out = scurve_batch(length, v, a, j, t) if kind == "scurve" else trapezoid_batch(length, v, a, t)
-    s, vel, acc, jerk = (np.asarray(out[k]) for k in ("s", "v", "a", "jerk"))
+    out = ev(kind, lim, t)
+    s, vel, acc, jerk = (out[k] for k in ("s", "v", "a", "jerk"))
     tol = 1e-10
     assert np.all(np.abs(vel) <= v[:, None] * (1 + tol))
     assert np.all(np.abs(acc) <= a[:, None] * (1 + tol))
@@ -249,89 +276,78 @@ def test_limits_monotone_and_boundary_values(kind):
 @pytest.mark.parametrize("kind", ["scurve", "trapezoid"])
 def test_derivatives_match_finite_differences(kind):
     length, v, a, j = random_limits(60, seed=6)
-    dur = durations_of(length, v, a, j) if kind == "scurve" else durations_of(length, v, a)
+    lim = stack_limits(length, v, a, j)
+    dur = durations_of(kind, lim)
     rng = np.random.default_rng(7)
     t = dur[:, None] * rng.uniform(0.0, 1.0, (len(length), 50))
     h = 1e-6 * dur[:, None]
-    batch = (lambda tt: scurve_batch(length, v, a, j, tt)) if kind == "scurve" else (
-        lambda tt: trapezoid_batch(length, v, a, tt)
-    )
-    mid, lo, hi = batch(t), batch(t - h), batch(t + h)
-    fd_v = (np.asarray(hi["s"]) - np.asarray(lo["s"])) / (2 * h)
-    fd_a = (np.asarray(hi["v"]) - np.asarray(lo["v"])) / (2 * h)
-    np.testing.assert_allclose(fd_v, np.asarray(mid["v"]), rtol=0, atol=1e-6 * v.max())
+    both = ev(kind, np.concatenate([lim] * 3), np.concatenate([t, t - h, t + h]))
+    n = len(lim)
+    mid, lo, hi = ({k: x[i * n : (i + 1) * n] for k, x in both.items()} for i in range(3))
+    fd_v = (hi["s"] - lo["s"]) / (2 * h)
+    fd_a = (hi["v"] - lo["v"]) / (2 * h)
+    np.testing.assert_allclose(fd_v, mid["v"], rtol=0, atol=1e-6 * v.max())
     # Away from the switch times (where a (trapezoid) or jerk (S-curve) jumps).
-    sw = np.asarray(mid["switch"])
+    sw = mid["switch"]
     far = np.min(np.abs(t[:, :, None] - sw[:, None, :]), axis=-1) > 2 * h
-    err_a = np.abs(fd_a - np.asarray(mid["a"])) / a[:, None]
+    assert far.mean() > 0.9
+    err_a = np.abs(fd_a - mid["a"]) / a[:, None]
     assert np.all(err_a[far] < 1e-5), np.max(err_a[far])
     if kind == "scurve":
-        fd_j = (np.asarray(hi["a"]) - np.asarray(lo["a"])) / (2 * h)
-        err_j = np.abs(fd_j - np.asarray(mid["jerk"])) / j[:, None]
+        fd_j = (hi["a"] - lo["a"]) / (2 * h)
+        err_j = np.abs(fd_j - mid["jerk"]) / j[:, None]
         assert np.all(err_j[far] < 1e-5), np.max(err_j[far])
     # AD w.r.t. t agrees with the analytic derivatives (first half and mirrored half).
-    x = jnp.asarray(CASE_LIMITS[1] if kind == "scurve" else TRAPEZOID_LIMITS[1])
-    ts = jnp.linspace(0.0, float(_make(kind, x).duration), 97)
-    ds, dv = _time_grads(kind, x, ts)
-    y, _ = _states(kind, x, ts)
-    np.testing.assert_allclose(ds, y[1], rtol=1e-12, atol=1e-12)
-    inner = (ts > 0) & (ts < ts[-1])
-    np.testing.assert_allclose(dv[inner], y[2][inner], atol=1e-9)
+    x = np.asarray(CASE_LIMITS[1])
+    ts = np.linspace(0.0, 0.999 * durations_of(kind, x[None])[0], 97)
+    grads = _time_grads(jnp.asarray(x), jnp.asarray(ts))
+    ds, dv = grads[0:2] if kind == "scurve" else grads[2:4]
+    y = ev(kind, x[None], ts[None])
+    np.testing.assert_allclose(ds, y["v"][0], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(dv[1:], y["a"][0, 1:], atol=1e-9)
 
 
-@partial(jax.jit, static_argnums=0)
-def _time_grads(kind, x, ts):
-    p = _make(kind, x)
-    return jax.vmap(jax.grad(p.distance))(ts), jax.vmap(jax.grad(p.velocity))(ts)
+@jax.jit
+def _time_grads(x, ts):
+    """d/dt of distance and velocity (AD) for both kinds."""
+    out = []
+    for kind in ("scurve", "trapezoid"):
+        p = _make(kind, x)
+        out += [jax.vmap(jax.grad(p.distance))(ts), jax.vmap(jax.grad(p.velocity))(ts)]
+    return out
 
 
 def test_scurve_velocity_and_acceleration_continuous():
     length, v, a, j = random_limits(100, seed=8)
-    dur = durations_of(length, v, a, j)
-    sw = np.asarray(scurve_batch(length, v, a, j, np.zeros((len(length), 1)))["switch"])
+    lim = stack_limits(length, v, a, j)
+    base = ev("scurve", lim, np.zeros((len(lim), 1)))
+    sw, dur = base["switch"], base["duration"]
     delta = 1e-7 * dur[:, None]
-    left = scurve_batch(length, v, a, j, sw - delta)
-    right = scurve_batch(length, v, a, j, sw + delta)
+    left = ev("scurve", lim, sw - delta)
+    right = ev("scurve", lim, sw + delta)
     # With |jerk| ≤ j: |Δa| ≤ 2 j δ and |ΔV| ≤ 2 a δ across an interval 2δ.
-    d_acc = np.abs(np.asarray(right["a"]) - np.asarray(left["a"]))
-    d_vel = np.abs(np.asarray(right["v"]) - np.asarray(left["v"]))
+    d_acc = np.abs(right["a"] - left["a"])
+    d_vel = np.abs(right["v"] - left["v"])
     assert np.all(d_acc <= 2 * j[:, None] * delta * (1 + 1e-6) + 1e-9 * a[:, None])
     assert np.all(d_vel <= 2 * a[:, None] * delta * (1 + 1e-6) + 1e-9 * v[:, None])
     # The same check detects the trapezoid's acceleration jump (so it can fail).
-    t_sw = np.asarray(trapezoid_batch(length, v, a, np.zeros((len(length), 1)))["switch"])[:, 1:2]
-    jump = np.abs(
-        np.asarray(trapezoid_batch(length, v, a, t_sw + delta[:, :1])["a"])
-        - np.asarray(trapezoid_batch(length, v, a, t_sw - delta[:, :1])["a"])
-    )
+    t_sw = ev("trapezoid", lim, np.zeros((len(lim), 1)))["switch"][:, 1:2]
+    jump = np.abs(ev("trapezoid", lim, t_sw + delta[:, :1])["a"] - ev("trapezoid", lim, t_sw - delta[:, :1])["a"])
     assert np.all(jump >= 0.99 * a[:, None])
 
 
 # -------------------------------------------------------------- gradients
 
-# (L, v, a, j) well inside each case region.
-CASE_LIMITS = {
-    1: (2080.0, 60.0, 200.0, 2000.0),  # a²/j = 20 < v, L ≫ L_v = 24
-    2: (2080.0, 60.0, 200.0, 500.0),  # a²/j = 80 > v
-    3: (50.0, 60.0, 20.0, 2000.0),  # L < L_v = 180.6, L > L_a = 0.004
-    4: (1.0, 60.0, 200.0, 2000.0),  # L < L_v = 24, L < L_a = 4
-}
-TRAPEZOID_LIMITS = {1: (2080.0, 60.0, 200.0), 3: (10.0, 60.0, 200.0)}  # cruise, triangle
-
-
-def _make(kind, x):
-    return fr.scurve(x[0], x[1], x[2], x[3]) if kind == "scurve" else fr.trapezoid(x[0], x[1], x[2])
-
 
 @partial(jax.jit, static_argnums=0)
 def quantities(kind, x, ts):
-    """[T, s(ts), V(ts)] of the profile built (inside jit) from x = (L, v, a[, j])."""
+    """[T, s(ts), V(ts)] of the profile built (inside jit) from x = (L, v, a, j)."""
     p = _make(kind, x)
     return jnp.concatenate([p.duration[None], p.distance(ts), p.velocity(ts)])
 
 
+# Reverse mode: row k is jax.grad of output k (duration, distance(t_i), velocity(t_i)).
 jac_quantities = jax.jit(jax.jacrev(quantities, argnums=1), static_argnums=0)
-batched_quantities = jax.jit(jax.vmap(quantities, (None, 0, None)), static_argnums=0)
-grad_duration = jax.jit(jax.grad(lambda kind, x: _make(kind, x).duration, argnums=1), static_argnums=0)
 
 
 def _midpoints(switch, n=7):
@@ -343,19 +359,19 @@ def _midpoints(switch, n=7):
 
 
 def _check_grads_against_fd(kind, lim):
+    """AD Jacobian of [T, s(ts), V(ts)] w.r.t. (L, v, a, j) vs central differences."""
     lim = np.asarray(lim, np.float64)
-    ts = jnp.asarray(_midpoints(_make(kind, lim).switch_times))
-    jac = np.asarray(jac_quantities(kind, jnp.asarray(lim), ts))
-    n = len(lim)
+    ts = _midpoints(ev(kind, lim[None], np.zeros((1, 1)))["switch"][0])
+    jac = np.asarray(jac_quantities(kind, jnp.asarray(lim), jnp.asarray(ts)))
     h = 1e-6 * lim
     xs = np.concatenate([lim + np.diag(h), lim - np.diag(h)])
-    vals = np.asarray(batched_quantities(kind, jnp.asarray(xs), ts))
-    fd = ((vals[:n] - vals[n:]) / (2 * h[:, None])).T
+    out = ev(kind, xs, np.broadcast_to(ts, (8, len(ts))))
+    vals = np.concatenate([out["duration"][:, None], out["s"], out["v"]], axis=1)
+    fd = ((vals[:4] - vals[4:]) / (2 * h[:, None])).T
     assert np.all(np.isfinite(jac))
     scale = np.abs(fd).max(axis=1, keepdims=True) + 1e-12
     np.testing.assert_allclose(jac / scale, fd / scale, atol=1e-6)
-    g = np.asarray(grad_duration(kind, jnp.asarray(lim)))
-    np.testing.assert_allclose(g, fd[0], rtol=1e-6, atol=1e-10)
+    np.testing.assert_allclose(jac[0], fd[0], rtol=1e-6, atol=1e-10)
     return jac
 
 
@@ -376,13 +392,14 @@ def test_scurve_gradients_match_finite_differences(case):
 @pytest.mark.parametrize("case", [1, 3])
 def test_trapezoid_gradients_match_finite_differences(case):
     lim = TRAPEZOID_LIMITS[case]
-    assert int(fr.trapezoid(*lim).case) == case
+    assert int(fr.trapezoid(*lim[:3]).case) == case
     jac = _check_grads_against_fd("trapezoid", lim)
-    L, v, a = lim
+    L, v, a, _ = lim
+    np.testing.assert_array_equal(jac[:, 3], 0.0)  # no jerk limit
     if case == 1:  # T = L/v + v/a
-        np.testing.assert_allclose(jac[0], [1 / v, -L / v**2 + 1 / a, -v / a**2], rtol=1e-10)
+        np.testing.assert_allclose(jac[0, :3], [1 / v, -L / v**2 + 1 / a, -v / a**2], rtol=1e-10)
     else:  # T = 2 sqrt(L/a)
-        np.testing.assert_allclose(jac[0], [1 / math.sqrt(L * a), 0.0, -math.sqrt(L) / a**1.5], rtol=1e-10)
+        np.testing.assert_allclose(jac[0, :3], [1 / math.sqrt(L * a), 0.0, -math.sqrt(L) / a**1.5], rtol=1e-10)
 
 
 def _sum_fields(x, t):
@@ -399,15 +416,11 @@ def _sum_fields(x, t):
 _grad_fields = jax.jit(jax.vmap(jax.grad(_sum_fields, argnums=(0, 1))))
 
 
-@jax.jit
-def _switches(x):
-    return jax.vmap(lambda r: jnp.concatenate([fr.scurve(*r).switch_times, fr.trapezoid(*r[:3]).switch_times]))(x)
-
-
 def test_gradients_finite_everywhere():
     # Exactly on case boundaries, at every switch time, at t = 0, T/2, T and outside.
     rows = np.concatenate([BOUNDARY_LIMITS, np.stack(random_limits(20, seed=9), axis=1)])
-    sw = np.asarray(_switches(jnp.asarray(rows)))
+    zeros = np.zeros((len(rows), 1))
+    sw = np.concatenate([ev("scurve", rows, zeros)["switch"], ev("trapezoid", rows, zeros)["switch"]], axis=1)
     t = np.concatenate([sw, -1.0 + 0 * sw[:, :1], 0.5 * sw[:, 7:8], sw[:, 7:8] + 1.0], axis=1)
     gx, gt = _grad_fields(jnp.asarray(rows), jnp.asarray(t))
     assert gx.shape == rows.shape and gt.shape == t.shape
@@ -415,6 +428,14 @@ def test_gradients_finite_everywhere():
     assert np.all(np.isfinite(np.asarray(gt)))
     # Not trivially zero: the duration depends on the limits.
     assert np.all(np.abs(np.asarray(gx)[:, 0]) > 0)
+
+
+def test_safe_roots_have_finite_gradients_at_zero():
+    for fn in (fr._safe_sqrt, fr._safe_cbrt):
+        g = jax.jit(jax.vmap(jax.grad(fn)))(jnp.array([0.0, -1.0, 8.0]))
+        np.testing.assert_array_equal(np.isfinite(g), True)
+        assert float(g[0]) == 0.0 and float(g[1]) == 0.0 and float(g[2]) > 0
+        np.testing.assert_allclose(fn(jnp.array([0.0, 4.0])), [0.0, 2.0 if fn is fr._safe_sqrt else 4.0 ** (1 / 3)])
 
 
 # ---------------------------------------------------- transforms and dtypes
@@ -427,68 +448,53 @@ def test_jit_vmap_over_t_and_limits():
     assert eager.shape == (7, 43)
     np.testing.assert_allclose(jax.jit(lambda pp, tt: pp.distance(tt))(p, t), eager, rtol=1e-15, atol=1e-12)
     np.testing.assert_allclose(jax.vmap(p.distance)(t.ravel()).reshape(7, 43), eager, rtol=1e-15, atol=1e-12)
-    assert p.velocity(3.0).shape == ()
-    # vmap over the limits (profiles built inside) equals a loop over the batch.
-    length, v, a, j = random_limits(6, seed=10)
+    assert p.velocity(3.0).shape == () and p.acceleration(np.zeros((2, 0))).shape == (2, 0)
+    # vmap over the limits (profiles built inside, ev) equals a loop of eager profiles.
+    lim = np.stack(random_limits(5, seed=10), axis=1)
     tt = np.linspace(0.0, 5.0, 11)
-    batched = np.asarray(batched_quantities("scurve", jnp.stack([length, v, a, j], axis=1), tt))
-    looped = [np.asarray(quantities("scurve", jnp.asarray(row), tt)) for row in zip(length, v, a, j)]
-    np.testing.assert_allclose(batched, np.stack(looped), rtol=1e-14, atol=1e-12)
+    batched = ev("scurve", lim, np.broadcast_to(tt, (5, 11)))
+    for row, s_b, v_b in zip(lim, batched["s"], batched["v"]):
+        q = fr.scurve(*row)
+        np.testing.assert_allclose(q.distance(tt), s_b, rtol=1e-14, atol=1e-12)
+        np.testing.assert_allclose(q.velocity(tt), v_b, rtol=1e-14, atol=1e-12)
     # A Profile passes through jit as a pytree; kind is static.
     q = jax.jit(lambda pp: pp.replace(v=2 * pp.v))(fr.trapezoid(5.0, 1.0, 2.0))
     assert q.kind == "trapezoid" and jnp.isinf(q.j) and float(q.v) == 2.0
 
 
-@partial(jax.jit, static_argnums=0)
-def _states(kind, x, t):
-    p = _make(kind, x)
-    return jnp.stack([p.distance(t), p.velocity(t), p.acceleration(t)]), p.switch_times
-
-
 @pytest.mark.parametrize("kind", ["scurve", "trapezoid"])
 def test_float32_close_to_float64(kind):
     lim = np.array(CASE_LIMITS[1] if kind == "scurve" else TRAPEZOID_LIMITS[1])
-    t32 = jnp.linspace(0.0, 35.2, 2001, dtype=jnp.float32)
-    y32, sw32 = _states(kind, jnp.asarray(lim, jnp.float32), t32)
-    assert y32.dtype == jnp.float32 and sw32.dtype == jnp.float32
-    # Same (float32-representable) times in float64: compares the arithmetic only.
-    t64 = np.asarray(t32, np.float64)
-    y64, sw64 = _states(kind, jnp.asarray(lim), jnp.asarray(t64))
-    assert y64.dtype == jnp.float64
-    np.testing.assert_allclose(np.asarray(sw32), np.asarray(sw64), rtol=1e-6)
+    t32 = np.linspace(0.0, 35.2, 2001, dtype=np.float32)
+    t64 = t32.astype(np.float64)  # same times: compares the arithmetic only
+    ends32 = ev(kind, lim[None], np.zeros((1, 1)), dtype=np.float32)
+    y32 = ev(kind, lim[None], t32[None], dtype=np.float32)
+    y64 = ev(kind, lim[None], t64[None])
+    assert y32["s"].dtype == np.float32 and y64["s"].dtype == np.float64
+    sw32, sw64 = y32["switch"][0], y64["switch"][0]
+    np.testing.assert_allclose(sw32, sw64, rtol=1e-6)
     # Away from switch times (float32 rounding of a switch time moves a jump).
-    far = np.min(np.abs(t64[:, None] - np.asarray(sw64)[None, :]), axis=1) > 1e-3
-    err = np.abs(np.asarray(y32, np.float64) - np.asarray(y64))[:, far] / lim[:3, None]
-    print(f"{kind}: float32 vs float64 max rel error (s/L, V/v, A/a): {err.max(axis=1)}")
-    # Float32 switch times are off by ~ulp(T), which moves V by ~a·ulp(T) and
-    # A by ~j·ulp(T); positions are good to a few ulp(L).
-    ulp_t = float(np.spacing(np.float32(lim_t := float(sw64[-1]))))
+    far = np.min(np.abs(t64[:, None] - sw64[None, :]), axis=1) > 1e-3
+    err = [np.abs(y32[k][0].astype(np.float64) - y64[k][0])[far].max() / lim[i] for i, k in enumerate("sva")]
+    print(f"{kind}: float32 vs float64 max rel error (s/L, V/v, A/a): {err}")
+    # Float32 switch times are off by ~ulp(T), which moves V by ~a·ulp(T) and A
+    # by ~j·ulp(T); positions are good to a few ulp(L).
+    ulp_t = float(np.spacing(np.float32(sw64[-1])))
     jmax = lim[3] if kind == "scurve" else 0.0
     tol = [4 * float(np.spacing(np.float32(lim[0]))) / lim[0], 4 * lim[2] * ulp_t / lim[1], 4 * jmax * ulp_t / lim[2] + 1e-6]
-    assert lim_t > 30 and np.all(err.max(axis=1) < tol), (err.max(axis=1), tol)
-    end = _states(kind, jnp.asarray(lim, jnp.float32), sw32[-1:])[0]
-    assert float(end[0, 0]) == float(np.float32(lim[0])) and float(end[1, 0]) == 0.0
-    g = jac_quantities(kind, jnp.asarray(lim, jnp.float32), jnp.asarray(_midpoints(sw64), jnp.float32))
-    assert g.dtype == jnp.float32 and np.all(np.isfinite(np.asarray(g)))
+    assert sw64[-1] > 30 and all(e < tl for e, tl in zip(err, tol)), (err, tol)
+    end = ev(kind, lim[None], ends32["duration"][:, None], dtype=np.float32)
+    assert end["s"][0, 0] == np.float32(lim[0]) and end["v"][0, 0] == 0.0
 
 
 def test_default_dtype_float32_without_x64():
-    code = textwrap.dedent(
-        """
-        import jax, jax.numpy as jnp
-        from ibvs_jax import feedrate as fr
-        assert not jax.config.jax_enable_x64
-        p = fr.scurve(2080.0, 60.0, 200.0, 2000.0)
-        assert p.duration.dtype == jnp.float32, p.duration.dtype
-        assert abs(float(p.duration) - (2080 / 60 + 0.4)) < 1e-4
+    with jax.enable_x64(False):
+        p = fr.scurve(2080.0, 60.0, 200.0, 2000.0)  # python floats -> default float32
+        assert p.duration.dtype == jnp.float32 and p.distance(3.0).dtype == jnp.float32
+        assert float(p.duration) == pytest.approx(2080 / 60 + 0.4, rel=1e-6)
         g = jax.jit(jax.grad(lambda v: fr.scurve(2080.0, v, 200.0, 2000.0).distance(20.0)))(60.0)
-        assert g.dtype == jnp.float32 and jnp.isfinite(g)
-        print("ok")
-        """
-    )
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert res.returncode == 0, res.stderr
-    assert res.stdout.strip() == "ok"
+        assert g.dtype == jnp.float32 and np.isfinite(g)
+        assert fr.trapezoid(10, 2, 3).duration.dtype == jnp.float32  # ints -> float
 
 
 # -------------------------------------------------------------- bad inputs

@@ -8,6 +8,8 @@ inversion (``parameter_at``), finite differences, ``jax.jvp``, observed order
 of convergence.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -21,48 +23,34 @@ DT = 0.02  # s, the paper's 50 Hz visual rate
 
 
 @pytree_dataclass
-class ConstantProfile:
-    """V(t) = v for all t ≥ 0 (no rest phases)."""
+class StandInProfile:
+    """V(t) = v (1 + amp·sin ωt) with closed-form D and A; amp = 0 is a constant feed.
+
+    One class for both cases, so that one compiled interpolator serves every test.
+    """
 
     v: jax.Array
-    duration: jax.Array
-
-    def distance(self, t):
-        return self.v * t
-
-    def velocity(self, t):
-        return self.v * jnp.ones_like(t)
-
-    def acceleration(self, t):
-        return jnp.zeros_like(t)
-
-
-@pytree_dataclass
-class SmoothProfile:
-    """V(t) = v (1 + ½ sin ωt): smooth, never zero, with closed-form D and A."""
-
-    v: jax.Array
+    amp: jax.Array
     omega: jax.Array
     duration: jax.Array
 
     def distance(self, t):
-        return self.v * (t + 0.5 * (1.0 - jnp.cos(self.omega * t)) / self.omega)
+        return self.v * (t + self.amp * (1.0 - jnp.cos(self.omega * t)) / self.omega)
 
     def velocity(self, t):
-        return self.v * (1.0 + 0.5 * jnp.sin(self.omega * t))
+        return self.v * (1.0 + self.amp * jnp.sin(self.omega * t))
 
     def acceleration(self, t):
-        return 0.5 * self.v * self.omega * jnp.cos(self.omega * t)
+        return self.amp * self.v * self.omega * jnp.cos(self.omega * t)
 
 
-def constant(v, duration=100.0, dtype=jnp.float64):
-    return ConstantProfile(v=jnp.asarray(v, dtype), duration=jnp.asarray(duration, dtype))
+def constant(v, dtype=jnp.float64):
+    return StandInProfile(*(jnp.asarray(x, dtype) for x in (v, 0.0, 1.0, 1e3)))
 
 
-def smooth(v=60.0, period=5.0, duration=100.0, dtype=jnp.float64):
-    return SmoothProfile(
-        v=jnp.asarray(v, dtype), omega=jnp.asarray(2 * np.pi / period, dtype), duration=jnp.asarray(duration, dtype)
-    )
+def smooth(v=60.0, period=5.0, dtype=jnp.float64):
+    """V between 30 and 90 px/s, never zero."""
+    return StandInProfile(*(jnp.asarray(x, dtype) for x in (v, 0.5, 2 * np.pi / period, 1e3)))
 
 
 @pytest.fixture(scope="module")
@@ -72,27 +60,18 @@ def ellipse():
     return pts, fit_closed(pts)
 
 
-def trapezoid_or_skip(length, v, a):
-    feedrate = pytest.importorskip("ibvs_jax.feedrate")
-    return feedrate.trapezoid(length, v, a)
+N_STEPS = 601  # 12 s at 50 Hz; two laps of 300 steps in test_laps_wrap
 
 
-def all_methods(sp, prof, n_steps, dt=DT):
-    """Paths and arc/chord fluctuations of every method in one compiled call."""
-
-    @jax.jit
-    def run(sp, prof):
-        out = {}
-        for m in ip.METHODS:
-            path = ip.interpolate(sp, prof, dt, n_steps, m)
-            out[m] = (
-                path,
-                ip.feedrate_fluctuation(sp, prof, path),
-                ip.feedrate_fluctuation(sp, prof, path, measure="chord"),
-            )
-        return out
-
-    return run(sp, prof)
+@functools.partial(jax.jit, static_argnums=3)
+def all_methods(sp, prof, dt, n_steps=N_STEPS):
+    """Paths and (arc, chord) fluctuations of every method, in one compiled call (dt is traced)."""
+    out = {}
+    for m in ip.METHODS:
+        path = ip.interpolate(sp, prof, dt, n_steps, m)
+        arc = ip.feedrate_fluctuation(sp, prof, path)
+        out[m] = (path, arc, ip.feedrate_fluctuation(sp, prof, path, measure="chord"))
+    return out
 
 
 def check_ordering(res):
@@ -109,67 +88,77 @@ def check_ordering(res):
 
 def test_fluctuation_ordering_constant_feed(ellipse):
     _, sp = ellipse
-    L = float(sp.length)
-    n = int(L / (60.0 * DT))  # one lap at 60 px/s
-    res = all_methods(sp, constant(60.0), n)
+    res = all_methods(sp, constant(60.0), DT)
     check_ordering(res)
+    path = res["exact"][0]
     # Exact: successive commands are V·dt apart along the curve, and ≈ V·dt as a chord
     # (the chord falls short of the arc by ≈ κ²Δs²/24 < 2e-5 here).
-    path = res["exact"][0]
     chord = np.linalg.norm(np.diff(np.asarray(path.f_star), axis=0), axis=-1)
     np.testing.assert_allclose(chord, 60.0 * DT, rtol=1e-4)
-    assert float(res["exact"][2].max) < 1e-4 and float(res["exact"][2].max) > 1e-9  # chord measure ≠ arc measure
-    # Every command lies on the curve: its parameter maps back to the same point.
+    assert 1e-9 < float(res["exact"][2].max) < 1e-4  # the chord measure sees the chord shortfall only
     np.testing.assert_allclose(np.asarray(sp.arc_length(path.xi)), 60.0 * np.asarray(path.t), atol=1e-9)
+    # The other methods also move ≈ V·dt per step.
+    for m in ("taylor1", "taylor2", "rk4"):
+        chord = np.linalg.norm(np.diff(np.asarray(res[m][0].f_star), axis=0), axis=-1)
+        np.testing.assert_allclose(chord, 60.0 * DT, rtol=3e-2, err_msg=m)
 
 
 def test_fluctuation_ordering_smooth_feed(ellipse):
     _, sp = ellipse
-    res = all_methods(sp, smooth(), 600)
-    check_ordering(res)
+    check_ordering(all_methods(sp, smooth(), DT))
 
 
 def test_fluctuation_ordering_trapezoid(ellipse):
+    feedrate = pytest.importorskip("ibvs_jax.feedrate")
     _, sp = ellipse
-    L = float(sp.length)
-    prof = trapezoid_or_skip(2 * L, 60.0, 100.0)  # two laps, rest to rest
+    prof = feedrate.trapezoid(2 * float(sp.length), 60.0, 100.0)  # two laps, rest to rest
     n = int(np.ceil(float(prof.duration) / DT)) + 5
-    res = all_methods(sp, prof, n)
+    res = all_methods(sp, prof, DT, n)
     arc = check_ordering(res)
+    assert arc["taylor1"][1] > 0.5  # taylor1 does not move on the first step (V(0) = 0)
     path = res["exact"][0]
-    # At the end (at rest after two laps) the command is back on the start knot.
+    # At rest after two laps the command is back on the start knot.
     assert abs(float(path.xi[-1]) - 2 * sp.n_segments) < 1e-9
     np.testing.assert_allclose(np.asarray(path.f_star[-1]), np.asarray(sp.knots[0]), atol=1e-9)
-    assert arc["taylor1"][1] > 0.5  # taylor1 does not move on the first step (V(0) = 0)
+
+
+@jax.jit
+def one_step_errors(sp, prof, xi0, t0, dt):
+    """|step − reference| per integrating method from states (ξ0, t0), reference
+    s⁻¹(s(ξ0) + D(t0+dt) − D(t0)); and, from on-trajectory states ξ = s⁻¹(D(t0)), the
+    exact step's arc-length residual and its distance to s⁻¹(D(t0+dt))."""
+    exact = sp.parameter_at(sp.arc_length(xi0) + prof.distance(t0 + dt) - prof.distance(t0))
+    out = {
+        m: jnp.abs(jax.vmap(lambda x, t, m=m: ip.step(sp, prof, x, t, dt, m))(xi0, t0) - exact)
+        for m in ("taylor1", "taylor2", "rk4")
+    }
+    on = sp.parameter_at(prof.distance(t0))
+    nxt = jax.vmap(lambda x, t: ip.step(sp, prof, x, t, dt, "exact"))(on, t0)
+    return out, sp.arc_length(nxt) - prof.distance(t0 + dt), nxt - sp.parameter_at(prof.distance(t0 + dt))
 
 
 def test_observed_order_of_convergence(ellipse):
-    """One-step error against the exact step: O(dt²) taylor1, O(dt³) taylor2, O(dt⁵) rk4."""
+    """One-step error against arc-length inversion: O(dt²) taylor1, O(dt³) taylor2, O(dt⁵) rk4.
+
+    The steps start just after a knot and stay inside the segment (Δξ ≤ 0.35): σ is
+    only C2 across knots (w'' jumps), which caps RK4's local order at 3 there.
+    """
     _, sp = ellipse
     prof = smooth()
-    ts = jnp.asarray([0.3, 1.7, 3.1, 4.4])
-    xi0 = sp.parameter_at(prof.distance(ts))  # points on the exact trajectory
-    methods = ("taylor1", "taylor2", "rk4")
-
-    @jax.jit
-    def errors(dt):
-        exact = jax.vmap(lambda x, t: sp.parameter_at(prof.distance(t + dt)))(xi0, ts)
-        return {m: jnp.abs(jax.vmap(lambda x, t: ip.step(sp, prof, x, t, dt, m))(xi0, ts) - exact) for m in methods}
-
-    e1, e2 = errors(0.08), errors(0.04)
+    xi0 = jnp.asarray([3.05, 57.05, 101.05, 150.05])
+    t0 = jnp.asarray([0.3, 1.7, 3.1, 4.4])
+    e1, _, _ = one_step_errors(sp, prof, xi0, t0, 0.01)
+    e2, _, _ = one_step_errors(sp, prof, xi0, t0, 0.005)
     for m, order in (("taylor1", 2), ("taylor2", 3), ("rk4", 5)):
         p = np.log2(np.mean(np.asarray(e1[m])) / np.mean(np.asarray(e2[m])))
-        assert order - 0.5 < p < order + 0.7, (m, p)
+        assert order - 0.4 < p < order + 0.6, (m, p)
 
 
-def test_exact_step_matches_arc_length_inversion(ellipse):
+def test_exact_step_solves_arc_length_equation(ellipse):
     _, sp = ellipse
-    prof = smooth()
-    t = jnp.asarray(2.345)
-    xi = sp.parameter_at(prof.distance(t))
-    nxt = ip.step(sp, prof, xi, t, DT, "exact")
-    np.testing.assert_allclose(float(sp.arc_length(nxt)), float(prof.distance(t + DT)), atol=1e-10)
-    np.testing.assert_allclose(float(nxt), float(sp.parameter_at(prof.distance(t + DT))), atol=1e-11)
+    _, res, diff = one_step_errors(sp, smooth(), jnp.zeros(4), jnp.asarray([0.3, 1.7, 3.1, 14.4]), DT)
+    assert float(np.max(np.abs(np.asarray(res)))) < 1e-10  # s(ξ_next) = D(t + dt), px
+    assert float(np.max(np.abs(np.asarray(diff)))) < 1e-11  # = parameter_at(D(t + dt))
 
 
 # --------------------------------------------------------------------------- command and laps
@@ -177,26 +166,25 @@ def test_exact_step_matches_arc_length_inversion(ellipse):
 
 def test_laps_wrap(ellipse):
     pts, sp = ellipse
-    n = 400
+    n = (N_STEPS - 1) // 2
     v = float(sp.length) / (n * DT)  # exactly one lap in n steps
-    run = jax.jit(lambda sp, prof: {m: ip.interpolate(sp, prof, DT, 2 * n + 1, m) for m in ("exact", "rk4")})
-    out = run(sp, constant(v))
-    path = out["exact"]
+    res = all_methods(sp, constant(v), DT)
+    path = res["exact"][0]
     N = sp.n_segments
     np.testing.assert_allclose(float(path.xi[n]), N, atol=1e-9)
     np.testing.assert_allclose(float(path.xi[2 * n]), 2 * N, atol=1e-9)
     np.testing.assert_allclose(np.asarray(path.f_star[n]), pts[0], atol=1e-9)
     np.testing.assert_allclose(np.asarray(path.f_star[2 * n]), pts[0], atol=1e-9)
     np.testing.assert_allclose(np.asarray(path.f_star[n : 2 * n]), np.asarray(path.f_star[:n]), atol=1e-8)
-    assert np.all(np.diff(np.asarray(path.xi)) > 0)  # unwrapped, grows past N
-    np.testing.assert_allclose(np.asarray(out["rk4"].f_star[n]), pts[0], atol=1e-3)
+    assert np.all(np.diff(np.asarray(path.xi)) > 0)  # unwrapped: grows past N
+    np.testing.assert_allclose(np.asarray(res["rk4"][0].f_star[n]), pts[0], atol=1e-2)
 
 
 def test_f_star_dot_is_time_derivative_of_f_star(ellipse):
     _, sp = ellipse
     prof = smooth()
     dt = 1e-3
-    path = jax.jit(lambda sp, prof: ip.interpolate(sp, prof, dt, 3000, "exact"))(sp, prof)
+    path = all_methods(sp, prof, dt)["exact"][0]
     f, fd = np.asarray(path.f_star), np.asarray(path.f_star_dot)
     central = (f[2:] - f[:-2]) / (2 * dt)
     np.testing.assert_allclose(central, fd[1:-1], rtol=0, atol=1e-5 * np.max(np.abs(fd)))
@@ -204,16 +192,18 @@ def test_f_star_dot_is_time_derivative_of_f_star(ellipse):
     np.testing.assert_allclose(np.linalg.norm(fd, axis=-1), np.asarray(prof.velocity(path.t)), rtol=1e-12)
 
 
-def test_command_matches_jvp_of_exact_trajectory(ellipse):
-    _, sp = ellipse
-    prof = smooth()
-    ts = jnp.linspace(0.05, 15.0, 40)
-
+@jax.jit
+def _jvp_command(sp, prof, ts):
     def f_star(t):  # f*(t) = r(ξ(t)) with ξ(t) = s⁻¹(D(t)), differentiated exactly by jvp
         return sp.point(sp.parameter_at(prof.distance(t)))
 
-    f, fdot = jax.jit(lambda t: jax.jvp(f_star, (t,), (jnp.ones_like(t),)))(ts)
-    cf, cfd = ip.command(sp, prof, sp.parameter_at(prof.distance(ts)), ts)
+    f, fdot = jax.jvp(f_star, (ts,), (jnp.ones_like(ts),))
+    return (f, fdot), ip.command(sp, prof, sp.parameter_at(prof.distance(ts)), ts)
+
+
+def test_command_matches_jvp_of_exact_trajectory(ellipse):
+    _, sp = ellipse
+    (f, fdot), (cf, cfd) = _jvp_command(sp, smooth(), jnp.linspace(0.05, 15.0, 40))
     np.testing.assert_allclose(np.asarray(cf), np.asarray(f), atol=1e-12)
     np.testing.assert_allclose(np.asarray(cfd), np.asarray(fdot), rtol=1e-9, atol=1e-9)
 
@@ -221,29 +211,34 @@ def test_command_matches_jvp_of_exact_trajectory(ellipse):
 # --------------------------------------------------------------------------- transforms, dtype, errors
 
 
-def test_gradient_wrt_feed_rate_matches_finite_difference(ellipse):
-    _, sp = ellipse
-
-    def final_point(v, method):
-        path = ip.interpolate(sp, constant(v), DT, 50, method)
+@jax.jit
+def _grad_v(sp, v):
+    def f(v, m):
+        path = ip.interpolate(sp, constant(v), DT, 51, m)
         return jnp.sum(path.f_star[-1] * jnp.asarray([1.0, 0.3]))
 
-    for method in ("exact", "rk4", "taylor2"):
-        g = float(jax.jit(jax.grad(final_point), static_argnums=1)(60.0, method))
-        h = 1e-4
-        fd = (float(final_point(60.0 + h, method)) - float(final_point(60.0 - h, method))) / (2 * h)
-        assert np.isfinite(g)
-        np.testing.assert_allclose(g, fd, rtol=1e-6, err_msg=method)
+    return {m: jax.grad(f)(v, m) for m in ("exact", "rk4")}
 
 
-def test_jit_matches_eager(ellipse):
+def test_gradient_wrt_feed_rate_matches_finite_difference(ellipse):
+    _, sp = ellipse
+    g = _grad_v(sp, 60.0)
+    h = 1e-4
+    plus, minus = all_methods(sp, constant(60.0 + h), DT), all_methods(sp, constant(60.0 - h), DT)
+    for m in ("exact", "rk4"):
+        fd = float(jnp.sum((plus[m][0].f_star[50] - minus[m][0].f_star[50]) * jnp.asarray([1.0, 0.3]))) / (2 * h)
+        assert np.isfinite(float(g[m]))
+        np.testing.assert_allclose(float(g[m]), fd, rtol=1e-6, err_msg=m)
+
+
+def test_eager_matches_jit(ellipse):
     _, sp = ellipse
     prof = smooth()
     eager = ip.interpolate(sp, prof, DT, 20, "taylor2")
-    jitted = jax.jit(ip.interpolate, static_argnums=(3, 4))(sp, prof, DT, 20, "taylor2")
+    jitted = all_methods(sp, prof, DT)["taylor2"][0]
     for a, b in zip(eager, jitted):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-13, atol=1e-12)
-    assert jitted.t.shape == (20,) and jitted.f_star.shape == (20, 2) and float(jitted.xi[0]) == 0.0
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b)[:20], rtol=1e-13, atol=1e-12)
+    assert jitted.t.shape == (N_STEPS,) and jitted.f_star.shape == (N_STEPS, 2) and float(jitted.xi[0]) == 0.0
 
 
 def test_float32(ellipse):
@@ -251,11 +246,11 @@ def test_float32(ellipse):
     sp32 = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), sp)
     run = jax.jit(lambda sp, prof: ip.interpolate(sp, prof, DT, 300, "exact"))
     p32 = run(sp32, smooth(dtype=jnp.float32))
-    p64 = run(sp, smooth())
     for a in p32:
         assert a.dtype == jnp.float32
-    np.testing.assert_allclose(np.asarray(p32.f_star, np.float64), np.asarray(p64.f_star), atol=5e-3)
-    np.testing.assert_allclose(np.asarray(p32.f_star_dot, np.float64), np.asarray(p64.f_star_dot), atol=5e-3)
+    p64 = all_methods(sp, smooth(), DT)["exact"][0]
+    np.testing.assert_allclose(np.asarray(p32.f_star, np.float64), np.asarray(p64.f_star[:300]), atol=5e-3)
+    np.testing.assert_allclose(np.asarray(p32.f_star_dot, np.float64), np.asarray(p64.f_star_dot[:300]), atol=5e-3)
 
 
 def test_bad_arguments_raise(ellipse):

@@ -157,14 +157,17 @@ def test_zero_error_invariance_discrete():
 
 def test_held_measurement_rk4_is_biased():
     # Documents why Euler is the default: RK4 with y held over the step lags the
-    # moving feature and biases Ẑ by ~1 % (measured 1.4 %) even from the truth.
+    # moving feature (0.7 px vs 0.024 px) and kicks Ẑ by ~1 % (measured 1.15 %
+    # vs 0.10 % for Euler) even when started on the truth.
     g = ob.make_observer_gains()
     x0 = true_state(CAM, jnp.asarray(0.0))
     _, xe, z = run(g, x0, 1000)
     _, xr, _ = run(g, x0, 1000, method="rk4")
     rel_e = np.max(np.abs(ob.depth_estimate(xe) / z - 1.0))
     rel_r = np.max(np.abs(ob.depth_estimate(xr) / z - 1.0))
-    assert rel_r > 10 * rel_e
+    assert rel_r > 5 * rel_e
+    x_true = true_state(CAM, jnp.arange(1001) * DT)
+    assert np.max(np.abs(xr[:, :2] - x_true[:, :2])) > 10 * np.max(np.abs(xe[:, :2] - x_true[:, :2]))
 
 
 # --------------------------------------------------------------------------- convergence

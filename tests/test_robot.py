@@ -189,6 +189,31 @@ def test_energy_conservation():
     assert 0.4 < dev[5e-4] / dev[1e-3] < 0.6
 
 
+def test_integrator_orders_against_scipy():
+    """Global error over 0.2 s vs scipy DOP853 (rtol 1e-13): RK4 is 4th order,
+    semi-implicit Euler 1st order (error ratio for dt → dt/2)."""
+    from scipy.integrate import solve_ivp
+
+    p = R.default_robot()
+    q0, qd0, tau = np.array([0.3, 1.2]), np.array([2.0, -3.0]), jnp.array([3.0, -1.0])
+    f = jax.jit(lambda y: jnp.concatenate([y[2:], R.forward_dynamics(p, y[:2], y[2:], tau)]))
+    sol = solve_ivp(lambda t, y: np.asarray(f(jnp.asarray(y))), (0, 0.2), np.concatenate([q0, qd0]),
+                    method="DOP853", rtol=1e-13, atol=1e-13)
+    ref = sol.y[:, -1]
+
+    def err(method, dt):
+        def body(c, _):
+            return R.dynamics_step(p, c[0], c[1], tau, dt, method), None
+
+        (q, qd), _ = jax.lax.scan(body, (jnp.asarray(q0), jnp.asarray(qd0)), None, length=int(round(0.2 / dt)))
+        return np.abs(np.concatenate([q, qd]) - ref).max()
+
+    e = {m: [err(m, dt) for dt in (4e-3, 2e-3)] for m in ("rk4", "euler")}
+    print(f"\nerror at dt 4/2 ms: rk4 {e['rk4']}, euler {e['euler']}")
+    assert 12 < e["rk4"][0] / e["rk4"][1] < 20 and e["rk4"][1] < 1e-7
+    assert 1.6 < e["euler"][0] / e["euler"][1] < 2.4
+
+
 # --------------------------------------------------------------------------- #
 # Inverse kinematics
 # --------------------------------------------------------------------------- #
@@ -553,9 +578,10 @@ def test_vmap_jit_and_batched_params():
                                    rtol=1e-13)
     assert not np.allclose(np.asarray(ob.tau)[0], np.asarray(ob.tau)[1])
     # batched direct calls are valid under strict rank promotion
-    with jax.numpy_rank_promotion("raise"):
-        R.friction(p, qs), R.quantize(p, qs), R.joint_pi(p, qd_cmd, qs, qs, DT)
-        R.mass_matrix(p, qs), R.forward_dynamics(p, qs, qs, qs), R.jacobian(p, qs)
+    with jax.numpy_rank_promotion("raise"):  # checked at trace time: eval_shape suffices
+        jax.eval_shape(lambda: (R.friction(p, qs), R.quantize(p, qs), R.joint_pi(p, qd_cmd, qs, qs, DT),
+                                R.mass_matrix(p, qs), R.forward_dynamics(p, qs, qs, qs), R.jacobian(p, qs),
+                                R.joint_step(p, s_b, qd_cmd, DT, method="rk4", substeps=2)))
 
 
 def test_float32_matches_float64():
