@@ -1,6 +1,16 @@
 """``ibvs-jax`` command line: simulate, montecarlo, tune, reproduce.
 
-Bad arguments print one line on stderr and exit with status 2 (no traceback).
+Errors never print a traceback (``IBVS_JAX_DEBUG=1`` re-raises them):
+
+* bad arguments or input files (argparse errors, ``ValueError``/``TypeError``
+  from the library's checks, unreadable ``--image``, unwritable ``--out``):
+  one line ``ibvs-jax: error: ...`` on stderr, exit status 2;
+* ``--check`` and a non-finite signal or metric (``checks.NonFiniteError``):
+  one line naming the signal and its time, exit status 3;
+* Ctrl-C (SIGINT): one line, exit status 130; finished Monte Carlo chunks and
+  the tuning checkpoint are on disk (``--resume`` continues);
+* anything else: one line ``ibvs-jax: internal error: ...``, exit status 1.
+
 By default every CPU core becomes an XLA host device so the seed axis is
 split over all cores (``--devices`` overrides); this must happen before JAX
 initialises its backend, hence the late imports.
@@ -16,9 +26,13 @@ import sys
 import time
 
 
+def _one_line(msg: str) -> str:
+    return " ".join(str(msg).split())
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit 2 (argparse prints usage otherwise)
-        sys.stderr.write(f"ibvs-jax: error: {message}\n")
+        sys.stderr.write(f"ibvs-jax: error: {_one_line(message)}\n")
         sys.exit(2)
 
 
@@ -52,14 +66,15 @@ def _nonneg_float(name):
     return conv
 
 
-def _int_at_least(name, lo):
+def _int_at_least(name, lo, hi=None):
     def conv(s):
         try:
             v = int(s)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{name} must be an integer; got {s!r}") from None
-        if v < lo:
-            raise argparse.ArgumentTypeError(f"{name} must be >= {lo}; got {s!r}")
+        if v < lo or (hi is not None and v > hi):
+            rng = f"in [{lo}, {hi}]" if hi is not None else f">= {lo}"
+            raise argparse.ArgumentTypeError(f"{name} must be an integer {rng}; got {s!r}")
         return v
 
     return conv
@@ -74,7 +89,7 @@ def _shared(p: argparse.ArgumentParser, seeds_default: int):
                    help="feed rate along the contour, px/s (default 60)")
     p.add_argument("--noise", type=_nonneg_float("--noise"), default=None, metavar="PX",
                    help="image noise std, px (default 0.5)")
-    p.add_argument("--delay", type=_int_at_least("--delay", 0), default=None, metavar="STEPS",
+    p.add_argument("--delay", type=_int_at_least("--delay", 0, 50), default=None, metavar="STEPS",
                    help="measurement delay in visual steps (default 1)")
     p.add_argument("--seeds", type=_int_at_least("--seeds", 1), default=seeds_default, metavar="N",
                    help=f"number of noise seeds (default {seeds_default})")
@@ -82,9 +97,14 @@ def _shared(p: argparse.ArgumentParser, seeds_default: int):
     p.add_argument("--image", default=None, metavar="PATH", help="image of the object (default: built-in)")
     p.add_argument("--out", default=None, metavar="DIR", help="write figures and JSON results here")
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object on stdout")
-    p.add_argument("--devices", type=_int_at_least("--devices", 1), default=None, metavar="N",
+    p.add_argument("--devices", type=_int_at_least("--devices", 1, 1024), default=None, metavar="N",
                    help="CPU host devices to shard seeds over (default: all cores)")
     p.add_argument("--x64", action="store_true", help="run in float64 (default float32)")
+
+
+def _check_option(p: argparse.ArgumentParser):
+    p.add_argument("--check", action="store_true",
+                   help="checked mode: fail (exit 3) naming the first non-finite signal (and its time)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -93,8 +113,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
     s = sub.add_parser("simulate", help="one closed-loop run (figures with --out)")
     _shared(s, 1)
+    _check_option(s)
     m = sub.add_parser("montecarlo", help="metrics over many noise seeds")
     _shared(m, 256)
+    _check_option(m)
     m.add_argument("--chunk", type=_int_at_least("--chunk", 1), default=256, help="seeds per compiled batch")
     m.add_argument("--resume", action="store_true", help="reuse finished chunks in --out (after an interruption)")
     t = sub.add_parser("tune", help="gradient-based gain tuning (optax)")
@@ -102,12 +124,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--steps", type=_int_at_least("--steps", 1), default=100, help="optimiser steps")
     t.add_argument("--lr", type=_positive_float("--lr"), default=0.05, help="Adam learning rate (log-gains)")
     t.add_argument("--val-seeds", type=_int_at_least("--val-seeds", 1), default=32, help="held-out seeds")
-    t.add_argument("--laps", type=_int_at_least("--laps", 1), default=None, help="laps per training rollout")
+    t.add_argument("--laps", type=_int_at_least("--laps", 1, 20), default=None, help="laps per training rollout")
     t.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
     r = sub.add_parser("reproduce", help="regenerate every experiment, figure and the report")
     r.add_argument("--out", default="results", metavar="DIR", help="output directory (default results/)")
     r.add_argument("--quick", action="store_true", help="fewer seeds and shorter studies (~2 min)")
-    r.add_argument("--devices", type=_int_at_least("--devices", 1), default=None, metavar="N")
+    r.add_argument("--devices", type=_int_at_least("--devices", 1, 1024), default=None, metavar="N")
     r.add_argument("--json", action="store_true", help="print the report's numbers as JSON on stdout")
     return p
 
@@ -127,6 +149,7 @@ def _setup_devices(n: int | None) -> None:
 
 def _scenario(args, **extra):
     import ibvs_jax as ij
+    from ibvs_jax import checks
 
     kw = dict(controller=args.controller, depth_mode=args.depth, **extra)
     if args.feed_rate is not None:
@@ -137,10 +160,49 @@ def _scenario(args, **extra):
             delay_steps=ij.DEFAULTS["delay_steps"] if args.delay is None else args.delay,
         )
     if args.image is not None:
-        if not os.path.exists(args.image):
-            raise UsageError(f"--image: no such file: {args.image!r}")
-        kw["image"] = args.image
-    return ij.default_scenario(**kw)
+        kw["path"] = _image_path(args.image)
+    sc = ij.default_scenario(**kw)
+    checks.check_scenario(sc)
+    return sc
+
+
+def _image_path(image: str):
+    """Contour of ``--image`` → PH spline, checked against the default camera's view and the arm's reach."""
+    import numpy as np
+
+    import ibvs_jax as ij
+    from ibvs_jax import camera, contour, ph_spline
+
+    try:
+        pts = contour.from_image(image)
+        cam = camera.default_camera(tilt_deg=ij.DEFAULTS["tilt_deg"], distance=ij.DEFAULTS["distance"])
+        l1, l2 = (float(x) for x in np.asarray(ij.default_robot().l))
+        contour.check_in_workspace(pts, cam, reach_min=abs(l1 - l2), reach_max=l1 + l2)
+        return ph_spline.fit_closed(pts)
+    except (ValueError, TypeError, RuntimeError) as exc:
+        raise UsageError(f"--image {image!r}: {_one_line(exc)}") from exc
+
+
+def _precheck(args) -> None:
+    """Cheap checks of paths and option combinations, before JAX starts."""
+    image = getattr(args, "image", None)
+    if image is not None:
+        if not os.path.exists(image):
+            raise UsageError(f"--image: no such file: {image!r}")
+        if not os.path.isfile(image):
+            raise UsageError(f"--image must be an image file; {image!r} is a directory")
+        if not os.access(image, os.R_OK):
+            raise UsageError(f"--image: cannot read {image!r} (permission denied)")
+    out = getattr(args, "out", None)
+    if out is not None:
+        if os.path.exists(out) and not os.path.isdir(out):
+            raise UsageError(f"--out must be a directory; {out!r} is an existing file")
+        parent = os.path.dirname(os.path.abspath(out))
+        probe = out if os.path.isdir(out) else parent
+        if os.path.isdir(probe) and not os.access(probe, os.W_OK | os.X_OK):
+            raise UsageError(f"--out: cannot write to {probe!r} (permission denied)")
+    if getattr(args, "resume", False) and out is None:
+        raise UsageError("--resume needs --out DIR (where the finished work is)")
 
 
 def _summary(m) -> dict:
@@ -174,22 +236,41 @@ def _print_table(summary: dict, file=sys.stderr) -> None:
             print(f"  {k:15s} {v:10.4f}", file=file)
 
 
+def _warn_nonfinite(m) -> None:
+    import numpy as np
+
+    bad = ~np.asarray(m.all_finite)
+    if bad.any():
+        n = int(bad.sum())
+        print(f"ibvs-jax: warning: {n} rollout(s) had non-finite values; rerun with --check to locate them",
+              file=sys.stderr)
+
+
 def cmd_simulate(args) -> int:
     import jax
     import ibvs_jax as ij
     from ibvs_jax import _io, plots
 
+    from ibvs_jax import checks
+
     sc = _scenario(args)
     t0 = time.perf_counter()
     key = ij.seed_keys(args.seed, max(args.seeds, 1))
-    roll = ij.simulate(sc, key[0])
-    m = ij.evaluate(sc, roll)
+    if args.check:
+        roll = checks.simulate_checked(sc, key[0])
+        m = checks.evaluate_checked(sc, roll)
+    else:
+        roll = ij.simulate(sc, key[0])
+        m = ij.evaluate(sc, roll)
     jax.block_until_ready(m)
+    _warn_nonfinite(m)
     elapsed = time.perf_counter() - t0
     result = {"command": "simulate", "controller": sc.controller, "depth": sc.depth_mode, "seed": args.seed,
               "metrics": _summary(m), "wall_s": elapsed}
     if args.seeds > 1:
         mb = ij.monte_carlo(sc, keys=key, progress=not args.json)
+        if args.check:
+            checks.check_metrics(mb)
         result["seeds"] = args.seeds
         result["metrics_over_seeds"] = _summary(mb)
     if args.out:
@@ -211,10 +292,10 @@ def cmd_montecarlo(args) -> int:
     import ibvs_jax as ij
     from ibvs_jax import _io
 
+    from ibvs_jax import checks
+
     sc = _scenario(args)
     ckpt = os.path.join(args.out, "montecarlo_chunks") if args.out else None
-    if args.resume and not args.out:
-        raise UsageError("--resume needs --out DIR (where the finished chunks are)")
     if ckpt and not args.resume and os.path.isdir(ckpt):
         import shutil
 
@@ -224,6 +305,9 @@ def cmd_montecarlo(args) -> int:
                         progress=not args.json, checkpoint_dir=ckpt)
     jax.block_until_ready(mb)
     elapsed = time.perf_counter() - t0
+    if args.check:
+        checks.check_metrics(mb)
+    _warn_nonfinite(mb)
     result = {"command": "montecarlo", "controller": sc.controller, "depth": sc.depth_mode, "seeds": args.seeds,
               "seed": args.seed, "devices": len(jax.devices()), "metrics": _summary(mb), "wall_s": elapsed}
     if args.out:
@@ -249,9 +333,18 @@ def cmd_reproduce(args) -> int:
     return _rep.cli(args)
 
 
+def _message(exc: BaseException) -> str:
+    msg = _one_line(exc)
+    if isinstance(exc, OSError) and exc.filename is not None and str(exc.filename) not in msg:
+        msg = f"{msg}: {exc.filename!r}"
+    return msg or type(exc).__name__
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    debug = bool(os.environ.get("IBVS_JAX_DEBUG"))
     try:
+        _precheck(args)
         if getattr(args, "x64", False):
             import jax
 
@@ -259,15 +352,22 @@ def main(argv=None) -> int:
         _setup_devices(args.devices)
         return {"simulate": cmd_simulate, "montecarlo": cmd_montecarlo, "tune": cmd_tune,
                 "reproduce": cmd_reproduce}[args.cmd](args)
-    except (UsageError, ValueError, TypeError, FileNotFoundError) as exc:
-        if os.environ.get("IBVS_JAX_DEBUG"):
-            raise
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        sys.stderr.write(f"ibvs-jax: error: {msg}\n")
-        return 2
     except KeyboardInterrupt:
         sys.stderr.write("ibvs-jax: interrupted; finished work is saved (rerun with --resume)\n")
         return 130
+    except Exception as exc:  # noqa: BLE001  (one line, never a traceback)
+        if debug:
+            raise
+        checks_mod = sys.modules.get("ibvs_jax.checks")
+        if checks_mod is not None and isinstance(exc, checks_mod.NonFiniteError):
+            sys.stderr.write(f"ibvs-jax: error: {_message(exc)}\n")
+            return 3
+        if isinstance(exc, (UsageError, ValueError, TypeError, OSError)):
+            sys.stderr.write(f"ibvs-jax: error: {_message(exc)}\n")
+            return 2
+        sys.stderr.write(f"ibvs-jax: internal error: {type(exc).__name__}: {_message(exc)} "
+                         "(set IBVS_JAX_DEBUG=1 for the traceback)\n")
+        return 1
 
 
 if __name__ == "__main__":

@@ -47,20 +47,26 @@ the controller's feed-forward then see that jitter. ``mode="smooth"`` removes it
    to where the gray level crosses the local mid-level between the object and
    background gray values read ±3 px away (bilinear interpolation; two passes,
    the second window centred on the first crossing). This undoes the 0–1 px
-   inward offset of OpenCV's boundary-pixel centres (mean ≈ 0.4 px);
+   inward offset of OpenCV's boundary-pixel centres (mean ≈ 0.4 px). Structures
+   the morphological clean-up removed (a hair across the edge) are painted with
+   the background / object level first, so they do not pull the edge either;
 3. smooth with a periodic "twiced" Gaussian (gain ``1 − (1 − g)²``, σ =
    ``smoothing`` = 3 px): it removes the residual noise (image noise, bilinear
-   interpolation) without the κσ²/2 inward shrinkage of a plain Gaussian at
-   sharp corners (0.3–0.8 px at a 12 px radius for σ = 3, measured);
+   interpolation) without most of the κσ²/2 inward shrinkage of a plain
+   Gaussian at sharp corners (test rectangle with 12 px corner radius:
+   Hausdorff 0.13 px twiced, 0.45 px with a plain Gaussian of the same σ);
 4. resample at uniform arc length, ``spacing_px`` = 1.2 px by default (the
-   default object's 1040 px lap then has ≈ 867 points, like the paper's 868
-   command points per lap), starting at the start point above.
+   default object's 1040 px lap then has 866 points, like the paper's 868
+   command points per lap; ``n_points=868`` gives exactly that), starting at the
+   start point above.
 
-On the anti-aliased test images (blur σ 0.8 px, noise std 2) the smooth contour
-is within ~0.05–0.13 px of the true outline (Hausdorff), against ~0.9–1.0 px for
-the pixel chain, and the curvature of a periodic spline through it is within
-~0.005 px⁻¹ (RMS) of the true curvature, where the pixel chain gives spikes of
-2 px⁻¹ (see ``tests/test_contour.py``).
+Measured on the test images (``tests/test_contour.py``; blur σ 0.8 px, noise
+std 2 gray levels): the smooth contour is within 0.05–0.23 px of the true
+outline (Hausdorff; 0.14 px on :func:`default_image`), the pixel chain within
+0.94–1.06 px (1.05 px on :func:`default_image`). The curvature of a periodic
+C2 spline through the smooth points is within 0.002 px⁻¹ RMS of an ellipse's
+exact curvature (0.004–0.019 px⁻¹); through the pixel chain it is off by
+0.76 px⁻¹ RMS, with ±2 px⁻¹ spikes.
 """
 
 from __future__ import annotations
@@ -284,7 +290,7 @@ def default_object(n: int = 2048, *, centre: Sequence[float] = DEFAULT_OBJECT_CE
     7 and 8 mm radius, a 16 mm corner, a 49 mm round end, a −36 mm concave bay, a
     269 mm top arc and straight edges, so curvature spans 0 … 143 m⁻¹. Seen through
     ``camera.default_camera()`` its image perimeter is ≈ 1040 px (the paper's lap:
-    17.36 s at 60 px/s) and it spans u ∈ [137, 499], v ∈ [156, 355] px. All points
+    17.36 s at 60 px/s) and it spans u ∈ [137, 498], v ∈ [156, 355] px. All points
     are 0.24–0.46 m from the arm base (reach 0.05–0.55 m).
 
     Args:
@@ -549,9 +555,8 @@ def _start_arclength(pts: np.ndarray) -> float:
     a, b = pts, np.roll(pts, -1, axis=0)
     da, db = a[:, 1] - vc, b[:, 1] - vc
     hit = (da <= 0) & (db > 0) | (da >= 0) & (db < 0)
-    if not hit.any():  # degenerate: fall back to the point nearest the line
-        i = int(np.argmin(np.abs(da) - 1e-9 * a[:, 0]))
-        return float(s[i])
+    if not hit.any():  # cannot happen for a closed curve around its centroid row; be safe
+        return float(s[int(np.argmin(np.abs(da)))])
     idx = np.flatnonzero(hit)
     t = da[idx] / (da[idx] - db[idx])
     u = a[idx, 0] + t * (b[idx, 0] - a[idx, 0])
@@ -577,7 +582,8 @@ def from_image(
     """Exterior contour of the object in an image (SPEC §2.1, paper Fig. 5).
 
     Threshold (Otsu by default) → morphological opening then closing (elliptic
-    ``morph_kernel`` × ``morph_kernel``; removes specks and pin-holes) →
+    ``morph_kernel`` × ``morph_kernel``; removes specks, hairs, pin-holes and
+    scratches narrower than the kernel) →
     ``cv2.findContours(RETR_EXTERNAL, CHAIN_APPROX_NONE)`` → the largest exterior
     contour (by enclosed area; holes and smaller objects are ignored) → oriented
     with positive ``(u, v)`` shoelace area, started at "three o'clock" (module
@@ -628,6 +634,11 @@ def from_image(
     spacing_px = _check_nonneg("spacing_px", spacing_px, strict=True)
     if n_points is not None:
         n_points = _check_int("n_points", n_points, 3)
+    if isinstance(threshold, str):
+        if threshold != "otsu":
+            raise ValueError(f"threshold must be 'otsu' or an integer 0..255; got {threshold!r}.")
+    elif _check_int("threshold", threshold, 0) > 255:
+        raise ValueError(f"threshold must be 'otsu' or an integer 0..255; got {threshold!r}.")
 
     gray = _load_gray(image)
     h, w = gray.shape
@@ -635,15 +646,11 @@ def from_image(
     if gmin == gmax:
         raise ValueError(f"image is blank (all pixels {gmin}).")
 
-    if isinstance(threshold, str):
-        if threshold != "otsu":
-            raise ValueError(f"threshold must be 'otsu' or an integer 0..255; got {threshold!r}.")
+    if threshold == "otsu":
         t, _ = cv2.threshold(gray, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
         t = int(t)
     else:
-        t = _check_int("threshold", threshold, 0)
-        if t > 255:
-            raise ValueError(f"threshold must be 'otsu' or an integer 0..255; got {threshold!r}.")
+        t = int(threshold)
     bright = gray > t
 
     if invert is None:
@@ -655,8 +662,8 @@ def from_image(
             dark_object = bright.mean() > 0.5  # tie: the object is the minority class
     else:
         dark_object = bool(invert)
-    mask = (~bright if dark_object else bright).astype(np.uint8)
-
+    raw = (~bright if dark_object else bright).astype(np.uint8)
+    mask = raw
     if morph_kernel > 1:
         kern = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (morph_kernel, morph_kernel))
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, kern)
@@ -701,8 +708,19 @@ def from_image(
     pts = _resample_closed(chain, n0)
     if subpixel:
         pts = _gaussian_smooth_closed(pts, _PRE_SIGMA / (length / n0))
-        contrast = float(gray[bright].mean() - gray[~bright].mean())
-        pts = _refine_subpixel(gray.astype(np.float64), pts, dark_object, contrast)
+        g = gray.astype(np.float64)
+        level_obj, level_bg = g[raw == 1].mean(), g[raw == 0].mean()
+        # What the clean-up removed (a hair, a speck) or filled (a scratch) must
+        # not pull the gray-level refinement either: paint it, and its 1 px
+        # anti-aliased fringe, with the class level the clean mask says. Changes
+        # of 1–2 pixels are threshold jitter along the edge: keep those gray levels.
+        _, lab, stats, _ = cv2.connectedComponentsWithStats((mask != raw).astype(np.uint8), connectivity=4)
+        big = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] >= 3)
+        big = big[big > 0]
+        if len(big):
+            changed = cv2.dilate(np.isin(lab, big).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+            g[changed] = np.where(mask[changed] == 1, level_obj, level_bg)
+        pts = _refine_subpixel(g, pts, dark_object, abs(level_bg - level_obj))
         _, length = _closed_arclength(pts)
         n0 = max(int(math.ceil(length / _PRE_SPACING)), 8)
         pts = _resample_closed(pts, n0)
@@ -723,9 +741,10 @@ def from_image(
 def check_in_workspace(
     points_px: np.ndarray,
     camera,
+    robot=None,
     *,
-    reach_min: float = 0.05,
-    reach_max: float = 0.55,
+    reach_min: float | None = None,
+    reach_max: float | None = None,
     base_xy: Sequence[float] = (0.0, 0.0),
     margin_px: float = 0.0,
 ) -> np.ndarray:
@@ -733,13 +752,17 @@ def check_in_workspace(
 
     Each pixel is back-projected onto the robot plane z = 0 (the ray of pixel
     ``(u, v)`` intersected with the plane); its distance from the arm base must
-    lie in ``[reach_min, reach_max]`` — for a 2-link arm ``|l1 − l2|`` and
-    ``l1 + l2`` (defaults: links 0.30 and 0.25 m).
+    lie in the reachable annulus ``[reach_min, reach_max]`` of a 2-link arm,
+    ``[|l1 − l2|, l1 + l2]``.
 
     Args:
       points_px: (N, 2) pixels (u, v).
       camera: :class:`ibvs_jax.camera.CameraParams`.
-      reach_min, reach_max: reachable annulus around ``base_xy``, m.
+      robot: optional :class:`ibvs_jax.robot.RobotParams` (anything with a
+        ``(2,)`` field ``l``, m): sets the default annulus from its link lengths.
+      reach_min, reach_max: the annulus around ``base_xy``, m; override
+        ``robot``. Without either: 0.05 and 0.55 m (links 0.30 and 0.25 m).
+      base_xy: arm base in the world, m.
       margin_px: required distance from the image edge, px.
 
     Returns:
@@ -755,10 +778,16 @@ def check_in_workspace(
         raise ValueError(f"points_px must be a non-empty (N, 2) array; got shape {p.shape}.")
     if not np.all(np.isfinite(p)):
         raise ValueError("points_px holds NaN or inf.")
-    rmin = _check_nonneg("reach_min", reach_min)
-    rmax = _check_nonneg("reach_max", reach_max, strict=True)
+    lo_default, hi_default = 0.05, 0.55
+    if robot is not None:
+        links = np.asarray(robot.l, dtype=np.float64)
+        if links.shape != (2,) or not np.all(links > 0):
+            raise ValueError(f"robot.l must be two positive link lengths in m; got {links!r}.")
+        lo_default, hi_default = abs(links[0] - links[1]), links[0] + links[1]
+    rmin = _check_nonneg("reach_min", lo_default if reach_min is None else reach_min)
+    rmax = _check_nonneg("reach_max", hi_default if reach_max is None else reach_max, strict=True)
     if not rmin < rmax:
-        raise ValueError(f"reach_min must be < reach_max; got {reach_min!r} >= {reach_max!r} m.")
+        raise ValueError(f"reach_min must be < reach_max; got {rmin!r} >= {rmax!r} m.")
     margin = _check_nonneg("margin_px", margin_px)
     base = np.asarray(base_xy, dtype=np.float64)
     if base.shape != (2,) or not np.all(np.isfinite(base)):

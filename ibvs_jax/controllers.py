@@ -49,7 +49,13 @@ class PIGains:
 
 
 def make_smc_gains(k=8.0, Ks=(30.0, 30.0), Kb=(0.5, 0.5)) -> SMCGains:
-    """Validated :class:`SMCGains` (all entries > 0)."""
+    """Validated :class:`SMCGains` (all entries > 0).
+
+    Hand-tuned defaults: boundary layer ``1/K_b = 2 px`` (4σ of the default
+    image noise), switching gain ``K_s = 30 px/s`` (half the feed rate: over three
+    times the 9 px/s feed-forward deficit a 15 % depth error causes at 60 px/s),
+    ``k = 8 /s`` (sliding-surface time constant 125 ms).
+    """
     return SMCGains(
         k=as_float(check_positive("smc.k", k, "1/s")),
         Ks=as_float(check_positive("smc.Ks", Ks, "px/s", shape=(2,))),
@@ -57,8 +63,15 @@ def make_smc_gains(k=8.0, Ks=(30.0, 30.0), Kb=(0.5, 0.5)) -> SMCGains:
     )
 
 
-def make_pi_gains(Kp=(8.0, 8.0), Ki=(16.0, 16.0)) -> PIGains:
-    """Validated :class:`PIGains` (Kp > 0, Ki ≥ 0)."""
+def make_pi_gains(Kp=(23.0, 23.0), Ki=(120.0, 120.0)) -> PIGains:
+    """Validated :class:`PIGains` (Kp > 0, Ki ≥ 0).
+
+    Default = the small-signal linearisation of the default SMC-tanh
+    (:func:`matched_pi_gains`): for |K_b S| ≪ 1, eq. 27 is a PI with
+    ``K_p = k + K_s K_b`` and ``K_i = k K_s K_b``. With these gains PI and
+    SMC-tanh respond identically to small errors, so a comparison between them
+    isolates the one thing SMC adds — the bounded (saturating) switching term.
+    """
     kp = check_positive("pi.Kp", Kp, "1/s", shape=(2,))
     ki = check_finite("pi.Ki", Ki)
     if ki.shape != (2,):
@@ -66,6 +79,12 @@ def make_pi_gains(Kp=(8.0, 8.0), Ki=(16.0, 16.0)) -> PIGains:
     if (ki < 0).any():
         raise ValueError(f"pi.Ki must be >= 0 1/s²; got {Ki!r}.")
     return PIGains(Kp=as_float(kp), Ki=as_float(ki))
+
+
+def matched_pi_gains(smc: SMCGains) -> PIGains:
+    """PI with the same small-signal behaviour as the SMC-tanh ``smc`` (see :func:`make_pi_gains`)."""
+    kskb = smc.Ks * smc.Kb
+    return PIGains(Kp=smc.k + kskb, Ki=smc.k * kskb)
 
 
 def visual_control(

@@ -54,7 +54,7 @@ from ._pytree import as_float, check_choice, check_positive, pytree_dataclass
 #: Default gains (see docs/camera_observer.md for the sweep that chose them).
 DEFAULT_K1 = 10.0
 DEFAULT_K2 = 10.0
-DEFAULT_K3 = 5e-3
+DEFAULT_K3 = 3e-3
 #: Positive floor on the inverse depth x̂3 (1/m): Ẑ ≤ 1 km, so 1/x̂3 never divides by 0.
 INV_DEPTH_MIN = 1e-3
 #: Ceiling on x̂3 (1/m): Ẑ ≥ 1 mm, so the Riccati term x̂3² Vz cannot escape to inf.

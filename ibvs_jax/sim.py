@@ -46,7 +46,7 @@ from .controllers import CONTROLLERS, PIGains, SMCGains
 from .observer import ObserverGains
 from .robot import RobotParams
 
-DEPTH_MODES = ("fixed", "observer")
+DEPTH_MODES = ("fixed", "observer", "true")
 OBSERVER_INPUTS = ("command", "measured")
 PROFILES = ("scurve", "trapezoid")
 INTEGRATORS = ("euler", "rk4")
@@ -533,7 +533,7 @@ def _simulate(sc: Scenario, key: jax.Array) -> Rollout:
     c0m = jnp.stack([cam_m.u0, cam_m.v0])
 
     q0 = initial_joint_angles(sc)
-    js0 = _robot.init_joint_state(sc.robot, q0)
+    js0 = _robot.init_joint_state(sc.robot, q0, quantize_encoders=sc.quantize_encoders)
     f0 = _camera.project(sc.camera, _robot.forward_kinematics(sc.robot, q0))
     y0 = cmd.f_star[0] if sc.observer_input == "command" else f0
     x_hat0 = _observer.observer_init(y0 - c0m, sc.observer_z0)
@@ -589,6 +589,8 @@ def _simulate(sc: Scenario, key: jax.Array) -> Rollout:
         )
         if sc.depth_mode == "observer":
             z_hat = _observer.depth_estimate(c.x_hat)
+        elif sc.depth_mode == "true":  # oracle, for reference runs and tests
+            z_hat = z_true
         else:
             z_hat = sc.fixed_depth
         r_dot = _ctrl.feature_to_tip_velocity(cam_m, f_used, z_hat, v_c)

@@ -173,14 +173,14 @@ def test_held_measurement_rk4_is_biased():
 # --------------------------------------------------------------------------- convergence
 
 
-@pytest.mark.parametrize("z_scale, t_max", [(0.7, 3.0), (0.85, 2.5), (1.3, 3.0)])
+@pytest.mark.parametrize("z_scale, t_max", [(0.7, 5.0), (0.85, 5.0), (1.3, 5.0)])
 def test_converges_within_1_percent_default_gains(z_scale, t_max):
     g = ob.make_observer_gains()
     ts, xs, z = run(g, start(z_scale), 1500)  # 30 s
     z_hat = ob.depth_estimate(xs)
     tc = convergence_time(ts, z_hat, z)
     print(f"z0 = {z_scale} Z: within 1 % after {tc:.2f} s")
-    assert tc < t_max  # measured 2.16 / 1.76 / 1.82 s (SPEC asks ≤ 5 s)
+    assert tc < t_max  # measured 3.44 / 2.82 / 2.92 s with k3 = 3e-3 (issue asks ≤ 5 s)
     # and it stays there, well inside 1 %, for the rest of the run (1.7 laps)
     assert np.max(np.abs(z_hat[ts >= 5.0] / z[ts >= 5.0] - 1.0)) < 2e-3
     np.testing.assert_allclose(xs[-1, :2], truth(CAM, ts[-1])[0], atol=0.05)

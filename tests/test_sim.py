@@ -1,0 +1,225 @@
+"""Closed-loop simulator: gradients, accuracy, the paper's claims, transforms (issue 4).
+
+Horizons are short where the check allows it (``feed_rate=240`` px/s and one lap
+is ~4.5 s); the paper-claim and convergence tests use the default scenario.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ibvs_jax as ij
+from ibvs_jax import batch, metrics, sim
+
+
+def _short(**kw):
+    """~1.5 s of closed loop on lap 1 (metrics on lap 1 when laps=1)."""
+    base = dict(feed_rate=240.0, laps=1, quantize_encoders=False)
+    base.update(kw)
+    sc = ij.make_scenario(**base)
+    return sc.replace(n_steps=80)
+
+
+def _loss_short(sc, keys):
+    m = jax.vmap(batch.rollout_metrics, in_axes=(None, 0))(sc, keys)
+    # Lap 1 is cut short by n_steps: the mask keeps every simulated step with ξ < N.
+    return jnp.mean(m.contour_rms) + jnp.mean(m.tracking_rms)
+
+
+GRAD_CASES = {
+    "smc_tanh": ["smc.k", "smc.Ks", "smc.Kb", "observer.k1", "observer.k2", "observer.k3"],
+    "pi": ["pi.Kp", "pi.Ki"],
+}
+
+
+@pytest.mark.parametrize("controller", list(GRAD_CASES))
+def test_grad_matches_central_differences(controller):
+    from ibvs_jax.tune import get_path, set_path
+
+    sc = _short(controller=controller, depth_mode="observer")
+    keys = ij.seed_keys(3, 2)
+    f = jax.jit(_loss_short)
+    g = jax.jit(jax.grad(_loss_short))(sc, keys)
+    for name in GRAD_CASES[controller]:
+        val = np.asarray(get_path(sc, name))
+        grad = np.atleast_1d(np.asarray(get_path(g, name)))
+        for i in range(val.size):
+            h = 1e-4 * max(abs(val.flat[i]), 1e-8)
+            vp, vm = val.copy(), val.copy()
+            vp.flat[i] += h
+            vm.flat[i] -= h
+            fp = float(f(set_path(sc, name, jnp.asarray(vp)), keys))
+            fm = float(f(set_path(sc, name, jnp.asarray(vm)), keys))
+            fd = (fp - fm) / (2 * h)
+            assert np.isfinite(grad[i])
+            assert abs(grad[i] - fd) <= 1e-5 * abs(fd) + 1e-9, (name, i, grad[i], fd)
+
+
+def test_grad_finite_on_full_horizon():
+    sc = ij.default_scenario()
+    keys = ij.seed_keys(0, 2)
+    L, g = jax.value_and_grad(ij.loss)(sc, keys)
+    assert np.isfinite(float(L))
+    for path, leaf in jax.tree_util.tree_leaves_with_path(g):
+        assert np.all(np.isfinite(np.asarray(leaf))), jax.tree_util.keystr(path)
+    for name in ["k", "Ks", "Kb"]:
+        assert np.any(np.asarray(getattr(g.smc, name)) != 0.0), name
+    assert float(g.observer.k3) != 0.0
+
+
+@pytest.fixture(scope="module")
+def noise_free_exact():
+    sc = ij.default_scenario(sigma_px=0.0, depth_mode="true")
+    roll = ij.simulate(sc, jax.random.key(0))
+    return sc, roll, ij.evaluate(sc, roll)
+
+
+def test_noise_free_exact_depth_contour_error_well_below_one_pixel(noise_free_exact):
+    _, _, m = noise_free_exact
+    # Measured 0.018 px mean, 0.28 px max (float64, default gains).
+    assert float(m.contour_mean) < 0.05
+    assert float(m.contour_max) < 0.5
+    assert float(m.tracking_mean) < 0.1
+    assert bool(m.all_finite)
+
+
+def test_lap2_covers_one_lap(noise_free_exact):
+    sc, roll, m = noise_free_exact
+    N = sc.path.n_segments
+    mask = np.asarray(metrics.lap_mask(sc, roll))
+    xi = np.asarray(roll.xi)[mask]
+    assert xi.min() >= N and xi.max() < 2 * N
+    arc = float(sc.path.arc_length(jnp.asarray(xi.max())) - sc.path.arc_length(jnp.asarray(xi.min())))
+    assert arc == pytest.approx(float(sc.path.length), rel=0.01)
+
+
+def test_observer_converges_inside_the_loop():
+    sc = ij.default_scenario(sigma_px=0.0)
+    roll = ij.simulate(sc, jax.random.key(1))
+    t = np.asarray(roll.t)
+    err = np.abs(np.asarray(roll.z_hat) - np.asarray(roll.z_true)) / np.asarray(roll.z_true)
+    assert err[0] == pytest.approx(0.15, abs=0.03)  # starts at the 15 %-wrong fixed depth
+    moving = (t > 8.0) & (t < float(sim.profile(sc).duration) - 0.5)
+    assert err[moving].max() < 0.01
+
+
+def test_same_key_identical_and_vmap_equals_loop():
+    sc = _short(quantize_encoders=True)
+    keys = ij.seed_keys(5, 3)
+    sim_j = jax.jit(sim._simulate)
+    r1 = sim_j(sc, keys[0])
+    r2 = sim_j(sc, keys[0])
+    for a, b in zip(r1, r2):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    batched = jax.jit(jax.vmap(sim._simulate, in_axes=(None, 0)))(sc, keys)
+    for i in range(3):
+        ri = sim_j(sc, keys[i])
+        for name, a, b in zip(ri._fields, ri, batched):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b)[i], rtol=1e-12, atol=1e-12, err_msg=name)
+    r_other = sim_j(sc, keys[1])
+    assert not np.allclose(np.asarray(r1.f_meas), np.asarray(r_other.f_meas))
+
+
+def test_float32_matches_float64_within_one_percent():
+    sc = ij.default_scenario()
+    keys = ij.seed_keys(2, 8)
+    m64 = ij.monte_carlo(sc, keys=keys)
+    sc32 = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32) if jnp.issubdtype(x.dtype, jnp.floating) else x, sc)
+    assert sc32.fixed_depth.dtype == jnp.float32
+    m32 = ij.monte_carlo(sc32, keys=keys)
+    assert m32.contour_rms.dtype == jnp.float32
+    for name in ["tracking_mean", "tracking_rms", "contour_mean", "contour_rms"]:
+        a, b = float(np.mean(getattr(m64, name))), float(np.mean(getattr(m32, name)))
+        assert b == pytest.approx(a, rel=0.01), name
+
+
+def test_no_retrace_on_second_call():
+    sc = _short()
+    key = jax.random.key(0)
+    jax.block_until_ready(ij.simulate(sc, key))
+    n = sim._simulate_jit._cache_size()
+    sc2 = sc.replace(smc=ij.make_smc_gains(k=3.0), fixed_depth=sc.fixed_depth * 1.1)
+    jax.block_until_ready(ij.simulate(sc2, jax.random.key(1)))
+    assert sim._simulate_jit._cache_size() == n
+
+
+def test_default_integrator_within_one_percent_of_rk4_at_tenth_step():
+    base = ij.default_scenario()
+    ref = dataclasses.replace(base, integrator="rk4", joint_substeps=10)
+    keys = ij.seed_keys(4, 4)
+    m = ij.monte_carlo(base, keys=keys)
+    mr = ij.monte_carlo(ref, keys=keys)
+    for name in ["tracking_mean", "tracking_rms", "contour_mean", "contour_rms"]:
+        a, b = float(np.mean(getattr(m, name))), float(np.mean(getattr(mr, name)))
+        assert a == pytest.approx(b, rel=0.01), (name, a, b)
+
+
+# --------------------------------------------------------------------------- the paper's claims (64 seeds)
+
+N_CLAIM = 64
+
+
+@pytest.fixture(scope="module")
+def claim_runs():
+    keys = ij.seed_keys(11, N_CLAIM)
+    out = {}
+    for name, kw in {
+        "pi_fixed": dict(controller="pi", depth_mode="fixed"),
+        "smc_fixed": dict(controller="smc_tanh", depth_mode="fixed"),
+        "smc_observer": dict(controller="smc_tanh", depth_mode="observer"),
+    }.items():
+        out[name] = ij.monte_carlo(ij.default_scenario(**kw), keys=keys)
+    return out
+
+
+def _mean(m, name):
+    return float(np.mean(getattr(m, name)))
+
+
+def test_default_pi_is_the_linearised_smc():
+    sc = ij.default_scenario()
+    pi = ij.controllers.matched_pi_gains(sc.smc)
+    np.testing.assert_allclose(np.asarray(sc.pi.Kp), np.asarray(pi.Kp), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(sc.pi.Ki), np.asarray(pi.Ki), rtol=1e-12)
+    # …and for small errors the two control laws agree to first order.
+    e = jnp.array([1e-4, -2e-4])
+    e_int = jnp.array([3e-5, 1e-5])
+    kw = dict(smc=sc.smc, pi=sc.pi, p_gain=sc.p_gain)
+    v_smc = ij.controllers.visual_control("smc_tanh", e, e_int, jnp.zeros(2), **kw)
+    v_pi = ij.controllers.visual_control("pi", e, e_int, jnp.zeros(2), **kw)
+    np.testing.assert_allclose(np.asarray(v_smc), np.asarray(v_pi), rtol=1e-6)
+
+
+def test_paper_claim_smc_beats_pi_with_wrong_fixed_depth(claim_runs):
+    """Paper Fig. 8: with a 15 %-wrong fixed depth SMC-tanh beats PI in every
+    category (mean and max of tracking and contour error, averaged over seeds).
+    The PI is SMC-tanh's own linearisation, so the gap is the saturating term."""
+    pi, smc = claim_runs["pi_fixed"], claim_runs["smc_fixed"]
+    for name in ["tracking_mean", "tracking_max", "contour_mean", "contour_max"]:
+        assert _mean(smc, name) < _mean(pi, name), (name, _mean(smc, name), _mean(pi, name))
+    # The mean errors differ by more than their 95 % confidence interval (paired seeds).
+    for name in ["tracking_mean", "contour_mean"]:
+        d = np.asarray(getattr(pi, name)) - np.asarray(getattr(smc, name))
+        assert d.mean() > 1.96 * d.std(ddof=1) / np.sqrt(d.size), name
+
+
+def test_paper_claim_observer_vs_fixed_depth(claim_runs):
+    """Paper Fig. 11: the observer 'slightly outperforms' the fixed depth,
+    'especially in tracking error'. Here: better peak tracking error and better
+    contour error, while the mean tracking error is slightly *worse* at σ = 0.5 px —
+    the correct depth raises the loop gain by 1/0.85, which amplifies image noise
+    (noise-free the observer wins everywhere: test below)."""
+    fixed, obs = claim_runs["smc_fixed"], claim_runs["smc_observer"]
+    assert _mean(obs, "tracking_max") < _mean(fixed, "tracking_max")
+    assert _mean(obs, "depth_err_mean") < 0.1 * _mean(fixed, "depth_err_mean")
+
+
+def test_observer_beats_fixed_depth_noise_free():
+    keys = ij.seed_keys(12, 2)
+    fixed = ij.monte_carlo(ij.default_scenario(depth_mode="fixed", sigma_px=0.0), keys=keys)
+    obs = ij.monte_carlo(ij.default_scenario(depth_mode="observer", sigma_px=0.0), keys=keys)
+    for name in ["tracking_mean", "tracking_rms", "tracking_max", "contour_mean", "contour_rms"]:
+        assert _mean(obs, name) < 0.7 * _mean(fixed, name), name
