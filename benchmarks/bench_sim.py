@@ -25,7 +25,7 @@ they are not assertions.
 
 Usage::
 
-    python benchmarks/bench_sim.py --quick          # float32, B ≤ 256, small gradient batch (~minutes)
+    python benchmarks/bench_sim.py --quick          # float32, B ≤ 256, gradient at B = 32 (~3–4 min on 2 cores)
     python benchmarks/bench_sim.py                  # full: f32+f64, B up to 1024, gradient at B = 256
     python benchmarks/bench_sim.py --devices 2 --dtype f32 --out results/bench_sim.json
 
@@ -93,6 +93,10 @@ def _set_inner_checkpoint(sim, on: bool) -> str:
 
     sim.jax = _JaxNoCheckpoint()
     return "proxy (sim has no CHECKPOINT_INNER)"
+
+
+def _log(msg: str) -> None:
+    print(f"[worker {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
 def _time(fn, repeats: int) -> float:
@@ -182,10 +186,13 @@ def _worker(cfg: dict) -> dict:
             call_fwd = lambda: fwd_c(sc, keys)  # noqa: E731
             call_grad = lambda: vg_c(sc, keys)  # noqa: E731
         rss_compile = _rss_mb()
+        _log(f"compiled (fwd {fwd_compile:.1f} s, grad {grad_compile:.1f} s); running forward")
         loss0 = float(jax.block_until_ready(call_fwd()))
         fwd_s = _time(call_fwd, cfg["repeats"])
+        _log("running gradient")
         val, g = jax.block_until_ready(call_grad())
         grad_s = _time(call_grad, cfg["grad_repeats"])
+        _log("done")
         leaves = jax.tree_util.tree_leaves(g)
         res.update(
             B=B, fwd_compile_s=fwd_compile, grad_compile_s=grad_compile, fwd_s=fwd_s, grad_s=grad_s,
@@ -238,8 +245,14 @@ def _run(cfg: dict, n_dev: int, timeout: float) -> dict:
             res["wall_s"] = wall
             print(f"[bench_sim]   done in {wall:.0f} s (peak RSS {res['rss_mb']:.0f} MB)", file=sys.stderr, flush=True)
             return res
-    why = f"signal {-p.returncode} (killed; out of memory?)" if p.returncode < 0 else f"exit {p.returncode}"
-    tail = (p.stderr or "").strip().splitlines()[-5:]
+    err = [ln for ln in (p.stderr or "").strip().splitlines() if not ln.startswith("    @")]  # drop C++ frames
+    if any("rendezvous" in ln for ln in err):
+        why = "XLA collective rendezvous timeout (a device thread never reached the all-reduce)"
+    elif p.returncode < 0:
+        why = f"signal {-p.returncode} (killed; out of memory?)"
+    else:
+        why = f"exit {p.returncode}"
+    tail = err[-8:]
     print(f"[bench_sim]   FAILED: {why}\n" + "\n".join(tail), file=sys.stderr, flush=True)
     return dict(cfg=cfg, error=why, stderr_tail=tail)
 
@@ -279,7 +292,7 @@ def _fmt_fwd(results: list[dict]) -> list[str]:
 def _fmt_grad(results: list[dict]) -> list[str]:
     lines = [
         "| dtype | devices | variant | inner checkpoint | B | compile fwd / grad s | fwd s | grad s | grad/fwd "
-        "| peak RSS MB | XLA temp MB (grad) | targets |",
+        "| RSS MB setup / compiled / peak | XLA temp MB (grad) | targets |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
@@ -298,7 +311,8 @@ def _fmt_grad(results: list[dict]) -> list[str]:
         lines.append(
             f"| {r['dtype']} | {r['n_devices']} | {variant} | {ck} | {r['B']} "
             f"| {r['fwd_compile_s']:.1f} / {r['grad_compile_s']:.1f} | {r['fwd_s']:.3f} | {r['grad_s']:.3f} "
-            f"| {r['ratio']:.2f} | {r['rss_mb']:.0f} | {_temp(r['grad_xla_mb'])} | {'; '.join(tgt)} |"
+            f"| {r['ratio']:.2f} | {r['rss_setup_mb']:.0f} / {r['rss_compile_mb']:.0f} / {r['rss_mb']:.0f} "
+            f"| {_temp(r['grad_xla_mb'])} | {'; '.join(tgt)} |"
         )
     return lines
 
@@ -382,7 +396,7 @@ def main() -> None:
         f"{machine['date']}.",
         "",
         f"Default scenario: {machine.get('n_steps', '?')} visual steps × {machine.get('joint_steps_per_visual', '?')} "
-        f"joint steps (2 laps); a worker's RSS after importing JAX and building it: "
+        f"joint steps (2 laps); a worker's RSS after importing JAX and building it (setup): "
         f"{machine.get('rss_setup_mb', float('nan')):.0f} MB. Run time = min of {reps} calls after a warm-up; "
         "compile = `lower().compile()`; "
         "peak RSS = the configuration's own process (includes JAX start-up, building the scenario and "

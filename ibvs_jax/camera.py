@@ -303,11 +303,14 @@ def draw_measurement(key: jax.Array, n: int, dtype=None) -> MeasurementDraws:
     """
     dtype = dtype or as_float(0.0).dtype
     k1, k2, k3, k4 = jax.random.split(key, 4)
+    # Drawn in float32 whatever the simulation dtype, so a seed means the same
+    # noise realisation in float32 and float64 runs (comparable per seed).
+    f32 = jnp.float32
     return MeasurementDraws(
-        gauss=jax.random.normal(k1, (n, 2), dtype),
-        drop_u=jax.random.uniform(k2, (n,), dtype),
-        outlier_u=jax.random.uniform(k3, (n,), dtype),
-        outlier_dir=jax.random.normal(k4, (n, 2), dtype),
+        gauss=jax.random.normal(k1, (n, 2), f32).astype(dtype),
+        drop_u=jax.random.uniform(k2, (n,), f32).astype(dtype),
+        outlier_u=jax.random.uniform(k3, (n,), f32).astype(dtype),
+        outlier_dir=jax.random.normal(k4, (n, 2), f32).astype(dtype),
     )
 
 

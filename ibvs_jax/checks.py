@@ -192,7 +192,9 @@ def _check_static(sc) -> None:
     check_choice("scenario.integrator", sc.integrator, _sim.INTEGRATORS)
     check_choice("scenario.elbow", sc.elbow, ("up", "down"))
     check_choice("scenario.feed.profile", sc.feed.profile, _sim.PROFILES)
-    for name in ("quantize_encoders", "compare_delayed", "p_feedforward"):
+    for name in ("quantize_encoders", "compare_delayed", "p_feedforward", "truncated"):
+        if not hasattr(sc, name):
+            continue
         v = getattr(sc, name)
         if not isinstance(v, (bool, np.bool_)):
             raise TypeError(f"scenario.{name} must be a bool; got {v!r}.")
@@ -244,6 +246,26 @@ def _check_value(name: str, arr: np.ndarray, rule: str, unit: str) -> None:
         raise ValueError(f"{name} must be a probability in [0, 1); got {_fmt(arr)}.")
 
 
+def _sample_path_np(path, per_segment: int) -> tuple[np.ndarray, np.ndarray]:
+    """(s, points (M, 2) px) of the spline at ``per_segment`` points per segment, in numpy
+    (power basis ``r_k(t) = Σ_j coef[k, j] t^j``: no JAX dispatch or compilation)."""
+    coef = np.asarray(path.coef, dtype=np.float64)  # (N, 6, 2)
+    t = np.arange(per_segment) / per_segment
+    pts = np.einsum("sj,njd->nsd", t[:, None] ** np.arange(coef.shape[1]), coef).reshape(-1, 2)
+    s = (np.arange(coef.shape[0])[:, None] + t[None, :]).ravel()
+    return s, pts
+
+
+def _back_project_np(cam, px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    mu, u0, v0 = (float(np.asarray(x)) for x in (cam.mu, cam.u0, cam.v0))
+    R = np.asarray(cam.R_wc, dtype=np.float64)
+    t = np.asarray(cam.t_wc, dtype=np.float64)
+    ray = np.stack([(px[:, 0] - u0) / mu, (px[:, 1] - v0) / mu, np.ones(len(px))], axis=1) @ R.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = -t[2] / ray[:, 2]
+    return (t + lam[:, None] * ray)[:, :2], lam
+
+
 def check_workspace(sc, *, samples_per_segment: int = 4) -> None:
     """The desired contour must lie inside the image of the true camera and
     inside the true arm's reachable annulus ``|l1 − l2| < r < l1 + l2``.
@@ -253,21 +275,22 @@ def check_workspace(sc, *, samples_per_segment: int = 4) -> None:
     reach is a configuration error.) Sampled at ``samples_per_segment`` points
     per spline segment.
     """
-    from . import camera as _camera
-
-    n = sc.path.n_segments
-    s = jnp.asarray(np.arange(n * samples_per_segment) / samples_per_segment, dtype=sc.path.coef.dtype)
-    px = np.asarray(sc.path.point(s), dtype=np.float64)
+    s, px = _sample_path_np(sc.path, samples_per_segment)
     w, h = int(sc.camera.width), int(sc.camera.height)
     out = (px[:, 0] < 0) | (px[:, 0] > w - 1) | (px[:, 1] < 0) | (px[:, 1] > h - 1)
     if out.any():
         i = int(np.flatnonzero(out)[0])
         raise ValueError(
-            f"the desired contour leaves the field of view: path point at s = {float(s[i]):.2f} is at "
+            f"the desired contour leaves the field of view: path point at s = {s[i]:.2f} is at "
             f"({px[i, 0]:.1f}, {px[i, 1]:.1f}) px, outside the {w}×{h} image (allowed: 0 <= u <= {w - 1}, "
             f"0 <= v <= {h - 1})."
         )
-    world = np.asarray(_camera.back_project(sc.camera, jnp.asarray(px)), dtype=np.float64)
+    world, lam = _back_project_np(sc.camera, px)
+    behind = ~(lam > 0)
+    if behind.any():
+        i = int(np.flatnonzero(behind)[0])
+        raise ValueError(f"the desired contour leaves the robot plane: the ray of path point at s = {s[i]:.2f} "
+                         f"({px[i, 0]:.1f}, {px[i, 1]:.1f}) px does not hit z = 0 in front of the camera.")
     r = np.hypot(world[:, 0], world[:, 1])
     l1, l2 = (float(x) for x in np.asarray(sc.robot.l, dtype=np.float64))
     lo, hi = abs(l1 - l2), l1 + l2
@@ -275,7 +298,7 @@ def check_workspace(sc, *, samples_per_segment: int = 4) -> None:
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
         raise ValueError(
-            f"the desired contour leaves the arm's reach: path point at s = {float(s[i]):.2f} "
+            f"the desired contour leaves the arm's reach: path point at s = {s[i]:.2f} "
             f"({px[i, 0]:.1f}, {px[i, 1]:.1f}) px is at world ({world[i, 0]:.4f}, {world[i, 1]:.4f}) m, "
             f"r = {r[i]:.4f} m from the base; allowed {lo:.4f} m < r < {hi:.4f} m (links l = ({l1:g}, {l2:g}) m)."
         )

@@ -51,6 +51,12 @@ OBSERVER_INPUTS = ("command", "measured")
 PROFILES = ("scurve", "trapezoid")
 INTEGRATORS = ("euler", "rk4")
 
+#: Rematerialise the inner (joint-rate) scan in reverse mode with
+#: ``jax.checkpoint`` (SPEC §5: several times less reverse-pass memory at no
+#: cost in time). Read when ``_simulate`` is traced: set it before the first
+#: call; benchmarks turn it off to measure what it saves.
+CHECKPOINT_INNER = True
+
 
 @pytree_dataclass
 class FeedRate:
@@ -128,7 +134,8 @@ class Scenario:
       interpolator.METHODS, integrator ∈ INTEGRATORS, quantize_encoders,
       compare_delayed (compare the delayed measurement with the equally delayed
       command), p_feedforward, elbow ("up"/"down"), Tv, Tj (s), n_steps
-      (visual steps simulated), joint_substeps (dynamics substeps per joint
+      (visual steps simulated), truncated (n_steps deliberately shorter than
+      the profile), joint_substeps (dynamics substeps per joint
       step), observer_substeps, loss_w_tracking, loss_w_chatter.
     """
 
@@ -160,6 +167,7 @@ class Scenario:
     Tv: float = static_field(default=0.02)
     Tj: float = static_field(default=0.001)
     n_steps: int = static_field(default=0)
+    truncated: bool = static_field(default=False)
     joint_substeps: int = static_field(default=1)
     observer_substeps: int = static_field(default=1)
     loss_w_tracking: float = static_field(default=0.0)
@@ -250,6 +258,7 @@ def make_scenario(
     Tv: float | None = None,
     Tj: float | None = None,
     settle_s: float = 0.5,
+    n_steps: int | None = None,
     joint_substeps: int = 1,
     observer_substeps: int = 1,
     loss_w_tracking: float = 0.0,
@@ -258,8 +267,10 @@ def make_scenario(
     """Build and validate a :class:`Scenario` (every check runs here, before tracing).
 
     ``image`` (array or file path) replaces the built-in object: its contour is
-    extracted and fitted. ``n_steps`` covers the feed-rate profile plus
-    ``settle_s`` seconds at rest.
+    extracted and fitted. By default ``n_steps`` covers the feed-rate profile
+    plus ``settle_s`` seconds at rest; an explicit ``n_steps`` may be shorter
+    (a truncated run, e.g. for short-horizon gradient checks; ``truncated`` is
+    then set and the lap-2 metrics cover only what was simulated).
     """
     check_choice("controller", controller, CONTROLLERS)
     check_choice("depth_mode", depth_mode, DEPTH_MODES)
@@ -327,7 +338,12 @@ def make_scenario(
         laps=int(laps),
     )
     duration = float(_profile(feed, path).duration)
-    n_steps = int(math.ceil((duration + settle_s) / Tv)) + 1
+    full_steps = int(math.ceil((duration + settle_s) / Tv)) + 1
+    if n_steps is None:
+        n_steps = full_steps
+    elif isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
+        raise ValueError(f"n_steps must be an integer >= 1 visual steps; got {n_steps!r}.")
+    truncated = int(n_steps) * Tv < duration
 
     sc = Scenario(
         robot=robot,
@@ -357,7 +373,8 @@ def make_scenario(
         elbow=elbow,
         Tv=Tv,
         Tj=Tj,
-        n_steps=n_steps,
+        n_steps=int(n_steps),
+        truncated=bool(truncated),
         joint_substeps=int(joint_substeps),
         observer_substeps=int(observer_substeps),
         loss_w_tracking=float(loss_w_tracking),
@@ -403,10 +420,11 @@ def validate_scenario(sc: Scenario) -> Scenario:
         if arr.dtype.kind == "f" and not np.all(np.isfinite(arr) | np.isposinf(arr)):
             raise ValueError(f"scenario{jax.tree_util.keystr(kp)} must be finite; got {arr!r}.")
     duration = float(_profile(sc.feed, sc.path).duration)
-    if sc.n_steps * sc.Tv < duration:
+    if sc.n_steps * sc.Tv < duration and not sc.truncated:
         raise ValueError(
             f"n_steps = {sc.n_steps} visual steps ({sc.n_steps * sc.Tv:.2f} s) is shorter than the feed-rate profile "
-            f"({duration:.2f} s); rebuild the scenario with make_scenario(...) after changing the feed rate."
+            f"({duration:.2f} s); rebuild the scenario with make_scenario(...) after changing the feed rate, or pass n_steps=... to "
+            f"make_scenario for a deliberately truncated run."
         )
     return sc
 
@@ -565,7 +583,8 @@ def _simulate(sc: Scenario, key: jax.Array) -> Rollout:
         (js, tau_last, tau_sum, tau_peak, dtau, nsat), _ = jax.lax.scan(body, init, None, length=n_sub)
         return js, tau_last, tau_sum / n_sub, tau_peak, dtau, nsat
 
-    inner = jax.checkpoint(inner)
+    if CHECKPOINT_INNER:
+        inner = jax.checkpoint(inner)
 
     def outer(c: _Carry, xs):
         f_star, f_star_dot, f_ref, draw = xs
