@@ -68,31 +68,11 @@ def _rss_mb() -> float:
 
 
 def _set_inner_checkpoint(sim, on: bool) -> str:
-    """Switch ``jax.checkpoint`` on the inner scan; returns how it was done.
-
-    Uses ``sim.CHECKPOINT_INNER`` (read at trace time) when the library has it.
-    Otherwise, to measure the no-checkpoint case, the ``jax`` name seen by
-    ``ibvs_jax.sim`` is replaced by a proxy whose ``checkpoint`` is the
-    identity (only ``sim._simulate`` calls it; this process runs one
-    configuration and exits).
-    """
-    if hasattr(sim, "CHECKPOINT_INNER"):
-        sim.CHECKPOINT_INNER = bool(on)
-        return "sim.CHECKPOINT_INNER"
-    if on:
-        return "built-in"
-    real = sim.jax
-
-    class _JaxNoCheckpoint:
-        def __getattr__(self, name):
-            return getattr(real, name)
-
-        @staticmethod
-        def checkpoint(fun, *a, **k):
-            return fun
-
-    sim.jax = _JaxNoCheckpoint()
-    return "proxy (sim has no CHECKPOINT_INNER)"
+    """Rematerialisation on (the library default: ``jax.checkpoint`` on each
+    visual step) or off (store every residual). Read at trace time."""
+    sim.CHECKPOINT_OUTER = bool(on)
+    sim.CHECKPOINT_INNER = False
+    return "sim.CHECKPOINT_OUTER" if on else "off"
 
 
 def _log(msg: str) -> None:

@@ -441,7 +441,7 @@ def check_rollout(roll, *, names: Iterable[str] | None = None) -> None:
         x = np.asarray(getattr(roll, name))
         if name == "finite" and x.dtype == np.bool_:
             bad = ~x
-            label = "finite"
+            label = "finite"  # the state flag: False from the step whose update went non-finite
         elif x.dtype.kind in "fc":
             bad = ~np.isfinite(x)
             label = name
@@ -469,7 +469,7 @@ def check_rollout(roll, *, names: Iterable[str] | None = None) -> None:
                "the signals become non-finite from the next step.")
     else:
         msg = f"non-finite value in rollout.{label} at t = {tk:.3f} s (step {k}){where}"
-        others = [n for n in also.get(k, []) if n != label]
+        others = [n if n != "finite" else "finite (state flag)" for n in also.get(k, []) if n != label]
         if others:
             msg += f"; also non-finite at that step: {', '.join(others)}"
         msg += "."

@@ -122,7 +122,7 @@ def _evaluate(sc, roll) -> Metrics:
     lap = min(2, sc.feed.laps)
     mask = lap_mask(sc, roll, lap)
     track = _norm(roll.f - roll.f_star)
-    cont = contour_distance(sc.path, roll.f, roll.xi)
+    cont = contour_distance(jax.lax.stop_gradient(sc.path), roll.f, roll.xi)  # the contour is data
     t_mean, t_rms, t_max = _masked_stats(track, mask)
     c_mean, c_rms, c_max = _masked_stats(cont, mask)
     derr = jnp.abs(roll.z_hat - roll.z_true) / roll.z_true

@@ -274,10 +274,10 @@ def forward_kinematics(p: RobotParams, q: jax.Array) -> jax.Array:
     """
     q1, q2 = q[..., 0], q[..., 1]
     q12 = q1 + q2
-    s1, c1 = sincos(q1)
-    s12, c12 = sincos(q12)
-    x = p.l[0] * c1 + p.l[1] * c12
-    y = p.l[0] * s1 + p.l[1] * s12
+    # Visual-rate function: XLA's sin/cos (smaller programs, faster compile);
+    # the fast polynomial sincos is kept for the 1 kHz dynamics.
+    x = p.l[0] * jnp.cos(q1) + p.l[1] * jnp.cos(q12)
+    y = p.l[0] * jnp.sin(q1) + p.l[1] * jnp.sin(q12)
     return jnp.stack([x, y], axis=-1)
 
 
@@ -291,7 +291,7 @@ def jacobian(p: RobotParams, q: jax.Array) -> jax.Array:
     """
     q1, q2 = q[..., 0], q[..., 1]
     q12 = q1 + q2
-    (s1, c1), (s12, c12) = sincos(q1), sincos(q12)
+    s1, c1, s12, c12 = jnp.sin(q1), jnp.cos(q1), jnp.sin(q12), jnp.cos(q12)
     l1, l2 = p.l[0], p.l[1]
     row0 = jnp.stack([-l1 * s1 - l2 * s12, -l2 * s12], axis=-1)
     row1 = jnp.stack([l1 * c1 + l2 * c12, l2 * c12], axis=-1)

@@ -51,11 +51,15 @@ OBSERVER_INPUTS = ("command", "measured")
 PROFILES = ("scurve", "trapezoid")
 INTEGRATORS = ("euler", "rk4")
 
-#: Rematerialise the inner (joint-rate) scan in reverse mode with
-#: ``jax.checkpoint`` (SPEC §5: several times less reverse-pass memory at no
-#: cost in time). Read when ``_simulate`` is traced: set it before the first
-#: call; benchmarks turn it off to measure what it saves.
-CHECKPOINT_INNER = True
+#: Rematerialisation in reverse mode (read when ``_simulate`` is traced: set
+#: before the first call). Default: ``jax.checkpoint`` on the *outer* (visual)
+#: step, so the forward pass stores only the loop carry per visual step and
+#: the backward pass recomputes each step (its 20 joint steps included) once.
+#: Measured on the default scenario, 32 seeds (benchmarks/BENCHMARKS.md): vs
+#: checkpointing only the inner scan, gradient compile 14 s vs 29 s, run 1.5 s
+#: vs 2.3 s, XLA temp memory 45 MB vs 71 MB. Set both False to store everything.
+CHECKPOINT_OUTER = True
+CHECKPOINT_INNER = False
 
 
 @pytree_dataclass
@@ -536,6 +540,10 @@ def initial_joint_angles(sc: Scenario) -> jax.Array:
 
 
 def _simulate(sc: Scenario, key: jax.Array) -> Rollout:
+    # The desired contour is data (extracted from the image), not a parameter:
+    # no gradient flows into its ~10⁴ spline coefficients (that would be a
+    # scatter-add per spline evaluation in the reverse pass).
+    sc = sc.replace(path=jax.lax.stop_gradient(sc.path))
     dtype = sc.fixed_depth.dtype
     T = sc.n_steps
     n_sub = sc.joint_steps_per_visual
@@ -637,6 +645,8 @@ def _simulate(sc: Scenario, key: jax.Array) -> Rollout:
         return new, _pack(out, dtype)
 
     xs = (cmd.f_star, cmd.f_star_dot, f_ref_all, draws)
+    if CHECKPOINT_OUTER:
+        outer = jax.checkpoint(outer)
     _, packed = jax.lax.scan(outer, carry0, xs)
     sig = _unpack(packed, _SIGNAL_SIZES)
     return Rollout(

@@ -129,12 +129,6 @@ def _aggregate(per_seed: jax.Array, risk: str, cvar_alpha: float) -> jax.Array:
     return jnp.mean(jax.lax.top_k(per_seed, k)[0])  # CVaR_α: mean of the worst α fraction
 
 
-def _seed_scenarios(sc: Scenario, unc: Uncertainty | None, ukeys: jax.Array, n: int) -> Scenario:
-    if unc is None:
-        return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), sc)
-    return jax.vmap(_sim.perturb_scenario, in_axes=(None, None, 0))(sc, unc, ukeys)
-
-
 def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, risk: str, cvar_alpha: float,
                    devices=None):
     """Jitted ``(theta, keys, ukeys) -> (loss, (per-seed metrics))`` and its value-and-grad.
@@ -148,12 +142,16 @@ def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, 
     n_dev = mesh.devices.size
     seed_sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seed"))
 
-    def per_seed_objective(theta_b, keys, ukeys):
-        n = keys.shape[0]
-        sc_b = _seed_scenarios(sc, unc, ukeys, n)
+    def one_seed(theta_i, key, ukey):
+        # The scenario is closed over, not broadcast: only the gains (and the
+        # calibration draw) are per seed, the contour and the rest stay shared.
+        sc_i = sc if unc is None else _sim.perturb_scenario(sc, unc, ukey)
         for name in names:
-            sc_b = set_path(sc_b, name, jnp.exp(theta_b[name]).astype(get_path(sc_b, name).dtype))
-        m = jax.vmap(_batch.rollout_metrics, in_axes=(0, 0))(sc_b, keys)
+            sc_i = set_path(sc_i, name, jnp.exp(theta_i[name]).astype(get_path(sc_i, name).dtype))
+        return _batch.rollout_metrics(sc_i, key)
+
+    def per_seed_objective(theta_b, keys, ukeys):
+        m = jax.vmap(one_seed)(theta_b, keys, ukeys)
         return _aggregate(_per_seed_loss(sc, m), risk, cvar_alpha), m
 
     def value_and_grad(theta, keys, ukeys):

@@ -216,7 +216,7 @@ def test_contour_out_of_view_is_rejected(pts):
         checks.check_scenario(ij.make_scenario(path=ph_spline.fit_closed(pts + [0.0, 250.0]), feed_rate=240.0))
 
 
-# The same checks through the public API (sim/batch/metrics patches 1–5 in docs/errors.md).
+# The same checks through the public API (the sim/batch/metrics patches in docs/errors.md).
 _NEEDS = "needs patch {} (see docs/errors.md)"
 
 
@@ -237,8 +237,8 @@ def test_make_scenario_rejects_out_of_view_path_and_huge_horizon(pts):
         ij.make_scenario(e_int_limit=-INF)
 
 
-@pytest.mark.xfail(reason=_NEEDS.format("sim-1: make_scenario(image=...) calls check_in_workspace wrongly"), strict=False)
 def test_make_scenario_from_image():
+    # (was broken: make_scenario passed the robot to check_in_workspace, which did not take it)
     im = contour.default_image()
     sc_img = ij.make_scenario(image=im, feed_rate=240.0)
     assert sc_img.path.n_segments > 100

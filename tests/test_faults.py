@@ -189,17 +189,22 @@ def test_elbow_singularity_no_nan(base):
 # ----------------------------------------------------------------------------- checked mode, NaN forced
 
 
-def test_nan_inside_the_loop_is_located(base):
-    # A NaN outlier size, smuggled past validation: the first outlier turns the
-    # measurement into NaN, and everything downstream follows.
+@pytest.fixture(scope="module")
+def nan_run(base):
+    """A NaN outlier size, smuggled past validation: the first outlier turns the
+    measurement into NaN, and everything downstream follows."""
     # (as_float: a weakly typed jnp.asarray(nan) would retrace the loop)
     noise = ij.make_noise(outlier_prob=0.05).replace(outlier_px=as_float(np.nan))
     bad = base.replace(noise=noise)
+    return bad, sim._simulate_jit(bad, KEYS[0])  # bypasses validation
+
+
+def test_nan_inside_the_loop_is_located(base, nan_run):
+    bad, roll = nan_run
     with pytest.raises(ValueError, match=r"noise\.outlier_px.*finite"):
         ij.simulate(bad, KEYS[0])  # the public entry point refuses it
     with pytest.raises(ValueError, match=r"noise\.outlier_px.*finite"):
         checks.simulate_checked(bad, KEYS[0])
-    roll = sim._simulate_jit(bad, KEYS[0])  # bypass validation
     d = cam_.draw_measurement(KEYS[0], bad.n_steps, roll.t.dtype)
     k0 = int(np.flatnonzero(np.asarray(d.outlier_u) < 0.05)[0])
     k = k0 + bad.noise.delay_steps  # the measurement reaches the controller one step later
@@ -213,6 +218,15 @@ def test_nan_inside_the_loop_is_located(base):
     assert not bool(m.all_finite)
     with pytest.raises(checks.NonFiniteError, match=r"Metrics\.\w+"):
         checks.check_metrics(m)
+
+
+@pytest.mark.xfail(reason="needs patch metrics-2 (see docs/errors.md): NaN distances are mapped to 0 px", strict=False)
+def test_diverged_run_does_not_score_zero_error(base, nan_run):
+    # The double-where guards in metrics map NaN distances to 0: a diverged run
+    # would report a perfect 0.0 px tracking and contour error.
+    m = ij.evaluate(base, nan_run[1])
+    for name in ("tracking_mean", "tracking_rms", "tracking_max", "contour_mean", "contour_rms", "contour_max"):
+        assert np.isnan(float(getattr(m, name))), (name, float(getattr(m, name)))
 
 
 # ----------------------------------------------------------------------------- chunking and devices
