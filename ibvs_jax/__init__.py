@@ -18,8 +18,18 @@ Components are importable on their own: ``ibvs_jax.contour``,
 __version__ = "0.1.0"
 
 from . import camera, contour, controllers, feedrate, interpolator, metrics, observer, ph_spline, robot  # noqa: F401
+from . import checks  # noqa: F401
 from .batch import loss, monte_carlo, seed_keys, sharded_value_and_grad  # noqa: F401
 from .camera import CameraParams, NoiseParams, make_camera, make_noise  # noqa: F401
+from .checks import (  # noqa: F401
+    NonFiniteError,
+    check_metrics,
+    check_rollout,
+    check_scenario,
+    evaluate_checked,
+    monte_carlo_checked,
+    simulate_checked,
+)
 from .controllers import CONTROLLERS, PIGains, SMCGains, make_pi_gains, make_smc_gains  # noqa: F401
 from .metrics import Metrics, evaluate  # noqa: F401
 from .observer import ObserverGains, make_observer_gains  # noqa: F401

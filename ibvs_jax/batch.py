@@ -16,6 +16,7 @@ The ``ibvs-jax`` CLI does this for you (``--devices``, default: all cores).
 from __future__ import annotations
 
 import os
+import zipfile
 from typing import Callable
 
 import jax
@@ -24,6 +25,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from . import _io
+from . import checks as _checks
 from . import metrics as _metrics
 from . import sim as _sim
 from .metrics import Metrics
@@ -130,8 +132,8 @@ def _load_chunk(path, tag, result_type):
             if str(z["_tag"]) != tag:
                 return None
             return result_type(**{f: z[f] for f in result_type._fields})
-    except (OSError, KeyError, ValueError):
-        return None  # unreadable chunk: recompute it
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
+        return None  # unreadable chunk (truncated, empty, foreign): recompute it
 
 
 def monte_carlo(
@@ -163,6 +165,8 @@ def monte_carlo(
     _sim.validate_scenario(sc)
     if keys is None:
         keys = seed_keys(seed, _check_count("n_seeds", n_seeds))
+    else:
+        _checks.check_keys(keys)
     return map_seeds(
         _batched, sc, keys, chunk_size=chunk_size, devices=devices, progress=progress, desc="monte carlo",
         checkpoint_dir=checkpoint_dir,
@@ -198,6 +202,7 @@ def loss(sc: Scenario, keys: jax.Array) -> jax.Array:
     not joint steps).
     """
     _sim.validate_scenario(sc)
+    _checks.check_keys(keys)
     return _loss_jit(sc, keys)
 
 

@@ -35,7 +35,6 @@ import math
 from typing import Any, Iterable
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from ._pytree import check_choice
@@ -99,8 +98,8 @@ def check_key(key: Any, name: str = "key") -> Any:
         raise TypeError(f"{hint} (or a uint32 array of shape (2,) from jax.random.PRNGKey); got dtype {dt}.")
     shape = tuple(np.shape(key))
     if shape != (2,):
-        raise ValueError(f"{hint} (a raw uint32 key has shape (2,)); got shape {shape}"
-                         + (" — a batch of keys: use monte_carlo(sc, keys=...) or jax.vmap." if len(shape) == 2 else "."))
+        tail = " — a batch of keys: use monte_carlo(sc, keys=...) or jax.vmap." if len(shape) == 2 else "."
+        raise ValueError(f"{hint} (a raw uint32 key has shape (2,)); got shape {shape}{tail}")
     return key
 
 

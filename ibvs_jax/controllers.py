@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from . import camera as _camera
-from ._pytree import as_float, check_finite, check_positive, pytree_dataclass
+from ._pytree import as_float, check_nonnegative, check_positive, pytree_dataclass
 
 CONTROLLERS = ("p", "pi", "smc_sign", "smc_tanh")
 
@@ -73,11 +73,7 @@ def make_pi_gains(Kp=(23.0, 23.0), Ki=(120.0, 120.0)) -> PIGains:
     isolates the one thing SMC adds — the bounded (saturating) switching term.
     """
     kp = check_positive("pi.Kp", Kp, "1/s", shape=(2,))
-    ki = check_finite("pi.Ki", Ki)
-    if ki.shape != (2,):
-        ki = check_positive("pi.Ki", Ki, "1/s²", shape=(2,))
-    if (ki < 0).any():
-        raise ValueError(f"pi.Ki must be >= 0 1/s²; got {Ki!r}.")
+    ki = check_nonnegative("pi.Ki", Ki, "1/s²", shape=(2,))
     return PIGains(Kp=as_float(kp), Ki=as_float(ki))
 
 

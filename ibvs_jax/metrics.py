@@ -94,14 +94,15 @@ def contour_distance(spline: PHSpline, f: jax.Array, s0: jax.Array) -> jax.Array
     diff = f - spline.point(s)
     d2 = jnp.sum(diff * diff, -1)
     safe = d2 > 0
-    return jnp.where(safe, jnp.sqrt(jnp.where(safe, d2, 1.0)), 0.0)
+    # NaN stays NaN (a diverged run must not score 0 px); the inner where keeps the gradient finite at 0.
+    return jnp.where(safe, jnp.sqrt(jnp.where(safe, d2, 1.0)), jnp.where(jnp.isnan(d2), d2, 0.0))
 
 
 def _masked_stats(x, mask):
     n = jnp.maximum(mask.sum(), 1)
     mean = jnp.sum(jnp.where(mask, x, 0.0)) / n
     ms = jnp.sum(jnp.where(mask, x * x, 0.0)) / n
-    rms = jnp.where(ms > 0, jnp.sqrt(jnp.where(ms > 0, ms, 1.0)), 0.0)
+    rms = jnp.where(ms > 0, jnp.sqrt(jnp.where(ms > 0, ms, 1.0)), jnp.where(jnp.isnan(ms), ms, 0.0))
     mx = jnp.max(jnp.where(mask, x, -jnp.inf))
     return mean, rms, jnp.where(mask.any(), mx, 0.0)
 
@@ -115,7 +116,7 @@ def lap_mask(sc, roll, lap: int = 2) -> jax.Array:
 def _norm(v):
     n2 = jnp.sum(v * v, -1)
     ok = n2 > 0
-    return jnp.where(ok, jnp.sqrt(jnp.where(ok, n2, 1.0)), 0.0)
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, n2, 1.0)), jnp.where(jnp.isnan(n2), n2, 0.0))
 
 
 def _evaluate(sc, roll) -> Metrics:
@@ -146,5 +147,12 @@ evaluate_jit = jax.jit(_evaluate)
 
 
 def evaluate(sc, roll) -> Metrics:
-    """Lap-2 :class:`Metrics` of one rollout (jitted)."""
+    """Lap-2 :class:`Metrics` of one rollout (jitted).
+
+    Raises:
+      TypeError / ValueError: ``roll`` is not a Rollout of ``sc`` (wrong length).
+    """
+    from . import checks as _checks  # late import: checks imports sim
+
+    _checks.check_rollout_matches(sc, roll)
     return evaluate_jit(sc, roll)

@@ -363,7 +363,7 @@ def make_scenario(
         feed=feed,
         path=path,
         init_offset_px=as_float(_check_shape("init_offset_px", check_finite("init_offset_px", init_offset_px), (2,))),
-        e_int_limit=as_float(check_positive("e_int_limit", e_int_limit, "px·s") if not math.isinf(e_int_limit) else math.inf),
+        e_int_limit=as_float(math.inf if e_int_limit == math.inf else check_positive("e_int_limit", e_int_limit, "px·s")),
         dls_w0=as_float(check_positive("dls_w0", dls_w0, "m²")),
         dls_lambda=as_float(check_nonnegative("dls_lambda", dls_lambda, "m")),
         controller=controller,
@@ -385,7 +385,7 @@ def make_scenario(
         loss_w_chatter=float(loss_w_chatter),
     )
     _check_start_reachable(sc)
-    return sc
+    return validate_scenario(sc)
 
 
 def _check_shape(name, arr, shape):
@@ -410,6 +410,9 @@ def validate_scenario(sc: Scenario) -> Scenario:
     choices, concrete leaves finite, ``n_steps`` long enough. Returns ``sc``."""
     if not isinstance(sc, Scenario):
         raise TypeError(f"expected a Scenario; got {type(sc).__name__}.")
+    from . import checks as _checks  # late import: checks imports this module
+
+    _checks.check_scenario(sc)  # signs, ranges, shapes, dtypes, horizon, contour in view and reach
     check_choice("controller", sc.controller, CONTROLLERS)
     check_choice("depth_mode", sc.depth_mode, DEPTH_MODES)
     check_choice("observer_input", sc.observer_input, OBSERVER_INPUTS)
@@ -691,6 +694,9 @@ def simulate(sc: Scenario, key: jax.Array) -> Rollout:
       :class:`Rollout` with leading axis T = ``sc.n_steps``.
     """
     validate_scenario(sc)
+    from . import checks as _checks
+
+    _checks.check_key(key)
     return _simulate_jit(sc, key)
 
 

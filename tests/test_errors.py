@@ -5,8 +5,7 @@ One table of library calls, one of CLI invocations (in-process ``cli.main``
 for the cheap argparse and path checks; a few real subprocesses for the
 end-to-end contract: exit status 2, exactly one line on stderr, no
 traceback), the boundary checks of :mod:`ibvs_jax.checks`, and the checked
-mode on hand-built rollouts. Cases marked ``xfail`` need a proposed patch to a
-module this file does not own (see docs/errors.md); they pass once it is in.
+mode on hand-built rollouts.
 """
 
 import math
@@ -70,25 +69,36 @@ def _text_file(tmp):
 
 LIB_CASES = [
     # arm
-    ("robot-mass-negative", lambda s, p, d: ij.make_robot(m=(2.0, -1.0)), ValueError, r"robot\.m must be > 0 kg; got \(2\.0, -1\.0\)"),
-    ("robot-length-nan", lambda s, p, d: ij.make_robot(l=(0.3, NAN)), ValueError, r"robot\.l must be finite; got \(0\.3, nan\)"),
-    ("robot-length-shape", lambda s, p, d: ij.make_robot(l=(0.3, 0.2, 0.1)), ValueError, r"robot\.l must have shape \(2,\); got shape \(3,\)"),
+    ("robot-mass-negative", lambda s, p, d: ij.make_robot(m=(2.0, -1.0)),
+     ValueError, r"robot\.m must be > 0 kg; got \(2\.0, -1\.0\)"),
+    ("robot-length-nan", lambda s, p, d: ij.make_robot(l=(0.3, NAN)),
+     ValueError, r"robot\.l must be finite; got \(0\.3, nan\)"),
+    ("robot-length-shape", lambda s, p, d: ij.make_robot(l=(0.3, 0.2, 0.1)),
+     ValueError, r"robot\.l must have shape \(2,\); got shape \(3,\)"),
     ("robot-tau-max-zero", lambda s, p, d: ij.make_robot(tau_max=0.0), ValueError, r"robot\.tau_max must be > 0 N·m"),
     ("robot-friction-negative", lambda s, p, d: ij.make_robot(B=-1e-4), ValueError, r"robot\.B must be >= 0"),
-    ("robot-unknown-field", lambda s, p, d: ij.make_robot(mass=1.0), ValueError, r"unknown field\(s\) \['mass'\]; allowed"),
-    ("robot-ppr-float", lambda s, p, d: ij.make_robot(encoder_ppr=2.5), TypeError, r"robot\.encoder_ppr must be an int"),
+    ("robot-unknown-field", lambda s, p, d: ij.make_robot(mass=1.0),
+     ValueError, r"unknown field\(s\) \['mass'\]; allowed"),
+    ("robot-ppr-float", lambda s, p, d: ij.make_robot(encoder_ppr=2.5),
+     TypeError, r"robot\.encoder_ppr must be an int"),
     ("robot-length-str", lambda s, p, d: ij.make_robot(l="long"), TypeError, r"robot\.l must be numeric; got 'long'"),
     # camera and noise
     ("camera-focal-zero", lambda s, p, d: ij.make_camera(mu=0.0), ValueError, r"camera\.mu must be > 0 px; got 0\.0"),
     ("camera-focal-inf", lambda s, p, d: ij.make_camera(mu=INF), ValueError, r"camera\.mu must be finite; got inf"),
-    ("camera-not-rotation", lambda s, p, d: ij.make_camera(R_wc=np.ones((3, 3))), ValueError, r"camera\.R_wc must be a rotation matrix"),
-    ("camera-too-small", lambda s, p, d: ij.make_camera(width=8), ValueError, r"camera\.width must be an integer >= 16 px; got 8"),
-    ("noise-drop-prob-1", lambda s, p, d: ij.make_noise(drop_prob=1.0), ValueError, r"noise\.drop_prob must be in \[0, 1\); got 1\.0"),
-    ("noise-sigma-negative", lambda s, p, d: ij.make_noise(sigma_px=-0.5), ValueError, r"noise\.sigma_px must be >= 0 px"),
-    ("noise-delay-negative", lambda s, p, d: ij.make_noise(delay_steps=-1), ValueError, r"noise\.delay_steps must be an integer in \[0, 50\]"),
+    ("camera-not-rotation", lambda s, p, d: ij.make_camera(R_wc=np.ones((3, 3))),
+     ValueError, r"camera\.R_wc must be a rotation matrix"),
+    ("camera-too-small", lambda s, p, d: ij.make_camera(width=8),
+     ValueError, r"camera\.width must be an integer >= 16 px; got 8"),
+    ("noise-drop-prob-1", lambda s, p, d: ij.make_noise(drop_prob=1.0),
+     ValueError, r"noise\.drop_prob must be in \[0, 1\); got 1\.0"),
+    ("noise-sigma-negative", lambda s, p, d: ij.make_noise(sigma_px=-0.5),
+     ValueError, r"noise\.sigma_px must be >= 0 px"),
+    ("noise-delay-negative", lambda s, p, d: ij.make_noise(delay_steps=-1),
+     ValueError, r"noise\.delay_steps must be an integer in \[0, 50\]"),
     # gains
     ("smc-k-negative", lambda s, p, d: ij.make_smc_gains(k=-1.0), ValueError, r"smc\.k must be > 0 1/s; got -1\.0"),
-    ("smc-Ks-shape", lambda s, p, d: ij.make_smc_gains(Ks=(1.0, 2.0, 3.0)), ValueError, r"smc\.Ks must have shape \(2,\)"),
+    ("smc-Ks-shape", lambda s, p, d: ij.make_smc_gains(Ks=(1.0, 2.0, 3.0)),
+     ValueError, r"smc\.Ks must have shape \(2,\)"),
     ("pi-Kp-zero", lambda s, p, d: ij.make_pi_gains(Kp=0.0), ValueError, r"pi\.Kp must be > 0 1/s"),
     ("observer-k3-zero", lambda s, p, d: ij.make_observer_gains(k3=0.0), ValueError, r"observer\.k3 must be > 0"),
     # scenario
@@ -100,17 +110,23 @@ LIB_CASES = [
      r"interp_method must be one of 'taylor1', 'taylor2', 'rk4', 'exact'; got 'rk5'"),
     ("scenario-rates", lambda s, p, d: ij.make_scenario(Tv=0.02, Tj=0.003), ValueError,
      r"Tv must be an integer multiple of Tj; got Tv=0\.02 s, Tj=0\.003 s"),
-    ("scenario-feed-zero", lambda s, p, d: ij.make_scenario(feed_rate=0.0), ValueError, r"feed_rate must be > 0 px/s; got 0\.0"),
-    ("scenario-acc-nan", lambda s, p, d: ij.make_scenario(feed_acc=NAN), ValueError, r"feed_acc must be finite; got nan"),
-    ("scenario-laps-zero", lambda s, p, d: ij.make_scenario(laps=0), ValueError, r"laps must be an integer in \[1, 20\]; got 0"),
-    ("scenario-p-gain", lambda s, p, d: ij.make_scenario(p_gain=-4.0), ValueError, r"p_gain must be > 0 1/s; got -4\.0"),
+    ("scenario-feed-zero", lambda s, p, d: ij.make_scenario(feed_rate=0.0),
+     ValueError, r"feed_rate must be > 0 px/s; got 0\.0"),
+    ("scenario-acc-nan", lambda s, p, d: ij.make_scenario(feed_acc=NAN),
+     ValueError, r"feed_acc must be finite; got nan"),
+    ("scenario-laps-zero", lambda s, p, d: ij.make_scenario(laps=0),
+     ValueError, r"laps must be an integer in \[1, 20\]; got 0"),
+    ("scenario-p-gain", lambda s, p, d: ij.make_scenario(p_gain=-4.0),
+     ValueError, r"p_gain must be > 0 1/s; got -4\.0"),
     ("scenario-offset-shape", lambda s, p, d: ij.make_scenario(init_offset_px=(1.0, 2.0, 3.0)), ValueError,
      r"init_offset_px must have shape \(2,\); got shape \(3,\)"),
     ("scenario-start-unreachable", lambda s, p, d: ij.make_scenario(init_offset_px=(0.0, 3000.0)), ValueError,
      r"start point .* is outside the arm's reach"),
-    ("scenario-robot-type", lambda s, p, d: ij.make_scenario(robot="arm"), TypeError, r"robot must be a RobotParams; got str"),
+    ("scenario-robot-type", lambda s, p, d: ij.make_scenario(robot="arm"),
+     TypeError, r"robot must be a RobotParams; got str"),
     # simulate / monte_carlo / loss / tune
-    ("simulate-not-scenario", lambda s, p, d: ij.simulate({"controller": "p"}, jax.random.key(0)), TypeError, r"Scenario"),
+    ("simulate-not-scenario", lambda s, p, d: ij.simulate({"controller": "p"}, jax.random.key(0)),
+     TypeError, r"Scenario"),
     ("simulate-bad-static", lambda s, p, d: ij.simulate(s.replace(controller="pid"), jax.random.key(0)), ValueError,
      r"controller must be one of .*got 'pid'"),
     ("simulate-nan-leaf", lambda s, p, d: ij.simulate(s.replace(smc=s.smc.replace(k=as_float(NAN))), jax.random.key(0)),
@@ -118,37 +134,50 @@ LIB_CASES = [
     ("simulate-key-int", lambda s, p, d: ij.simulate(s, 0), TypeError, r"PRNG key"),
     ("simulate-too-short", lambda s, p, d: ij.simulate(s.replace(n_steps=10), jax.random.key(0)), ValueError,
      r"n_steps = 10 visual steps .* is shorter than the feed-rate profile"),
-    ("mc-seeds-zero", lambda s, p, d: ij.monte_carlo(s, n_seeds=0), ValueError, r"n_seeds must be an integer >= 1; got 0"),
+    ("mc-seeds-zero", lambda s, p, d: ij.monte_carlo(s, n_seeds=0),
+     ValueError, r"n_seeds must be an integer >= 1; got 0"),
     ("mc-chunk-zero", lambda s, p, d: ij.monte_carlo(s, n_seeds=2, chunk_size=0), ValueError,
      r"chunk_size must be an integer >= 1; got 0"),
-    ("mc-seed-float", lambda s, p, d: ij.monte_carlo(s, n_seeds=2, seed=1.5), TypeError, r"seed must be an integer; got 1\.5"),
+    ("mc-seed-float", lambda s, p, d: ij.monte_carlo(s, n_seeds=2, seed=1.5),
+     TypeError, r"seed must be an integer; got 1\.5"),
     ("loss-bad-scenario", lambda s, p, d: ij.loss(s.replace(depth_mode="sonar"), ij.seed_keys(0, 2)), ValueError,
      r"depth_mode must be one of"),
     ("tune-steps-zero", lambda s, p, d: tune_mod.tune(s, steps=0), ValueError, r"steps must be an integer >= 1; got 0"),
-    ("tune-seeds-zero", lambda s, p, d: tune_mod.tune(s, steps=1, n_seeds=0), ValueError, r"n_seeds must be an integer >= 1; got 0"),
+    ("tune-seeds-zero", lambda s, p, d: tune_mod.tune(s, steps=1, n_seeds=0),
+     ValueError, r"n_seeds must be an integer >= 1; got 0"),
     ("tune-unknown-gain", lambda s, p, d: tune_mod.tune(s, steps=1, gains=["smc.zz"]), ValueError,
      r"unknown gain name\(s\) \['smc\.zz'\]; valid: smc\.k, smc\.Ks"),
-    ("tune-lr-negative", lambda s, p, d: tune_mod.tune(s, steps=1, lr=-0.1), ValueError, r"lr \(learning rate\) must be a finite number > 0"),
+    ("tune-lr-negative", lambda s, p, d: tune_mod.tune(s, steps=1, lr=-0.1),
+     ValueError, r"lr \(learning rate\) must be a finite number > 0"),
     # spline and feed rate
     ("spline-too-few", lambda s, p, d: ph_spline.fit_closed([[0, 0], [1, 0], [0, 1]]), ValueError,
      r"N >= 4 points for a closed spline; got N = 3"),
     ("spline-repeated", lambda s, p, d: ph_spline.fit_closed([[0, 0], [1, 0], [1, 0], [1, 1], [0, 1]]), ValueError,
      r"must not repeat consecutively.*points\[1\] == points\[2\]"),
-    ("spline-shape", lambda s, p, d: ph_spline.fit_closed(np.zeros((10, 3))), ValueError, r"shape \(N, 2\).*got shape \(10, 3\)"),
-    ("spline-nan", lambda s, p, d: ph_spline.fit_closed([[0, 0], [1, 0], [1, NAN], [0, 1]]), ValueError, r"points must be finite"),
-    ("spline-strings", lambda s, p, d: ph_spline.fit_closed("square"), TypeError, r"points must be a numeric \(N, 2\) array"),
-    ("feed-v-zero", lambda s, p, d: feedrate.trapezoid(100.0, 0.0, 300.0), ValueError, r"feedrate v must be > 0 px/s; got 0\.0"),
+    ("spline-shape", lambda s, p, d: ph_spline.fit_closed(np.zeros((10, 3))),
+     ValueError, r"shape \(N, 2\).*got shape \(10, 3\)"),
+    ("spline-nan", lambda s, p, d: ph_spline.fit_closed([[0, 0], [1, 0], [1, NAN], [0, 1]]),
+     ValueError, r"points must be finite"),
+    ("spline-strings", lambda s, p, d: ph_spline.fit_closed("square"),
+     TypeError, r"points must be a numeric \(N, 2\) array"),
+    ("feed-v-zero", lambda s, p, d: feedrate.trapezoid(100.0, 0.0, 300.0),
+     ValueError, r"feedrate v must be > 0 px/s; got 0\.0"),
     ("feed-j-nan", lambda s, p, d: feedrate.scurve(100.0, 60.0, 300.0, NAN), ValueError, r"feedrate j must be finite"),
-    ("feed-v-str", lambda s, p, d: feedrate.trapezoid(100.0, "60", 300.0), TypeError, r"feedrate v must be a real number in px/s"),
+    ("feed-v-str", lambda s, p, d: feedrate.trapezoid(100.0, "60", 300.0),
+     TypeError, r"feedrate v must be a real number in px/s"),
     # images and contours
     ("image-empty", lambda s, p, d: contour.from_image(np.zeros((0, 0), np.uint8)), ValueError, r"image is empty"),
-    ("image-blank", lambda s, p, d: contour.from_image(np.full((64, 64), 7, np.uint8)), ValueError, r"image is blank \(all pixels 7\)"),
+    ("image-blank", lambda s, p, d: contour.from_image(np.full((64, 64), 7, np.uint8)),
+     ValueError, r"image is blank \(all pixels 7\)"),
     ("image-1d", lambda s, p, d: contour.from_image(np.zeros(100, np.uint8)), ValueError,
      r"image must be H×W \(grayscale\) or H×W×3 \(BGR\); got shape \(100,\)"),
     ("image-border", lambda s, p, d: contour.from_image(_img_border()), ValueError, r"object touches the image border"),
-    ("image-too-small", lambda s, p, d: contour.from_image(_img_tiny()), ValueError, r"contour too short: \d+ pixels < min_points=32"),
-    ("image-missing", lambda s, p, d: contour.from_image(os.path.join(d, "nope.png")), ValueError, r"cannot read image file .*nope\.png"),
-    ("image-unreadable", lambda s, p, d: contour.from_image(_text_file(d)), ValueError, r"cannot read image file .*not_an_image\.png"),
+    ("image-too-small", lambda s, p, d: contour.from_image(_img_tiny()),
+     ValueError, r"contour too short: \d+ pixels < min_points=32"),
+    ("image-missing", lambda s, p, d: contour.from_image(os.path.join(d, "nope.png")),
+     ValueError, r"cannot read image file .*nope\.png"),
+    ("image-unreadable", lambda s, p, d: contour.from_image(_text_file(d)),
+     ValueError, r"cannot read image file .*not_an_image\.png"),
     ("contour-out-of-view", lambda s, p, d: contour.check_in_workspace(p + [0.0, 250.0], s.camera), ValueError,
      r"contour leaves the field of view: point \d+ at"),
     ("contour-out-of-reach", lambda s, p, d: contour.check_in_workspace(p, s.camera, reach_max=0.30), ValueError,
@@ -170,23 +199,33 @@ def _rep(sc, path, value):
 
 
 SCENARIO_CASES = [
-    ("gain-negative", lambda s: _rep(s, "p_gain", as_float(-1.0)), ValueError, r"scenario\.p_gain must be > 0 1/s; got -1\.0"),
-    ("gain-shape", lambda s: _rep(s, "smc.Ks", as_float(np.ones(3))), ValueError, r"scenario\.smc\.Ks must have shape \(2,\); got shape \(3,\)"),
-    ("gain-int-dtype", lambda s: _rep(s, "smc.k", jnp.asarray(8)), TypeError, r"scenario\.smc\.k must be a floating-point array.*int"),
-    ("gain-str", lambda s: _rep(s, "p_gain", "4"), TypeError, r"scenario\.p_gain must be a floating-point number or array; got str"),
+    ("gain-negative", lambda s: _rep(s, "p_gain", as_float(-1.0)),
+     ValueError, r"scenario\.p_gain must be > 0 1/s; got -1\.0"),
+    ("gain-shape", lambda s: _rep(s, "smc.Ks", as_float(np.ones(3))),
+     ValueError, r"scenario\.smc\.Ks must have shape \(2,\); got shape \(3,\)"),
+    ("gain-int-dtype", lambda s: _rep(s, "smc.k", jnp.asarray(8)),
+     TypeError, r"scenario\.smc\.k must be a floating-point array.*int"),
+    ("gain-str", lambda s: _rep(s, "p_gain", "4"),
+     TypeError, r"scenario\.p_gain must be a floating-point number or array; got str"),
     ("mixed-dtypes", lambda s: _rep(s, "observer.k1", jnp.asarray(10.0, jnp.float32)), TypeError,
      r"scenario\.observer\.k1 has dtype float32 but scenario\.robot\.l has float64"),
-    ("mass-zero", lambda s: s.replace(robot=s.robot.replace(m=as_float([2.0, 0.0]))), ValueError, r"scenario\.robot\.m must be > 0 kg"),
+    ("mass-zero", lambda s: s.replace(robot=s.robot.replace(m=as_float([2.0, 0.0]))),
+     ValueError, r"scenario\.robot\.m must be > 0 kg"),
     ("torque-limit-zero", lambda s: s.replace(robot=s.robot.replace(tau_max=as_float([0.0, 1.0]))), ValueError,
      r"scenario\.robot\.tau_max must be > 0 N·m \(\+inf allowed\)"),
-    ("focal-zero", lambda s: s.replace(camera=s.camera.replace(mu=as_float(0.0))), ValueError, r"scenario\.camera\.mu must be > 0 px"),
+    ("focal-zero", lambda s: s.replace(camera=s.camera.replace(mu=as_float(0.0))),
+     ValueError, r"scenario\.camera\.mu must be > 0 px"),
     ("prob-above-1", lambda s: s.replace(noise=s.noise.replace(drop_prob=as_float(1.5))), ValueError,
      r"scenario\.noise\.drop_prob must be a probability in \[0, 1\); got 1\.5"),
-    ("depth-inf", lambda s: s.replace(fixed_depth=as_float(INF)), ValueError, r"scenario\.fixed_depth must be finite; got inf"),
+    ("depth-inf", lambda s: s.replace(fixed_depth=as_float(INF)),
+     ValueError, r"scenario\.fixed_depth must be finite; got inf"),
     ("rates", lambda s: s.replace(Tj=0.0015), ValueError, r"scenario\.Tv must be an integer multiple of scenario\.Tj"),
-    ("horizon-huge", lambda s: s.replace(n_steps=10**9), ValueError, r"scenario\.n_steps = 1000000000 visual steps .* exceeds the limit"),
-    ("steps-zero", lambda s: s.replace(n_steps=0), ValueError, r"scenario\.n_steps must be an integer >= 1 visual steps; got 0"),
-    ("integrator", lambda s: s.replace(integrator="leapfrog"), ValueError, r"scenario\.integrator must be one of 'euler', 'rk4'; got 'leapfrog'"),
+    ("horizon-huge", lambda s: s.replace(n_steps=10**9),
+     ValueError, r"scenario\.n_steps = 1000000000 visual steps .* exceeds the limit"),
+    ("steps-zero", lambda s: s.replace(n_steps=0),
+     ValueError, r"scenario\.n_steps must be an integer >= 1 visual steps; got 0"),
+    ("integrator", lambda s: s.replace(integrator="leapfrog"),
+     ValueError, r"scenario\.integrator must be one of 'euler', 'rk4'; got 'leapfrog'"),
     ("contour-out-of-reach", lambda s: s.replace(robot=ij.make_robot(l=(0.25, 0.15))), ValueError,
      r"desired contour leaves the arm's reach: .* allowed 0\.1000 m < r < 0\.4000 m"),
     ("not-a-scenario", lambda s: s.robot, TypeError, r"expected an ibvs_jax Scenario .*got RobotParams"),
@@ -217,17 +256,14 @@ def test_contour_out_of_view_is_rejected(pts):
 
 
 # The same checks through the public API (the sim/batch/metrics patches in docs/errors.md).
-_NEEDS = "needs patch {} (see docs/errors.md)"
 
 
-@pytest.mark.xfail(reason=_NEEDS.format("sim-2: validate_scenario calls checks.check_scenario"), strict=False)
 @pytest.mark.parametrize("cid,make,exc,match", SCENARIO_CASES[:10], ids=[c[0] for c in SCENARIO_CASES[:10]])
 def test_validate_scenario_applies_the_checks(sc, cid, make, exc, match):
     with pytest.raises(exc, match=match):
         sim.validate_scenario(make(sc))
 
 
-@pytest.mark.xfail(reason=_NEEDS.format("sim-2/sim-3"), strict=False)
 def test_make_scenario_rejects_out_of_view_path_and_huge_horizon(pts):
     with pytest.raises(ValueError, match=r"field of view"):
         ij.make_scenario(path=ph_spline.fit_closed(pts + [0.0, 250.0]))
@@ -248,7 +284,6 @@ def test_make_scenario_from_image():
         ij.make_scenario(image=bad)
 
 
-@pytest.mark.xfail(reason=_NEEDS.format("batch-2/sim-4/metrics-1: key and rollout checks"), strict=False)
 def test_public_api_checks_keys_and_rollouts(sc):
     with pytest.raises(ValueError, match=r"keys must be a batch of PRNG keys"):
         ij.loss(sc, jax.random.key(0))
@@ -261,10 +296,12 @@ def test_public_api_checks_keys_and_rollouts(sc):
 
 
 KEY_CASES = [
-    ("int", lambda: checks.check_key(0), TypeError, r"key must be a single PRNG key, e\.g\. jax\.random\.key\(0\); got int 0"),
+    ("int", lambda: checks.check_key(0),
+     TypeError, r"key must be a single PRNG key, e\.g\. jax\.random\.key\(0\); got int 0"),
     ("batch", lambda: checks.check_key(ij.seed_keys(0, 3)), ValueError, r"got a batch of keys of shape \(3,\)"),
     ("float", lambda: checks.check_key(np.zeros(2)), TypeError, r"got dtype float64"),
-    ("raw-batch", lambda: checks.check_key(jax.random.split(jax.random.PRNGKey(0), 3)), ValueError, r"raw uint32 key has shape \(2,\)"),
+    ("raw-batch", lambda: checks.check_key(jax.random.split(jax.random.PRNGKey(0), 3)),
+     ValueError, r"raw uint32 key has shape \(2,\)"),
     ("keys-single", lambda: checks.check_keys(jax.random.key(0)), ValueError, r"wrap it as keys\[None\]"),
     ("keys-empty", lambda: checks.check_keys(ij.seed_keys(0, 1)[:0]), ValueError, r"empty batch \(n = 0\)"),
 ]
@@ -371,8 +408,10 @@ def _main(argv, capsys):
 
 
 CLI_CASES = [
-    ("controller", ["simulate", "--controller", "pid"], r"argument --controller: invalid choice: 'pid' \(choose from 'p', 'pi', 'smc_sign', 'smc_tanh'\)"),
-    ("depth", ["montecarlo", "--depth", "stereo"], r"argument --depth: invalid choice: 'stereo' \(choose from 'fixed', 'observer'\)"),
+    ("controller", ["simulate", "--controller", "pid"],
+     r"argument --controller: invalid choice: 'pid' \(choose from 'p', 'pi', 'smc_sign', 'smc_tanh'\)"),
+    ("depth", ["montecarlo", "--depth", "stereo"],
+     r"argument --depth: invalid choice: 'stereo' \(choose from 'fixed', 'observer'\)"),
     ("feed-negative", ["simulate", "--feed-rate", "-5"], r"--feed-rate must be a finite number > 0; got '-5'"),
     ("feed-nan", ["simulate", "--feed-rate", "nan"], r"--feed-rate must be a finite number > 0; got 'nan'"),
     ("feed-word", ["simulate", "--feed-rate", "fast"], r"--feed-rate must be a number; got 'fast'"),
@@ -390,7 +429,8 @@ CLI_CASES = [
     ("resume-without-out", ["montecarlo", "--resume"], r"--resume needs --out DIR"),
     ("image-missing", ["simulate", "--image", "{tmp}/nope.png"], r"--image: no such file: '.*nope\.png'"),
     ("image-directory", ["simulate", "--image", "{tmp}"], r"--image must be an image file; '.*' is a directory"),
-    ("out-is-a-file", ["montecarlo", "--out", "{tmp}/afile"], r"--out must be a directory; '.*afile' is an existing file"),
+    ("out-is-a-file", ["montecarlo", "--out", "{tmp}/afile"],
+     r"--out must be a directory; '.*afile' is an existing file"),
 ]
 
 

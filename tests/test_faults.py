@@ -29,7 +29,6 @@ import subprocess
 import sys
 import textwrap
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -108,7 +107,8 @@ def test_dropped_frames_and_outliers_bounded(base, clean, case):
             jump = fm[k + 1] - np.asarray(roll.f)[k] - sc.noise.sigma_px * np.asarray(d.gauss)[k]
             np.testing.assert_allclose(jump, 20.0 * np.asarray(d.outlier_dir)[k], atol=1e-9)
         # The documented bound (module docstring).
-        assert float(m.contour_rms) <= bound * float(m0.contour_rms), (case, float(m.contour_rms), float(m0.contour_rms))
+        ratio = float(m.contour_rms) / float(m0.contour_rms)
+        assert ratio <= bound, (case, ratio)
         assert float(m.tracking_rms) <= bound * float(m0.tracking_rms)
         assert float(m.contour_max) <= float(m0.contour_max) + 10.0
         assert int(m.lap2_steps) == int(m0.lap2_steps) > 200
@@ -220,7 +220,6 @@ def test_nan_inside_the_loop_is_located(base, nan_run):
         checks.check_metrics(m)
 
 
-@pytest.mark.xfail(reason="needs patch metrics-2 (see docs/errors.md): NaN distances are mapped to 0 px", strict=False)
 def test_diverged_run_does_not_score_zero_error(base, nan_run):
     # The double-where guards in metrics map NaN distances to 0: a diverged run
     # would report a perfect 0.0 px tracking and contour error.

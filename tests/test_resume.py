@@ -202,11 +202,10 @@ def _missing_field(path):
     np.savez(path, **d)
 
 
-_PATCH = "needs patch batch-1 (_load_chunk must also catch zipfile.BadZipFile and EOFError)"
 CORRUPTIONS = [
     pytest.param(_write_garbage, id="garbage"),
-    pytest.param(_truncate, id="truncated", marks=pytest.mark.xfail(reason=_PATCH, strict=False)),
-    pytest.param(_empty, id="empty", marks=pytest.mark.xfail(reason=_PATCH, strict=False)),
+    pytest.param(_truncate, id="truncated"),
+    pytest.param(_empty, id="empty"),
     pytest.param(_foreign_tag, id="foreign-run"),
     pytest.param(_missing_field, id="missing-field"),
 ]
