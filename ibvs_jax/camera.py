@@ -147,7 +147,9 @@ def _as_world3(p_world: jax.Array) -> jax.Array:
 def to_camera(cam: CameraParams, p_world: jax.Array) -> jax.Array:
     """``P_c = R_cw (p_w − t_wc)``; (…, 2|3) → (…, 3), m."""
     p = _as_world3(p_world)
-    return (p - cam.t_wc) @ cam.R_wc  # row-vector form of R_wcᵀ (p − t)
+    # R_wcᵀ (p − t) written elementwise: inside the loop a tiny `dot` is a
+    # separate unfusable kernel on XLA:CPU, a multiply-reduce fuses.
+    return jnp.sum((p - cam.t_wc)[..., :, None] * cam.R_wc, axis=-2)
 
 
 def project(cam: CameraParams, p_world: jax.Array) -> jax.Array:
@@ -221,14 +223,14 @@ def interaction_matrix(cam: CameraParams, f: jax.Array, Z: jax.Array) -> jax.Arr
     L = jnp.stack(
         [jnp.stack([cam.mu * iz, zero, -ub * iz], -1), jnp.stack([zero, cam.mu * iz, -vb * iz], -1)], axis=-2
     )
-    R_cw_xy = cam.R_wc.T[:, :2]
-    return L @ R_cw_xy
+    R_cw_xy = cam.R_wc.T[:, :2]  # (3, 2)
+    return jnp.sum(L[..., :, :, None] * R_cw_xy, axis=-2)  # L @ R_cw_xy, fusable
 
 
 def camera_velocity(cam: CameraParams, p_dot: jax.Array) -> jax.Array:
     """Equivalent eye-in-hand camera velocity ``V_c = −R_cw ṗ`` (ω = 0); (…, 2|3) → (…, 3), m/s."""
     pd = _as_world3(p_dot)
-    return -(pd @ cam.R_wc)
+    return -jnp.sum(pd[..., :, None] * cam.R_wc, axis=-2)  # −R_wcᵀ ṗ, fusable
 
 
 def in_view(cam: CameraParams, f: jax.Array, margin: float = 0.0) -> jax.Array:

@@ -149,8 +149,12 @@ def dls_solve(J: jax.Array, x: jax.Array, w0: jax.Array, lam_max: jax.Array) -> 
     w = jnp.abs(J[0, 0] * J[1, 1] - J[0, 1] * J[1, 0])
     ratio = jnp.clip(1.0 - w / w0, 0.0, 1.0)
     lam2 = (lam_max * ratio) ** 2
-    JJt = J @ J.T + lam2 * jnp.eye(2, dtype=J.dtype)
-    return J.T @ solve2(JJt, x), w < w0
+    # 2×2 products written out (tiny dots do not fuse on XLA:CPU).
+    a, b, c, d = J[..., 0, 0], J[..., 0, 1], J[..., 1, 0], J[..., 1, 1]
+    JJt = jnp.stack([jnp.stack([a * a + b * b + lam2, a * c + b * d], -1),
+                     jnp.stack([a * c + b * d, c * c + d * d + lam2], -1)], -2)
+    y = solve2(JJt, x)
+    return jnp.stack([a * y[..., 0] + c * y[..., 1], b * y[..., 0] + d * y[..., 1]], -1), w < w0
 
 
 def feature_to_tip_velocity(cam: _camera.CameraParams, f: jax.Array, Z: jax.Array, v_c: jax.Array) -> jax.Array:

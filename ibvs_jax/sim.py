@@ -627,7 +627,7 @@ def _simulate(sc: Scenario, key: jax.Array) -> Rollout:
         J_m = _robot.jacobian(rob_m, q_m)
         qd_cmd, near_sing = _ctrl.dls_solve(J_m, r_dot, sc.dls_w0, sc.dls_lambda)
         if sc.depth_mode == "observer":
-            p_dot = J_m @ js.qd_est
+            p_dot = jnp.sum(J_m * js.qd_est, axis=-1)  # J q̇, fusable
             V_c = _camera.camera_velocity(cam_m, p_dot)
             y = (f_star if sc.observer_input == "command" else f_used) - c0m
             x_hat = _observer.observer_step(
