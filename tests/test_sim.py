@@ -15,6 +15,12 @@ import ibvs_jax as ij
 from ibvs_jax import batch, metrics, sim
 
 
+# One key set for every default-horizon Monte Carlo in this file: equal shapes
+# let the tests share compiled executables (a compile costs ~5-10 s).
+N_CLAIM = 64
+KEYS = ij.seed_keys(11, N_CLAIM)
+
+
 def _short(**kw):
     """~1.5 s of closed loop on lap 1 (metrics on lap 1 when laps=1)."""
     base = dict(feed_rate=240.0, laps=1, quantize_encoders=False, n_steps=80)
@@ -129,7 +135,7 @@ def test_same_key_identical_and_vmap_equals_loop():
 
 def test_float32_matches_float64_within_one_percent():
     sc = ij.default_scenario()
-    keys = ij.seed_keys(2, 8)
+    keys = KEYS
     m64 = ij.monte_carlo(sc, keys=keys)
     sc32 = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32) if jnp.issubdtype(x.dtype, jnp.floating) else x, sc)
     assert sc32.fixed_depth.dtype == jnp.float32
@@ -155,7 +161,7 @@ def test_no_retrace_on_second_call():
 def test_default_integrator_within_one_percent_of_rk4_at_tenth_step():
     base = ij.default_scenario()
     ref = dataclasses.replace(base, integrator="rk4", joint_substeps=10)
-    keys = ij.seed_keys(4, 4)
+    keys = KEYS
     m = ij.monte_carlo(base, keys=keys)
     mr = ij.monte_carlo(ref, keys=keys)
     for name in ["tracking_mean", "tracking_rms", "contour_mean", "contour_rms"]:
@@ -165,12 +171,9 @@ def test_default_integrator_within_one_percent_of_rk4_at_tenth_step():
 
 # --------------------------------------------------------------------------- the paper's claims (64 seeds)
 
-N_CLAIM = 64
-
-
 @pytest.fixture(scope="module")
 def claim_runs():
-    keys = ij.seed_keys(11, N_CLAIM)
+    keys = KEYS
     out = {}
     for name, kw in {
         "pi_fixed": dict(controller="pi", depth_mode="fixed"),
@@ -225,7 +228,7 @@ def test_paper_claim_observer_vs_fixed_depth(claim_runs):
 
 
 def test_observer_beats_fixed_depth_noise_free():
-    keys = ij.seed_keys(12, 2)
+    keys = KEYS  # noise-free: the seeds do not matter, the shapes reuse compiled code
     fixed = ij.monte_carlo(ij.default_scenario(depth_mode="fixed", sigma_px=0.0), keys=keys)
     obs = ij.monte_carlo(ij.default_scenario(depth_mode="observer", sigma_px=0.0), keys=keys)
     for name in ["tracking_mean", "tracking_rms", "tracking_max", "contour_mean", "contour_rms"]:
