@@ -46,23 +46,32 @@ def test_grad_matches_central_differences(controller):
 
     sc = _short(controller=controller, depth_mode="observer")
     keys = ij.seed_keys(3, 2)
-    g = jax.jit(jax.grad(_loss_short))(sc, keys)
+    names = GRAD_CASES[controller]
+
+    def loss_of(gains):  # differentiate w.r.t. the named gains only: a much smaller program
+        s = sc
+        for name, v in gains.items():
+            s = set_path(s, name, v)
+        return _loss_short(s, keys)
+
+    gains0 = {n: get_path(sc, n) for n in names}
+    g = jax.jit(jax.grad(loss_of))(gains0)
     # All ± perturbations in one vmapped evaluation (one compile).
     cases, perturbed = [], []
-    for name in GRAD_CASES[controller]:
-        val = np.asarray(get_path(sc, name))
+    for name in names:
+        val = np.asarray(gains0[name])
         for i in range(val.size):
             h = 1e-4 * max(abs(val.flat[i]), 1e-8)
             for sgn in (1.0, -1.0):
                 v = val.copy()
                 v.flat[i] += sgn * h
-                perturbed.append(set_path(sc, name, jnp.asarray(v)))
+                perturbed.append({**gains0, name: jnp.asarray(v)})
             cases.append((name, i, h))
     stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *perturbed)
-    vals = np.asarray(jax.jit(jax.vmap(_loss_short, in_axes=(0, None)))(stacked, keys))
+    vals = np.asarray(jax.jit(jax.vmap(loss_of))(stacked))
     for j, (name, i, h) in enumerate(cases):
         fd = (vals[2 * j] - vals[2 * j + 1]) / (2 * h)
-        grad = np.atleast_1d(np.asarray(get_path(g, name)))[i]
+        grad = np.atleast_1d(np.asarray(g[name]))[i]
         assert np.isfinite(grad)
         assert abs(grad - fd) <= 1e-5 * abs(fd) + 1e-9, (name, i, grad, fd)
 
