@@ -8,21 +8,33 @@ training seeds. Three disjoint seed streams:
 
 * training: fresh seeds every step (``fresh_seeds=True``, default; an
   unbiased stochastic gradient of the expected loss) or one fixed set;
-* validation: a fixed set, evaluated every ``val_every`` steps; the gains with
-  the best validation loss are returned (early stopping on it);
+* validation: a fixed set, evaluated on the starting gains (step 0) and every
+  ``val_every`` steps; the gains with the best validation loss are returned —
+  the starting gains if nothing beat them (early stopping on it);
 * test: a fixed set used only for ``TuneResult.before`` / ``.after``.
 
 With an :class:`~ibvs_jax.sim.Uncertainty`, each training/validation/test
 seed also draws its own calibration error (robust tuning).
 
 Long runs lose nothing: a checkpoint (parameters, optimiser state, history,
-best-so-far) is written atomically every ``checkpoint_every`` steps and
-``resume=True`` continues from it to the same result as an uninterrupted run
-(training seeds are a pure function of ``(seed, step)``).
+best-so-far) is written atomically every ``checkpoint_every`` steps (and on
+Ctrl-C, for the last finished step) and ``resume=True`` continues from it to
+the same result as an uninterrupted run (training seeds are a pure function of
+``(seed, step)``). A checkpoint is only ever replaced by ``os.replace`` of a
+complete file, so a half-written one cannot appear by interruption; one that
+is unreadable anyway (truncated or corrupted on disk) or that belongs to other
+settings is never used: ``resume=True`` raises a ``ValueError`` naming it
+(delete it to start over) instead of silently starting from scratch.
+
+The jitted objective is cached (a few entries) on everything it depends on
+except the starting values of the tuned gains (they are overwritten by
+``exp θ``), so repeated runs on one scenario — resuming in-process, sweeps
+over starting gains, the CMA-ES comparison — compile once.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import os
@@ -48,11 +60,14 @@ GAINS = {
 }
 
 
+_USED_GAINS = {"smc_tanh": ("smc.k", "smc.Ks", "smc.Kb"), "smc_sign": ("smc.k", "smc.Ks"),
+               "pi": ("pi.Kp", "pi.Ki"), "p": ("p_gain",)}
+
+
 def default_gains(sc: Scenario) -> tuple[str, ...]:
     """Gains tuned by default: the visual controller's, plus the observer's
     when ``depth_mode == "observer"``."""
-    names = {"smc_tanh": ("smc.k", "smc.Ks", "smc.Kb"), "smc_sign": ("smc.k", "smc.Ks"),
-             "pi": ("pi.Kp", "pi.Ki"), "p": ("p_gain",)}[sc.controller]
+    names = _USED_GAINS[sc.controller]
     if sc.depth_mode == "observer":
         names += ("observer.k1", "observer.k2", "observer.k3")
     return names
@@ -92,7 +107,9 @@ class TuneResult:
         and per validation: ``val_step``, ``val_loss``.
       before, after: :class:`Metrics` on the test seeds (leading seed axis).
       gains_before, gains_after: name → value.
-      best_step: step whose gains were returned; steps_done; stopped_early; wall_s.
+      best_step: step whose gains were returned (0: the starting gains); steps_done;
+        stopped_early; wall_s.
+      settings: the tuning options (names, steps, seeds, optimiser, ...), JSON-ready.
     """
 
     scenario: Scenario
@@ -105,6 +122,7 @@ class TuneResult:
     steps_done: int
     stopped_early: bool
     wall_s: float
+    settings: dict = dataclasses.field(default_factory=dict)
 
 
 def _check_int(name, v, lo):
@@ -120,6 +138,10 @@ def _per_seed_loss(sc: Scenario, m: Metrics) -> jax.Array:
     if sc.loss_w_chatter:
         L = L + sc.loss_w_chatter * m.chatter
     return L
+
+
+def _global_norm(tree) -> float:
+    return float(jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree_util.tree_leaves(tree))))
 
 
 def _aggregate(per_seed: jax.Array, risk: str, cvar_alpha: float) -> jax.Array:
@@ -170,6 +192,66 @@ def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, 
     return jax.jit(value_and_grad), jax.jit(evaluate)
 
 
+_OBJECTIVES: collections.OrderedDict = collections.OrderedDict()
+_OBJECTIVE_CACHE_SIZE = 4
+
+
+def _unit_gains(sc: Scenario, names: Sequence[str]) -> Scenario:
+    """``sc`` with the tuned gains set to 1: the objective overwrites them, so
+    their starting values must not split the cache (or be baked into it)."""
+    for n in names:
+        g = get_path(sc, n)
+        sc = set_path(sc, n, jnp.ones(jnp.shape(g), jnp.asarray(g).dtype))
+    return sc
+
+
+def cached_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None = None, risk: str = "mean",
+                     cvar_alpha: float = 0.25, devices=None):
+    """:func:`make_objective`, memoised (LRU, a few entries) on the scenario
+    with its tuned gains normalised, the gain names, the uncertainty, the risk
+    measure and the devices: calls that differ only in the starting gains
+    share one compiled objective."""
+    names = tuple(names)
+    devs = tuple(d.id for d in (jax.devices() if devices is None else devices))
+    key = (_io.fingerprint(_unit_gains(sc, names)), names, None if unc is None else _io.fingerprint(unc), risk,
+           float(cvar_alpha), devs, bool(jax.config.jax_enable_x64))
+    if key in _OBJECTIVES:
+        _OBJECTIVES.move_to_end(key)
+    else:
+        _OBJECTIVES[key] = make_objective(_unit_gains(sc, names), names, unc, risk, cvar_alpha, devices)
+        while len(_OBJECTIVES) > _OBJECTIVE_CACHE_SIZE:
+            _OBJECTIVES.popitem(last=False)
+    return _OBJECTIVES[key]
+
+
+def _roots(seed: int):
+    return jax.random.split(jax.random.key(seed), 4)  # train, validation, test, calibration draws
+
+
+def training_seeds(seed: int, step: int, n_seeds: int, fresh_seeds: bool = True, devices=None):
+    """``(keys, calibration keys)`` of the training seeds :func:`tune` uses at ``step``
+    (with ``fresh_seeds=False`` every step uses the step-0 set); disjoint from
+    :func:`heldout_seeds`."""
+    k_train, _, _, k_unc = _roots(seed)
+    s = step if fresh_seeds else 0
+    kk = jax.random.fold_in(k_train, s)
+    ku = jax.random.fold_in(k_unc, 1000 + s)
+    return _shard(jax.random.split(kk, n_seeds), devices), jax.random.split(ku, n_seeds)
+
+
+def heldout_seeds(seed: int, val_seeds: int, test_seeds: int | None = None, devices=None) -> dict:
+    """The held-out seed sets of :func:`tune` for root ``seed``: ``{"val": (keys,
+    calibration keys), "test": (...)}`` (validation picks the gains, test reports them)."""
+    test_seeds = val_seeds if test_seeds is None else test_seeds
+    _, k_val, k_test, k_unc = _roots(seed)
+    return {
+        "val": (_shard(jax.random.split(k_val, val_seeds), devices),
+                jax.random.split(jax.random.fold_in(k_unc, 1), val_seeds)),
+        "test": (_shard(jax.random.split(k_test, test_seeds), devices),
+                 jax.random.split(jax.random.fold_in(k_unc, 2), test_seeds)),
+    }
+
+
 def _shard(x, devices):
     mesh = _batch.seed_mesh(devices)
     n_dev = mesh.devices.size
@@ -188,14 +270,39 @@ def _save_checkpoint(path, step, theta, opt_state, best_theta, best_val, best_st
     _io.savez(path, **arrays)
 
 
-def _load_checkpoint(path, opt_state_template, theta_template):
-    with np.load(path) as z:
-        state = json.loads(bytes(z["state_json"]).decode())
-        treedef = jax.tree_util.tree_structure(opt_state_template)
-        n = treedef.num_leaves
-        opt_state = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(z[f"opt_{i}"]) for i in range(n)])
-        theta = {k: jnp.asarray(z[f"theta/{k}"], dtype=v.dtype) for k, v in theta_template.items()}
-        best = {k: jnp.asarray(z[f"best/{k}"], dtype=v.dtype) for k, v in theta_template.items()}
+class CheckpointError(ValueError):
+    """A tuning checkpoint that cannot be used (unreadable, or from other settings)."""
+
+
+def _load_checkpoint(path, opt_state_template, theta_template, meta):
+    """Read a checkpoint written by :func:`_save_checkpoint`; raise
+    :class:`CheckpointError` (never return partial data) if it is unreadable,
+    incomplete or was written with other settings."""
+    p = os.fspath(path)
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            state = json.loads(bytes(z["state_json"]).decode())
+            if state.get("meta") != _io.to_jsonable(meta):
+                raise CheckpointError(f"checkpoint {p!r} belongs to a different tuning run (settings differ); "
+                                      f"delete it or choose another path.")
+            treedef = jax.tree_util.tree_structure(opt_state_template)
+            leaves = []
+            for i, tmpl in enumerate(jax.tree_util.tree_leaves(opt_state_template)):
+                x = np.asarray(z[f"opt_{i}"])
+                if x.shape != np.shape(tmpl):
+                    raise CheckpointError(f"checkpoint {p!r}: optimiser state leaf {i} has shape {x.shape}, "
+                                          f"expected {np.shape(tmpl)} (another optimiser?); delete it to start over.")
+                leaves.append(jnp.asarray(x, dtype=jnp.asarray(tmpl).dtype))
+            opt_state = jax.tree_util.tree_unflatten(treedef, leaves)
+            theta = {k: jnp.asarray(z[f"theta/{k}"], dtype=v.dtype) for k, v in theta_template.items()}
+            best = {k: jnp.asarray(z[f"best/{k}"], dtype=v.dtype) for k, v in theta_template.items()}
+            for k in ("step", "best_val", "best_step", "history", "bad_evals"):
+                state[k]  # noqa: B018  (KeyError below if missing)
+    except CheckpointError:
+        raise
+    except Exception as exc:  # noqa: BLE001  (zipfile.BadZipFile, EOFError, KeyError, ValueError, JSON errors...)
+        raise CheckpointError(f"checkpoint {p!r} is unreadable (truncated or corrupt: {type(exc).__name__}: "
+                              f"{' '.join(str(exc).split())}); delete it to start over.") from None
     return state, theta, opt_state, best
 
 
@@ -241,11 +348,21 @@ def tune(
       fresh_seeds: new training seeds every step (True) or one fixed set.
       uncertainty: per-seed calibration randomisation (robust tuning).
       risk: "mean" or "cvar" (mean of the worst ``cvar_alpha`` fraction of seeds).
-      checkpoint_path: ``.npz`` written atomically every ``checkpoint_every`` steps.
-      resume: continue from ``checkpoint_path`` if it exists.
+      seed: root seed of the training, validation and test streams
+        (:func:`training_seeds`, :func:`heldout_seeds`).
+      checkpoint_path: ``.npz`` written atomically every ``checkpoint_every`` steps,
+        at the end, and on Ctrl-C (the last finished step).
+      resume: continue from ``checkpoint_path`` if it exists (else start fresh).
+      devices: devices to shard the seed axis over (default ``jax.devices()``).
       stop_after: stop (as if interrupted) after this many steps — for tests.
     Returns:
       :class:`TuneResult`.
+    Raises:
+      ValueError: bad settings (0 steps or seeds, unknown or unused gain names,
+        a learning rate ≤ 0, ...), before anything is compiled;
+        :class:`CheckpointError` (a ``ValueError``) on ``resume=True`` with an
+        unreadable checkpoint or one written with other settings.
+      TypeError: wrong types (``optimizer`` not an optax transformation, ...).
     """
     _sim.validate_scenario(sc)
     steps = _check_int("steps", steps, 1)
@@ -260,10 +377,18 @@ def tune(
         raise ValueError(f"risk must be 'mean' or 'cvar'; got {risk!r}.")
     if not 0.0 < float(cvar_alpha) <= 1.0:
         raise ValueError(f"cvar_alpha must be in (0, 1]; got {cvar_alpha!r}.")
-    if not (isinstance(lr, (int, float)) and np.isfinite(lr) and lr > 0):
-        raise ValueError(f"lr (learning rate) must be a finite number > 0; got {lr!r}.")
-    if not (isinstance(clip_norm, (int, float)) and np.isfinite(clip_norm) and clip_norm > 0):
-        raise ValueError(f"clip_norm must be a finite number > 0; got {clip_norm!r}.")
+    for name, v in (("lr (learning rate)", lr), ("clip_norm", clip_norm)):
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not (
+                np.isfinite(v) and v > 0):
+            raise ValueError(f"{name} must be a finite number > 0; got {v!r}.")
+    if stop_after is not None:
+        stop_after = _check_int("stop_after", stop_after, 0)
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise TypeError(f"seed must be an integer; got {seed!r}.")
+    if isinstance(gains, str):
+        gains = (gains,)
+    if gains is not None and (not isinstance(gains, Sequence) or not all(isinstance(n, str) for n in gains)):
+        raise TypeError(f"gains must be a sequence of gain names (str); got {gains!r}.")
     names = tuple(default_gains(sc) if gains is None else gains)
     if not names:
         raise ValueError("gains must name at least one gain.")
@@ -272,6 +397,12 @@ def tune(
         raise ValueError(f"unknown gain name(s) {unknown}; valid: {', '.join(GAINS)}.")
     if len(set(names)) != len(names):
         raise ValueError(f"gains must not repeat names; got {list(names)}.")
+    unused = [n for n in names if n not in _USED_GAINS[sc.controller] and not (
+        n.startswith("observer.") and sc.depth_mode == "observer")]
+    if unused:
+        raise ValueError(f"gain(s) {unused} have no effect with controller={sc.controller!r}, "
+                         f"depth_mode={sc.depth_mode!r} (their gradient is zero); tunable here: "
+                         f"{', '.join(default_gains(sc))}.")
     for n in names:
         if np.any(np.asarray(get_path(sc, n)) <= 0):
             raise ValueError(f"gain {n} must be > 0 to be tuned in log space; got {np.asarray(get_path(sc, n))}.")
@@ -283,34 +414,49 @@ def tune(
     t_start = time.perf_counter()
     opt = optax.chain(optax.clip_by_global_norm(clip_norm), optimizer or optax.adam(lr))
     theta0 = {n: jnp.log(get_path(sc, n)) for n in names}
-    vg, ev = make_objective(sc, names, uncertainty, risk, cvar_alpha, devices)
+    vg, ev = cached_objective(sc, names, uncertainty, risk, cvar_alpha, devices)
 
-    root = jax.random.key(seed)
-    k_train, k_val, k_test, k_unc = jax.random.split(root, 4)
-    val_keys = _shard(jax.random.split(k_val, val_seeds), devices)
-    test_keys = _shard(jax.random.split(k_test, test_seeds), devices)
-    u_val = jax.random.split(jax.random.fold_in(k_unc, 1), val_seeds)
-    u_test = jax.random.split(jax.random.fold_in(k_unc, 2), test_seeds)
+    held = heldout_seeds(seed, val_seeds, test_seeds, devices)
+    val_keys, u_val = held["val"]
+    test_keys, u_test = held["test"]
 
-    def train_keys(step):
-        kk = jax.random.fold_in(k_train, step if fresh_seeds else 0)
-        ku = jax.random.fold_in(k_unc, 1000 + (step if fresh_seeds else 0))
-        return _shard(jax.random.split(kk, n_seeds), devices), jax.random.split(ku, n_seeds)
-
+    # Everything the result depends on; a checkpoint written under other
+    # settings is refused on resume. (checkpoint_every and progress do not matter.)
+    meta = dict(names=list(names), steps=steps, n_seeds=n_seeds, seed=seed, fresh_seeds=fresh_seeds, risk=risk,
+                cvar_alpha=float(cvar_alpha) if risk == "cvar" else None,
+                optimizer="adam" if optimizer is None else "custom", lr=float(lr) if optimizer is None else None,
+                clip_norm=float(clip_norm), val_seeds=val_seeds, test_seeds=test_seeds, val_every=val_every,
+                patience=patience, uncertainty=None if uncertainty is None else _io.fingerprint(uncertainty),
+                x64=bool(jax.config.jax_enable_x64), scenario=_io.fingerprint(sc))
     theta = theta0
     opt_state = opt.init(theta)
     history = {"step": [], "loss": [], "grad_norm": [], "val_step": [], "val_loss": []}
     best_theta, best_val, best_step, bad_evals, start = theta0, float("inf"), 0, 0, 0
-    meta = dict(names=list(names), steps=steps, n_seeds=n_seeds, seed=seed, fresh_seeds=fresh_seeds, risk=risk,
-                scenario=_io.fingerprint(sc))
+    resumed = False
     if resume and os.path.exists(checkpoint_path):
-        state, theta, opt_state, best_theta = _load_checkpoint(checkpoint_path, opt_state, theta0)
-        if state["meta"] != _io.to_jsonable(meta):
-            raise ValueError(f"checkpoint {os.fspath(checkpoint_path)!r} belongs to a different tuning run "
-                             f"(settings differ); delete it or choose another path.")
-        start, best_val, best_step = state["step"], state["best_val"], state["best_step"]
-        best_val = float("inf") if best_val is None else best_val
-        history, bad_evals = state["history"], state["bad_evals"]
+        state, theta, opt_state, best_theta = _load_checkpoint(checkpoint_path, opt_state, theta0, meta)
+        start, best_val, best_step = int(state["step"]), state["best_val"], int(state["best_step"])
+        best_val = float("inf") if best_val is None else float(best_val)
+        history, bad_evals = state["history"], int(state["bad_evals"])
+        history = {k: [float("nan") if v is None else v for v in vs] for k, vs in history.items()}
+        resumed = True
+    if not resumed:
+        # Step 0 is validated too, so the starting gains are returned when no step beats them.
+        v0 = float(ev(theta0, val_keys, u_val)[0])
+        history["val_step"].append(0)
+        history["val_loss"].append(v0)
+        if np.isfinite(v0):
+            best_val = v0
+
+    def snapshot(done):
+        # History lists only grow: their lengths are enough to restore them (no copies per step).
+        return (done, theta, opt_state, best_theta, best_val, best_step, bad_evals,
+                {k: len(v) for k, v in history.items()})
+
+    def save(snap):
+        done_, th, os_, bt, bv, bs, be, lens = snap
+        hist = {k: history[k][:n] for k, n in lens.items()}
+        _save_checkpoint(checkpoint_path, done_, th, os_, bt, bv, bs, hist, be, meta)
 
     bar = None
     if progress:
@@ -319,57 +465,70 @@ def tune(
         bar = tqdm(total=steps, initial=start, desc="tune", unit="step")
     stopped_early = False
     step = start
-    for step in range(start, steps):
-        if stop_after is not None and step >= stop_after:
-            break
-        keys, ukeys = train_keys(step)
-        val, g, _ = vg(theta, keys, ukeys)
-        gnorm = float(optax.global_norm(g))
-        updates, opt_state = opt.update(g, opt_state, theta)
-        # Only apply finite updates: one bad seed must not destroy the run.
-        finite = bool(np.isfinite(float(val)) and np.isfinite(gnorm))
-        if finite:
-            theta = optax.apply_updates(theta, updates)
-        history["step"].append(step)
-        history["loss"].append(float(val))
-        history["grad_norm"].append(gnorm)
-        done = step + 1
-        if done % val_every == 0 or done == steps:
-            v, _ = ev(theta, val_keys, u_val)
-            v = float(v)
-            history["val_step"].append(done)
-            history["val_loss"].append(v)
-            if np.isfinite(v) and v < best_val:
-                best_val, best_theta, best_step, bad_evals = v, theta, done, 0
-            else:
-                bad_evals += 1
-        if bar is not None:
-            bar.set_postfix(loss=f"{float(val):.3f}", val=f"{best_val:.3f}")
-            bar.update(1)
-        if checkpoint_path is not None and (done % checkpoint_every == 0 or done == steps):
-            _save_checkpoint(checkpoint_path, done, theta, opt_state, best_theta, best_val, best_step, history,
-                             bad_evals, meta)
-        if patience is not None and bad_evals >= patience:
-            stopped_early = True
+    last_good = snapshot(start)
+    saved_at = start if resumed else -1
+    try:
+        for step in range(start, steps):
+            if stop_after is not None and step >= stop_after:
+                break
+            keys, ukeys = training_seeds(seed, step, n_seeds, fresh_seeds, devices)
+            val, g, _ = vg(theta, keys, ukeys)
+            val = float(val)
+            gnorm = _global_norm(g)
+            # Only finite steps touch the parameters *and* the optimiser state:
+            # one bad batch must not poison Adam's moments for the rest of the run.
+            if np.isfinite(val) and np.isfinite(gnorm):
+                updates, opt_state = opt.update(g, opt_state, theta)
+                theta = optax.apply_updates(theta, updates)
+            history["step"].append(step)
+            history["loss"].append(val)
+            history["grad_norm"].append(gnorm)
+            done = step + 1
+            if done % val_every == 0 or done == steps:
+                v = float(ev(theta, val_keys, u_val)[0])
+                history["val_step"].append(done)
+                history["val_loss"].append(v)
+                if np.isfinite(v) and v < best_val:
+                    best_val, best_theta, best_step, bad_evals = v, theta, done, 0
+                else:
+                    bad_evals += 1
+            last_good = snapshot(done)
+            if bar is not None:
+                bar.set_postfix(loss=f"{val:.4g}", val=f"{history['val_loss'][-1]:.4g}", best=f"{best_val:.4g}")
+                bar.update(1)
+            if checkpoint_path is not None and (done % checkpoint_every == 0 or done == steps):
+                save(last_good)
+                saved_at = done
+            if patience is not None and bad_evals >= patience:
+                stopped_early = True
+                step = done
+                break
             step = done
-            break
-        step = done
-    if bar is not None:
-        bar.close()
+    except KeyboardInterrupt:
+        # Keep the last finished step (a step interrupted half-way is redone on resume).
+        if checkpoint_path is not None and last_good[0] != saved_at:
+            save(last_good)
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
     steps_done = step
-    if not np.isfinite(best_val):  # no validation yet: validate the current gains and the start
-        v0 = float(ev(theta0, val_keys, u_val)[0])
+    if not np.isfinite(best_val):  # the start and every validation were non-finite
         v1 = float(ev(theta, val_keys, u_val)[0])
-        best_theta, best_step = (theta, steps_done) if v1 < v0 else (theta0, 0)
-    tuned = with_log_gains(sc, best_theta)
+        best_theta, best_step = (theta, steps_done) if np.isfinite(v1) else (theta0, 0)
+    # best_step 0: hand back the input gains exactly (not exp(log g), an ulp off).
+    tuned = sc if best_step == 0 else with_log_gains(sc, best_theta)
     _, before = ev(theta0, test_keys, u_test)
     _, after = ev(best_theta, test_keys, u_test)
     before = jax.tree_util.tree_map(np.asarray, before)
     after = jax.tree_util.tree_map(np.asarray, after)
+    settings = dict(meta, checkpoint_every=checkpoint_every, devices=len(_batch.seed_mesh(devices).devices.flat),
+                    uncertainty=None if uncertainty is None else _io.to_jsonable(dataclasses.asdict(uncertainty)))
     return TuneResult(
         scenario=tuned, history=history, before=before, after=after,
         gains_before=gains_of(sc, names), gains_after=gains_of(tuned, names), best_step=best_step,
         steps_done=steps_done, stopped_early=stopped_early, wall_s=time.perf_counter() - t_start,
+        settings=settings,
     )
 
 
@@ -379,16 +538,27 @@ def loss_curve_figure(res: TuneResult, path: str, title: str = "") -> str:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker as mticker
 
     h = res.history
+    st = res.settings or {}
     fig, ax = plt.subplots(figsize=(7.5, 4))
-    ax.plot(np.asarray(h["step"]) + 1, h["loss"], color="0.6", lw=1, label="training loss (fresh seeds)")
-    ax.plot(h["val_step"], h["val_loss"], "o-", color="#1b9e77", ms=3.5, lw=1.5, label="validation loss (held out)")
+    seeds = "fresh" if st.get("fresh_seeds", True) else "fixed"
+    n = f"{st['n_seeds']} " if "n_seeds" in st else ""
+    ax.plot(np.asarray(h["step"]) + 1, h["loss"], color="0.6", lw=1, label=f"training loss ({n}{seeds} seeds per step)")
+    nv = f"{st['val_seeds']} " if "val_seeds" in st else ""
+    ax.plot(h["val_step"], h["val_loss"], "o-", color="#1b9e77", ms=3.5, lw=1.5,
+            label=f"validation loss ({nv}held-out seeds)")
+    if h["val_step"] and h["val_step"][0] == 0:
+        ax.axhline(h["val_loss"][0], color="0.5", ls=":", lw=1, label="start gains (validation)")
     if res.best_step:
-        ax.axvline(res.best_step, color="#1b9e77", ls=":", lw=1, label=f"best (step {res.best_step})")
+        ax.axvline(res.best_step, color="#1b9e77", ls=":", lw=1, label=f"returned gains (step {res.best_step})")
     ax.set_xlabel("optimiser step")
     ax.set_ylabel("lap-2 RMS contour error (px)")
     ax.set_yscale("log")
+    ax.yaxis.set_major_formatter(mticker.FormatStrFormatter("%g"))
+    ax.yaxis.set_minor_formatter(mticker.FormatStrFormatter("%g"))
+    ax.tick_params(axis="y", which="minor", labelsize=7)
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     ax.set_title(title or "gradient-based gain tuning")
@@ -405,9 +575,19 @@ def result_dict(res: TuneResult, sc: Scenario, summary) -> dict:
         "improvement_contour_rms": float(1 - np.mean(res.after.contour_rms) / np.mean(res.before.contour_rms)),
         "history": res.history, "best_step": res.best_step, "steps_done": res.steps_done,
         "stopped_early": res.stopped_early, "wall_s": res.wall_s,
-        "settings": {"controller": sc.controller, "depth_mode": sc.depth_mode, "laps": sc.feed.laps,
-                     "feed_rate": float(sc.feed.v), "sigma_px": float(sc.noise.sigma_px)},
+        "settings": scenario_settings(sc),
+        "tune_settings": res.settings,
     }
+
+
+def scenario_settings(sc: Scenario) -> dict:
+    """The scenario's settings that a tuning result depends on (JSON-ready)."""
+    return {"controller": sc.controller, "depth_mode": sc.depth_mode, "laps": sc.feed.laps,
+            "feed_rate": float(sc.feed.v), "feed_acc": float(sc.feed.a), "feed_jerk": float(sc.feed.j),
+            "profile": sc.feed.profile, "sigma_px": float(sc.noise.sigma_px),
+            "delay_steps": int(sc.noise.delay_steps), "n_steps": sc.n_steps, "Tv": sc.Tv, "Tj": sc.Tj,
+            "quantize_encoders": bool(sc.quantize_encoders), "loss_w_tracking": sc.loss_w_tracking,
+            "loss_w_chatter": sc.loss_w_chatter, "fingerprint": _io.fingerprint(sc)}
 
 
 def cli(args, scenario_fn, summary) -> int:

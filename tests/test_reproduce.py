@@ -1,0 +1,209 @@
+"""`ibvs-jax reproduce` (ibvs_jax/reproduce.py, ibvs_jax/camera_view.py).
+
+* the statistics and verdict rules against independent references (scipy,
+  hand-built cases);
+* the "near a corner" mask on a shape with known corners;
+* the camera view's projection of the arm against robot + camera;
+* the CI smoke test: the whole pipeline at the ``smoke`` level in a
+  subprocess (float32, 2 host devices, as the CLI runs it), checking that the
+  report, results.json (with the claim verdicts) and every figure are written.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from ibvs_jax import reproduce as R
+
+PNG = b"\x89PNG\r\n\x1a\n"
+GIF = b"GIF89a"
+
+
+# --------------------------------------------------------------------------- statistics
+
+
+def test_ci95_matches_scipy_t_interval():
+    x = np.random.default_rng(1).normal(0.4, 0.05, 37)
+    st = R.ci95(np.concatenate([x, [np.nan]]))
+    lo, hi = stats.t.interval(0.95, len(x) - 1, loc=x.mean(), scale=stats.sem(x))
+    assert st["n"] == 37 and st["n_nonfinite"] == 1
+    assert st["mean"] == pytest.approx(x.mean(), rel=1e-12)
+    assert st["ci95"] == pytest.approx((hi - lo) / 2, rel=1e-10)
+
+
+def test_paired_matches_ttest_rel_and_counts():
+    rng = np.random.default_rng(2)
+    b = rng.normal(1.0, 0.2, 50)
+    a = b - 0.05 + rng.normal(0, 0.01, 50)
+    d = R.paired(a, b)
+    assert d["diff"] == pytest.approx(np.mean(a - b), rel=1e-12)
+    assert d["p"] == pytest.approx(stats.ttest_rel(a, b).pvalue, rel=1e-9)
+    lo, hi = stats.t.interval(0.95, 49, loc=np.mean(a - b), scale=stats.sem(a - b))
+    assert d["ci95"] == pytest.approx((hi - lo) / 2, rel=1e-10)
+    assert d["rel_pct"] == pytest.approx(100 * np.mean(a - b) / np.mean(b), rel=1e-12)
+    assert d["frac_a_lower"] == np.mean(a < b)
+    assert R.verdict(d) == "better"
+    assert R.verdict(R.paired(b, a)) == "worse"
+
+
+def test_verdict_rules():
+    v = R.verdict
+    assert v({"diff": -0.1, "ci95": 0.05}) == "better"
+    assert v({"diff": -0.1, "ci95": 0.2}) == "tie"
+    assert v({"diff": 0.1, "ci95": 0.05}) == "worse"
+    assert v({"diff": None}) == "n/a"
+    cv = R.claim_verdict
+    assert cv({"a": "better", "b": "better"}) == "holds"
+    assert cv({"a": "better", "b": "tie"}) == "partly"
+    assert cv({"a": "better", "b": "worse"}) == "mixed"
+    assert cv({"a": "tie", "b": "worse"}) == "does not hold"
+
+
+def test_claims_from_constructed_results():
+    better = {"diff": -0.05, "ci95": 0.01, "rel_pct": -10.0, "rel_ci95_pct": 2.0, "p": 1e-6, "frac_a_lower": 0.9}
+    worse = {"diff": 0.05, "ci95": 0.01, "rel_pct": 5.0, "rel_ci95_pct": 1.0, "p": 1e-6, "frac_a_lower": 0.1}
+    cats = R.CATEGORIES
+    studies = {
+        "pi_vs_smc": {"verdicts": {k: "better" for k in cats}, "smc_minus_pi": {k: better for k in cats},
+                      "corners": {"smc_minus_pi": {"contour_corner": better}}},
+        "observer": {"verdicts": {k: ("worse" if k == "tracking_mean" else "better") for k in cats},
+                     "observer_minus_fixed": {k: (worse if k == "tracking_mean" else better) for k in cats},
+                     "noise_free": {"observer_minus_fixed": {k: better for k in cats}}},
+    }
+    c = {x["id"]: x for x in R.claims(studies)}
+    assert c["smc_beats_pi"]["verdict"] == "holds"
+    assert c["smc_better_at_corners"]["verdict"] == "holds"
+    assert c["observer_beats_fixed"]["verdict"] == "mixed"
+    # tracking: mean of (+5 %, −10 %) → 2.5 % better; contour: 10 % better → not "mainly tracking"
+    assert c["observer_beats_fixed"]["mean_improvement_pct"]["tracking"] == pytest.approx(2.5)
+    assert c["observer_beats_fixed"]["mainly_tracking"] is False
+    assert "smc_beats_pi_fair" not in c  # no tuning study, no fair verdict
+
+
+# --------------------------------------------------------------------------- corner mask
+
+
+def _rounded_rectangle(w, h, r, spacing=1.2):
+    """Closed outline (counter-clockwise in (u, v)) of a w×h rectangle with corner radius r, px."""
+    pieces = []
+    cx = [w / 2 - r, -(w / 2 - r), -(w / 2 - r), w / 2 - r]
+    cy = [h / 2 - r, h / 2 - r, -(h / 2 - r), -(h / 2 - r)]
+    for k in range(4):
+        a0 = k * math.pi / 2
+        n = max(2, int(math.pi / 2 * r / spacing))
+        th = a0 + np.linspace(0, math.pi / 2, n, endpoint=False)
+        pieces.append(np.stack([cx[k] + r * np.cos(th), cy[k] + r * np.sin(th)], axis=-1))
+        # straight edge to the next corner
+        p0 = np.array([cx[k] + r * math.cos(a0 + math.pi / 2), cy[k] + r * math.sin(a0 + math.pi / 2)])
+        k1 = (k + 1) % 4
+        p1 = np.array([cx[k1] + r * math.cos(a0 + math.pi / 2), cy[k1] + r * math.sin(a0 + math.pi / 2)])
+        m = max(2, int(np.linalg.norm(p1 - p0) / spacing))
+        t = np.linspace(0, 1, m, endpoint=False)[:, None]
+        pieces.append(p0 + t * (p1 - p0))
+    return np.concatenate(pieces) + np.array([320.0, 256.0])
+
+
+def test_corner_mask_on_rounded_rectangle():
+    from ibvs_jax import ph_spline
+
+    w, h, r = 300.0, 160.0, 15.0  # radius 15 px < CORNER_RADIUS_PX: four sharp corners
+    spl = ph_spline.fit_closed(_rounded_rectangle(w, h, r))
+    info = R.PathInfo(spl)
+    length = 2 * (w - 2 * r) + 2 * (h - 2 * r) + 2 * math.pi * r
+    assert info.length == pytest.approx(length, rel=2e-3)
+    # C2 interpolation overshoots the curvature where an arc meets a line (κ jumps there): ≈ 12 % here.
+    assert 0.8 * r < info.sharpest_radius < 1.02 * r
+    # Each corner arc (π r / 2) is widened by CORNER_AFTER_PX behind and CORNER_BEFORE_PX ahead.
+    # The spline's curvature passes 1/40 px⁻¹ a little outside the arc (C2 transition), so allow a few px.
+    expected = 4 * (math.pi * r / 2 + R.CORNER_AFTER_PX + R.CORNER_BEFORE_PX) / length
+    frac = info.near.mean()
+    assert abs(frac - expected) < 4 * 4.0 / length, (frac, expected)
+    # The middle of a long edge is not near a corner; the middle of a corner arc is.
+    mid_edge = np.argmin(np.abs(info.point[:, 1] - (256.0 + h / 2)) + np.abs(info.point[:, 0] - 320.0))
+    assert not info.near[mid_edge]
+    c = np.array([320.0 + w / 2 - r, 256.0 + h / 2 - r]) + r * np.array([math.cos(math.pi / 4), math.sin(math.pi / 4)])
+    assert info.near[np.argmin(np.linalg.norm(info.point - c, axis=1))]
+
+
+# --------------------------------------------------------------------------- camera view
+
+
+def test_camera_view_projects_the_arm_like_robot_and_camera():
+    import ibvs_jax as ij
+    from ibvs_jax import camera, camera_view, robot
+
+    sc = ij.default_scenario()
+    q = np.array([[0.2, 1.1], [-0.3, 1.6], [0.05, 0.9]])
+    t = np.arange(3) * 0.02
+    tip_px = np.asarray(camera.project(sc.camera, robot.forward_kinematics(sc.robot, q)))
+    img = np.full((sc.camera.height, sc.camera.width), 200, np.uint8)
+    view = camera_view.ViewData(sc, t, q, tip_px, image=img, desired=tip_px)
+    np.testing.assert_allclose(view.tip_px, tip_px, atol=1e-6)
+    l1 = float(sc.robot.l[0])
+    elbow = np.stack([l1 * np.cos(q[:, 0]), l1 * np.sin(q[:, 0])], -1)
+    np.testing.assert_allclose(view.elbow_px, np.asarray(camera.project(sc.camera, elbow)), atol=1e-6)
+    k = int(np.argmax(np.all((tip_px > 10) & (tip_px < [sc.camera.width - 10, sc.camera.height - 10]), axis=1)))
+    fr = camera_view.render_frame(view, k, label="")
+    assert fr.shape == (sc.camera.height, sc.camera.width, 3) and fr.dtype == np.uint8
+    u, v = np.round(tip_px[k]).astype(int)
+    assert tuple(fr[v, u]) == camera_view.TIP_RGB  # the tip dot is drawn where the arm's tip projects
+    idx = camera_view.frame_indices(np.arange(100) * 0.02, 0.3, 1.6, 0.62)
+    np.testing.assert_array_equal(idx, [15, 46, 77])
+
+
+# --------------------------------------------------------------------------- CLI and smoke run
+
+
+def test_cli_reproduce_options():
+    from ibvs_jax.cli import build_parser
+
+    args = build_parser().parse_args(["reproduce", "--quick", "--out", "x"])
+    assert args.quick and args.out == "x"
+    assert set(R.LEVELS) == {"full", "quick", "smoke"}
+    for lv in R.LEVELS.values():
+        assert lv.n_main % lv.chunk == 0 and lv.n_sweep % lv.chunk == 0  # one batch shape per level
+    assert R.LEVELS["full"].n_main >= 100  # the issue: ≥ 100 seeds for the Fig. 8 analogue
+    with pytest.raises(ValueError, match="unknown study"):
+        R.run("unused", studies=["nope"], progress=False)
+
+
+@pytest.mark.slow
+def test_smoke_run_writes_report_results_and_figures(tmp_path):
+    out = tmp_path / "rep"
+    env = dict(os.environ, IBVS_JAX_CACHE_DIR=str(tmp_path / "xla"), MPLBACKEND="Agg")
+    env.pop("XLA_FLAGS", None)
+    proc = subprocess.run([sys.executable, "-m", "ibvs_jax.reproduce", "--level", "smoke", "--out", str(out),
+                           "--devices", "2", "--json"], capture_output=True, text=True, env=env, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["meta"]["level"] == "smoke" and doc["meta"]["studies"] == list(R.STUDIES)
+    assert summary["claims"] == doc["claims"]
+    ids = {c["id"]: c for c in doc["claims"]}
+    assert {"smc_beats_pi", "smc_better_at_corners", "observer_beats_fixed"} <= set(ids)
+    for c in doc["claims"]:
+        assert c["verdict"] in {"holds", "partly", "mixed", "does not hold", "does not hold (reversed)", "n/a"}
+    expected = {"fig6", "fig7", "fig8", "along_path", "fig9", "fig10", "fig11", "depth", "fig12", "gif", "rates",
+                "robustness"}
+    assert expected <= set(doc["figures"])
+    report = (out / "report.md").read_text()
+    for key, f in doc["figures"].items():
+        p = out / f["path"]
+        data = p.read_bytes()
+        assert len(data) > 1000, key
+        assert data.startswith(GIF if p.suffix == ".gif" else PNG), key
+        assert f["path"] in report, key
+    assert "## Verdicts on the paper's claims" in report
+    # numbers in the report come from results.json
+    st = doc["studies"]["pi_vs_smc"]
+    assert f"{st['smc']['contour_mean']['mean']:.3f}" in report
+    assert doc["studies"]["pi_vs_smc"]["smc"]["n_seeds"] == R.LEVELS["smoke"].n_main
+    assert doc["studies"]["tuning"]["status"] == "skipped"

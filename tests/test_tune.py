@@ -1,0 +1,360 @@
+"""Gradient-based gain tuning (issue 5): ``ibvs_jax.tune``.
+
+One short scenario for everything (240 px/s, one lap, fixed depth: ~6 s of
+closed loop), so the objective is compiled once for the whole module —
+``tune.cached_objective`` is keyed on the scenario with its tuned gains
+normalised, so runs from different starting gains and the in-process CLI run
+share the compilation. "Poor" gains are the default SMC gains divided by 10
+(14.7 px lap RMS contour error here, against 1.8 px for the defaults).
+
+References used below: the held-out ``before``/``after`` metrics are checked
+against an independent :func:`ibvs_jax.monte_carlo` of the start / tuned
+scenario on the same test keys; resume is checked against an uninterrupted
+run (float64, 1e-10); CVaR against a numpy sort.
+"""
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+import ibvs_jax as ij
+from ibvs_jax import cli
+from ibvs_jax import tune as T
+
+SEEDS = 4  # training = validation = test set size everywhere: one compiled shape
+LR = 0.1
+
+
+def _div_smc(sc, d):
+    return sc.replace(smc=sc.smc.replace(k=sc.smc.k / d, Ks=sc.smc.Ks / d, Kb=sc.smc.Kb / d))
+
+
+@pytest.fixture(scope="module")
+def short():
+    return ij.default_scenario(feed_rate=240.0, laps=1, depth_mode="fixed")
+
+
+@pytest.fixture(scope="module")
+def poor(short):
+    return _div_smc(short, 10.0)
+
+
+@pytest.fixture(scope="module")
+def tuned(poor):
+    return T.tune(poor, steps=24, n_seeds=SEEDS, val_seeds=SEEDS, lr=LR, val_every=4, seed=0, progress=False)
+
+
+def _run(sc, **kw):
+    args = dict(steps=6, n_seeds=SEEDS, val_seeds=SEEDS, lr=LR, val_every=2, seed=1, progress=False)
+    args.update(kw)
+    return T.tune(sc, **args)
+
+
+# ----------------------------------------------------------------------------- tuning works
+
+
+def test_tuning_from_poor_gains_lowers_heldout_loss(tuned):
+    before = float(np.mean(tuned.before.contour_rms))
+    after = float(np.mean(tuned.after.contour_rms))
+    assert before > 10.0  # the start really is poor (~14.7 px)
+    assert after < before / 5.0, (before, after)  # measured: ~1 px after 24 steps (~14x)
+    assert np.all(tuned.after.contour_rms < tuned.before.contour_rms)  # every held-out seed improves
+    assert tuned.steps_done == 24 and not tuned.stopped_early
+    v = np.asarray(tuned.history["val_loss"])
+    assert tuned.history["val_step"] == [0, 4, 8, 12, 16, 20, 24]
+    assert v[-1] < v[0] / 5.0
+    assert len(tuned.history["loss"]) == 24 and np.all(np.isfinite(tuned.history["grad_norm"]))
+
+
+def test_tuned_gains_positive_finite_and_in_the_scenario(poor, tuned):
+    assert set(tuned.gains_after) == {"smc.k", "smc.Ks", "smc.Kb"}
+    for name, g in tuned.gains_after.items():
+        g = np.asarray(g)
+        assert np.all(np.isfinite(g)) and np.all(g > 0), (name, g)
+        np.testing.assert_array_equal(g, np.asarray(T.get_path(tuned.scenario, name)))
+        assert not np.allclose(g, tuned.gains_before[name])
+    # nothing but the tuned gains changed
+    a, b = (jax.tree_util.tree_leaves(sc.replace(smc=None)) for sc in (tuned.scenario, poor))
+    assert len(a) == len(b) > 10 and all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert jax.tree_util.tree_structure(tuned.scenario) == jax.tree_util.tree_structure(poor)
+
+
+def test_best_by_validation_is_returned(tuned):
+    h = tuned.history
+    i = int(np.argmin(h["val_loss"]))
+    assert tuned.best_step == h["val_step"][i]
+
+
+def test_heldout_metrics_match_independent_monte_carlo(poor, tuned):
+    keys, _ = T.heldout_seeds(0, SEEDS)["test"]
+    # The objective writes exp(log g) (within an ulp of g): compare like with like.
+    start = T.with_log_gains(poor, {n: jnp.log(g) for n, g in tuned.gains_before.items()})
+    ref_before = ij.monte_carlo(start, keys=keys)
+    ref_after = ij.monte_carlo(tuned.scenario, keys=keys)
+    # Two differently compiled programs (the objective closes over the scenario,
+    # monte_carlo takes it as an argument) round differently, and quantised
+    # encoders turn ulp differences into ~1e-5 relative ones. The seed-to-seed
+    # spread is ~2e-3 relative, so 1e-4 still pins down the seeds and the gains.
+    np.testing.assert_allclose(tuned.before.contour_rms, ref_before.contour_rms, rtol=1e-4)
+    np.testing.assert_allclose(tuned.after.contour_rms, ref_after.contour_rms, rtol=1e-4)
+    assert np.ptp(ref_before.contour_rms) / np.mean(ref_before.contour_rms) > 1e-3
+    # the test seeds are not the validation or training seeds
+    val_keys, _ = T.heldout_seeds(0, SEEDS)["val"]
+    train_keys, _ = T.training_seeds(0, 0, SEEDS)
+    kd = lambda k: {tuple(r) for r in np.asarray(jax.random.key_data(k)).reshape(SEEDS, -1)}  # noqa: E731
+    assert not (kd(keys) & kd(val_keys)) and not (kd(keys) & kd(train_keys)) and not (kd(val_keys) & kd(train_keys))
+
+
+def test_start_gains_returned_when_no_step_beats_them(short):
+    # Gradient *ascent* makes every step worse on validation: best-by-validation
+    # must then hand back the starting gains (best_step 0).
+    res = _run(short, steps=2, val_every=1, optimizer=optax.sgd(-1.0), clip_norm=1.0)  # ascent: always worse
+    assert res.best_step == 0
+    assert min(res.history["val_loss"][1:]) > res.history["val_loss"][0]
+    for name, g in res.gains_after.items():
+        np.testing.assert_array_equal(g, res.gains_before[name])
+    np.testing.assert_allclose(res.after.contour_rms, res.before.contour_rms, rtol=0, atol=0)
+
+
+def test_huge_steps_keep_gains_positive_and_finite(poor):
+    res = _run(poor, steps=3, val_every=1, optimizer=optax.sgd(8.0), clip_norm=1.0)  # |Δθ| = 8 per step
+    for name, g in res.gains_after.items():
+        assert np.all(np.isfinite(g)) and np.all(np.asarray(g) > 0), (name, g)
+
+
+def test_nonfinite_step_is_skipped_and_does_not_poison_adam(poor, monkeypatch):
+    vg, ev = T.cached_objective(poor, T.default_gains(poor))
+    calls = {"n": 0}
+
+    def bad_at_step_1(theta, keys, ukeys):
+        val, g, m = vg(theta, keys, ukeys)
+        calls["n"] += 1
+        if calls["n"] == 2:
+            g = jax.tree_util.tree_map(lambda x: x * jnp.nan, g)
+        return val, g, m
+
+    monkeypatch.setattr(T, "cached_objective", lambda *a, **k: (bad_at_step_1, ev))
+    res = _run(poor, steps=4, val_every=1)
+    assert np.isnan(res.history["grad_norm"][1]) and np.all(np.isfinite(np.delete(res.history["grad_norm"], 1)))
+    # validation after the bad step equals the one before it: θ did not move
+    assert res.history["val_loss"][2] == res.history["val_loss"][1]
+    # and Adam kept working afterwards (its moments are not NaN)
+    assert np.isfinite(res.history["val_loss"][-1]) and res.history["val_loss"][-1] < res.history["val_loss"][2]
+    for g in res.gains_after.values():
+        assert np.all(np.isfinite(g)) and np.all(np.asarray(g) > 0)
+
+
+def test_cvar_is_the_mean_of_the_worst_fraction():
+    x = jnp.asarray([3.0, 1.0, 7.0, 2.0, 5.0, 4.0, 6.0, 0.5])
+    np.testing.assert_allclose(T._aggregate(x, "cvar", 0.25), np.mean(np.sort(np.asarray(x))[-2:]))
+    np.testing.assert_allclose(T._aggregate(x, "cvar", 1.0), np.mean(x))
+    np.testing.assert_allclose(T._aggregate(x, "cvar", 0.01), 7.0)  # at least one seed
+    np.testing.assert_allclose(T._aggregate(x, "mean", 0.25), np.mean(x))
+    g = jax.grad(lambda y: T._aggregate(y, "cvar", 0.25))(x)  # gradient only into the worst seeds
+    np.testing.assert_allclose(g, np.where(np.isin(np.asarray(x), [7.0, 6.0]), 0.5, 0.0))
+
+
+def test_fixed_training_seeds_are_one_set():
+    a, _ = T.training_seeds(3, 0, SEEDS, fresh_seeds=False)
+    b, _ = T.training_seeds(3, 7, SEEDS, fresh_seeds=False)
+    c, _ = T.training_seeds(3, 7, SEEDS, fresh_seeds=True)
+    kd = lambda k: np.asarray(jax.random.key_data(k))  # noqa: E731
+    np.testing.assert_array_equal(kd(a), kd(b))
+    assert not np.array_equal(kd(b), kd(c))
+
+
+# ----------------------------------------------------------------------------- long runs lose nothing
+
+
+def _assert_same_run(a, b):
+    for k in ("step", "val_step"):
+        assert a.history[k] == b.history[k], k
+    for k in ("loss", "grad_norm", "val_loss"):
+        np.testing.assert_allclose(a.history[k], b.history[k], rtol=1e-10, atol=0, err_msg=k)
+    assert a.best_step == b.best_step and a.steps_done == b.steps_done
+    for name in a.gains_after:
+        np.testing.assert_allclose(a.gains_after[name], b.gains_after[name], rtol=1e-10, atol=0, err_msg=name)
+    np.testing.assert_allclose(a.after.contour_rms, b.after.contour_rms, rtol=1e-10, atol=0)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(poor):
+    return _run(poor)
+
+
+def test_interrupt_and_resume_equals_uninterrupted(poor, uninterrupted, tmp_path, monkeypatch):
+    ckpt = tmp_path / "tune.npz"
+    part = _run(poor, checkpoint_path=ckpt, checkpoint_every=2, stop_after=3)  # "killed" during step 4
+    assert part.steps_done == 3 and ckpt.exists()
+    with np.load(ckpt) as z:
+        assert json.loads(bytes(z["state_json"]).decode())["step"] == 2  # step 3 was not checkpointed: redone
+    assert not [f for f in os.listdir(tmp_path) if f.startswith(".tmp")]
+
+    # A crash in the middle of writing the next checkpoint leaves the previous one intact.
+    good = ckpt.read_bytes()
+
+    def dying_savez(fh, **arrays):
+        fh.write(good[: len(good) // 2])  # half a file ...
+        raise OSError(28, "No space left on device")  # ... then the disk fills up
+
+    monkeypatch.setattr(T._io.np, "savez", dying_savez)
+    with pytest.raises(OSError, match="No space"):
+        _run(poor, checkpoint_path=ckpt, checkpoint_every=2, resume=True)
+    monkeypatch.undo()
+    assert ckpt.read_bytes() == good
+    assert not [f for f in os.listdir(tmp_path) if f.startswith(".tmp")]
+
+    resumed = _run(poor, checkpoint_path=ckpt, checkpoint_every=2, resume=True)
+    _assert_same_run(resumed, uninterrupted)
+    # resuming a finished run is a no-op that returns the same result
+    _assert_same_run(_run(poor, checkpoint_path=ckpt, checkpoint_every=2, resume=True), uninterrupted)
+
+
+def test_ctrl_c_checkpoints_the_last_finished_step(poor, uninterrupted, tmp_path):
+    ckpt = tmp_path / "tune.npz"
+
+    def adam_interrupted_at(k):
+        inner, count = optax.adam(LR), {"n": 0}
+
+        def update(g, state, params=None):
+            count["n"] += 1
+            if count["n"] == k:
+                raise KeyboardInterrupt
+            return inner.update(g, state, params)
+
+        return optax.GradientTransformation(inner.init, update)
+
+    with pytest.raises(KeyboardInterrupt):  # Ctrl-C during step 5; checkpoint_every would only save at 100
+        _run(poor, checkpoint_path=ckpt, checkpoint_every=100, optimizer=adam_interrupted_at(5))
+    with np.load(ckpt) as z:
+        assert json.loads(bytes(z["state_json"]).decode())["step"] == 4
+    resumed = _run(poor, checkpoint_path=ckpt, checkpoint_every=100, optimizer=adam_interrupted_at(-1), resume=True)
+    _assert_same_run(resumed, uninterrupted)  # the custom Adam is the default Adam
+
+
+@pytest.mark.parametrize("damage", ["truncated", "garbage", "empty", "not_a_checkpoint"])
+def test_damaged_checkpoint_is_never_read(poor, uninterrupted, tmp_path, damage):
+    ckpt = tmp_path / "tune.npz"
+    _run(poor, checkpoint_path=ckpt, checkpoint_every=2, stop_after=2)
+    good = ckpt.read_bytes()
+    bad = {"truncated": good[: len(good) * 2 // 3], "garbage": os.urandom(len(good)), "empty": b""}.get(damage)
+    if bad is None:
+        np.savez(ckpt, theta=np.zeros(3))  # a valid npz, but not ours
+    else:
+        ckpt.write_bytes(bad)
+    before = ckpt.read_bytes()
+    with pytest.raises(T.CheckpointError, match=r"unreadable .*delete it to start over"):
+        _run(poor, checkpoint_path=ckpt, checkpoint_every=2, resume=True)
+    assert ckpt.read_bytes() == before  # left for the user to inspect, not overwritten
+
+
+def test_checkpoint_of_other_settings_is_refused(poor, tmp_path):
+    ckpt = tmp_path / "tune.npz"
+    _run(poor, checkpoint_path=ckpt, checkpoint_every=2, stop_after=2)
+    for change in (dict(lr=0.05), dict(n_seeds=2), dict(seed=2), dict(fresh_seeds=False), dict(val_every=3)):
+        with pytest.raises(T.CheckpointError, match="different tuning run"):
+            _run(poor, checkpoint_path=ckpt, checkpoint_every=2, resume=True, **change)
+    with pytest.raises(T.CheckpointError, match="different tuning run"):  # other starting gains
+        _run(_div_smc(poor, 2.0), checkpoint_path=ckpt, checkpoint_every=2, resume=True)
+
+
+# ----------------------------------------------------------------------------- invalid settings
+
+
+@pytest.mark.parametrize("kw, exc, match", [
+    (dict(steps=0), ValueError, r"steps must be an integer >= 1; got 0"),
+    (dict(steps=2.5), ValueError, r"steps must be an integer"),
+    (dict(n_seeds=0), ValueError, r"n_seeds must be an integer >= 1; got 0"),
+    (dict(val_seeds=0), ValueError, r"val_seeds must be an integer >= 1"),
+    (dict(gains=["smc.k", "smc.Kz"]), ValueError, r"unknown gain name\(s\) \['smc.Kz'\]; valid: smc.k"),
+    (dict(gains=["observer.k1"]), ValueError, r"no effect with controller='smc_tanh', depth_mode='fixed'"),
+    (dict(gains=["smc.k", "smc.k"]), ValueError, r"must not repeat"),
+    (dict(gains=[]), ValueError, r"at least one gain"),
+    (dict(gains=[3]), TypeError, r"sequence of gain names"),
+    (dict(lr=-0.1), ValueError, r"lr \(learning rate\) must be a finite number > 0; got -0.1"),
+    (dict(lr=0.0), ValueError, r"lr \(learning rate\) must be"),
+    (dict(lr=float("nan")), ValueError, r"lr \(learning rate\) must be"),
+    (dict(clip_norm=0.0), ValueError, r"clip_norm must be"),
+    (dict(risk="max"), ValueError, r"risk must be 'mean' or 'cvar'"),
+    (dict(risk="cvar", cvar_alpha=0.0), ValueError, r"cvar_alpha must be in \(0, 1\]"),
+    (dict(patience=0), ValueError, r"patience must be an integer >= 1"),
+    (dict(resume=True), ValueError, r"resume=True needs checkpoint_path"),
+    (dict(optimizer="adam"), TypeError, r"optax.GradientTransformation; got str"),
+])
+def test_invalid_settings_raise_clear_errors(short, kw, exc, match):
+    args = dict(steps=2, n_seeds=2, progress=False)
+    args.update(kw)
+    with pytest.raises(exc, match=match):
+        T.tune(short, **args)
+
+
+def test_nonpositive_gain_cannot_be_tuned_in_log_space(short):
+    sc = short.replace(controller="pi", pi=short.pi.replace(Ki=jnp.zeros(2)))
+    with pytest.raises(ValueError, match=r"gain pi.Ki must be > 0 to be tuned in log space"):
+        T.tune(sc, steps=1, n_seeds=1, progress=False)
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--steps", "0"], r"--steps must be an integer >= 1; got '0'"),
+    (["--seeds", "0"], r"--seeds must be an integer >= 1; got '0'"),
+    (["--val-seeds", "0"], r"--val-seeds must be an integer >= 1"),
+    (["--lr", "-0.1"], r"--lr must be a finite number > 0; got '-0.1'"),
+    (["--controller", "lqr"], r"invalid choice: 'lqr'"),
+    (["--depth", "true"], r"invalid choice: 'true'"),
+    (["--resume"], r"--resume needs --out DIR"),
+])
+def test_cli_bad_arguments_exit_2_with_one_line(argv, match, capsys):
+    try:
+        rc = cli.main(["tune"] + argv)
+    except SystemExit as e:  # argparse-level errors
+        rc = e.code
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert err.startswith("ibvs-jax: error: ")
+    import re
+
+    assert re.search(match, err), err
+
+
+def test_cli_damaged_checkpoint_exits_2_with_one_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))  # restored afterwards
+    (tmp_path / "tune_checkpoint.npz").write_bytes(b"PK\x03\x04 half a zip")
+    rc = cli.main(["tune", "--depth", "fixed", "--feed-rate", "240", "--laps", "1", "--steps", "2", "--seeds", "4",
+                   "--val-seeds", "4", "--devices", "1", "--out", str(tmp_path), "--resume", "--json"])
+    err = capsys.readouterr().err
+    assert rc == 2 and len(err.strip().splitlines()) == 1, err
+    assert "is unreadable" in err and "tune_checkpoint.npz" in err
+
+
+def test_cli_tune_end_to_end(tmp_path, capsys, monkeypatch, short):
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))  # the CLI sets its device flag; restore it
+    out = tmp_path / "run"
+    rc = cli.main(["tune", "--depth", "fixed", "--feed-rate", "240", "--laps", "1", "--steps", "2", "--seeds",
+                   str(SEEDS), "--val-seeds", str(SEEDS), "--devices", "1", "--out", str(out), "--json"])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    d = json.loads(cap.out)
+    for part in ("before", "after"):
+        assert np.isfinite(d[part]["contour_rms"]["mean"]) and d[part]["contour_rms"]["max"] > 0
+    assert len(d["history"]["loss"]) == 2 and d["steps_done"] == 2
+    assert set(d["gains_after"]) == {"smc.k", "smc.Ks", "smc.Kb"}
+    assert d["settings"]["depth_mode"] == "fixed" and d["settings"]["feed_rate"] == 240.0
+    assert d["tune_settings"]["n_seeds"] == SEEDS and d["tune_settings"]["steps"] == 2
+    on_disk = json.loads((out / "tune.json").read_text())
+    assert on_disk["before"] == d["before"] and on_disk["after"] == d["after"]
+    png = (out / "tune_loss.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
+    assert d["figure"] == str(out / "tune_loss.png")
+    # the JSON's before equals the library on the same scenario and seeds
+    res = T.tune(short, steps=2, n_seeds=SEEDS, val_seeds=SEEDS, lr=0.05, progress=False)
+    np.testing.assert_allclose(d["before"]["contour_rms"]["mean"], np.mean(res.before.contour_rms), rtol=1e-9)
+    np.testing.assert_allclose(d["after"]["contour_rms"]["mean"], np.mean(res.after.contour_rms), rtol=1e-9)
