@@ -18,6 +18,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from . import ph_spline as _ph
 from .ph_spline import PHSpline
 
 
@@ -52,12 +53,26 @@ class Metrics(NamedTuple):
     lap2_steps: jax.Array
 
 
-def closest_parameter(spline: PHSpline, f: jax.Array, s0: jax.Array, window: int = 12, newton_iters: int = 6) -> jax.Array:
-    """Parameter of the point of ``spline`` closest to ``f`` near ``s0``.
+def _point_d1_d2(spline: PHSpline, s: jax.Array):
+    """r, r', r'' at ``s`` from one coefficient gather (vs three separate calls)."""
+    k, t, _ = spline._locate(s)
+    c0 = spline.coef[k]  # (…, 6, 2)
+    c1 = _ph._deriv_coef(c0, axis=-2)
+    c2 = _ph._deriv_coef(c1, axis=-2)
+    return _ph._horner_vec(c0, t), _ph._horner_vec(c1, t), _ph._horner_vec(c2, t)
 
-    A coarse search over ``s0 + [−window, window]`` (quarter-segment steps)
-    picks the basin; Newton on ``g(s) = (r(s) − f)·r'(s) = 0`` with
-    ``g' = |r'|² + (r − f)·r''`` refines it (steps clipped to ±0.5 segment).
+
+def closest_parameter(spline: PHSpline, f: jax.Array, s0: jax.Array, window: int = 10, newton_iters: int = 5) -> jax.Array:
+    """Parameter of the point of ``spline`` closest to ``f`` within ``window``
+    segments of ``s0``.
+
+    The nearest knot among ``floor(s0) − window … floor(s0) + window`` picks the
+    basin (knots are ~1 px apart on the default contour, the tip lags the
+    command by a few segments at most); Newton on ``g(s) = (r(s) − f)·r'(s) = 0``
+    with ``g' = |r'|² + (r − f)·r''`` refines it (steps clipped to ±0.5
+    segment; 5 iterations converge to ~1e-10 px). A tip farther than
+    ``window`` segments from the command gets the closest point inside the
+    window (an upper bound of the true distance).
 
     Args:
       f: (…, 2) px.  s0: (…) initial parameter (e.g. the interpolator's ξ).
@@ -66,15 +81,16 @@ def closest_parameter(spline: PHSpline, f: jax.Array, s0: jax.Array, window: int
     """
     f = jax.lax.stop_gradient(f)
     s0 = jax.lax.stop_gradient(s0)
-    offs = jnp.linspace(-window, window, 8 * window + 1, dtype=s0.dtype)
-    cand = s0[..., None] + offs
-    d2 = jnp.sum((spline.point(cand) - f[..., None, :]) ** 2, axis=-1)
+    n = spline.n_segments
+    offs = jnp.arange(-window, window + 1, dtype=s0.dtype)
+    cand = jnp.floor(s0)[..., None] + offs  # (…, 2W+1) integer parameters = knots
+    idx = (cand - n * jnp.floor(cand / n)).astype(jnp.int32) % n
+    d2 = jnp.sum((spline.knots[idx] - f[..., None, :]) ** 2, axis=-1)
     s = jnp.take_along_axis(cand, jnp.argmin(d2, axis=-1)[..., None], axis=-1)[..., 0]
 
     def newton(s, _):
-        diff = spline.point(s) - f
-        d1 = spline.derivative(s)
-        d2_ = spline.second_derivative(s)
+        r, d1, d2_ = _point_d1_d2(spline, s)
+        diff = r - f
         g = jnp.sum(diff * d1, -1)
         gp = jnp.sum(d1 * d1, -1) + jnp.sum(diff * d2_, -1)
         gp = jnp.where(gp > 0, gp, jnp.sum(d1 * d1, -1))  # keep descending when curvature makes g' ≤ 0
