@@ -27,7 +27,7 @@ loss vs rollouts and vs compute time, log-y) and ``gradient_loss.png`` (the
 gradient tuner's training/validation curve).
 
     python experiments/tune_vs_cmaes.py --quick          # ~4 min on 2 shared cores
-    python experiments/tune_vs_cmaes.py                  # full: ~15 min
+    python experiments/tune_vs_cmaes.py                  # full: ~25 min (+ lr 0.2 and 4-seed gradient runs)
     python experiments/tune_vs_cmaes.py --start poor --depth fixed --skip-cma   # target (b)
 """
 
@@ -63,6 +63,11 @@ def _parse(argv=None):
     p.add_argument("--depth", choices=["observer", "fixed"], default="observer")
     p.add_argument("--controller", choices=["smc_tanh", "pi"], default="smc_tanh")
     p.add_argument("--skip-cma", action="store_true", help="gradient tuner only (targets a and b)")
+    p.add_argument("--grad-variants", nargs="*", default=None, metavar="LR:SEEDS[:STEPS]",
+                   help="extra gradient runs (Adam learning rate, seeds per step, steps; default steps: the same "
+                        "rollout budget as the main run). Full mode default: 0.2:16 0.05:4; quick: none")
+    p.add_argument("--reuse-cma", default=None, metavar="JSON",
+                   help="take the CMA-ES runs from an earlier tune_vs_cmaes.json (same scenario, seeds, start)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--devices", type=int, default=None, help="CPU host devices (default: all cores)")
     p.add_argument("--x64", action="store_true")
@@ -70,6 +75,20 @@ def _parse(argv=None):
     a.steps = a.steps or (30 if a.quick else 100)
     a.cma_seeds = a.cma_seeds or ([a.seeds] if a.quick else [a.seeds, 4])
     a.cma_repeats = a.cma_repeats or (1 if a.quick else 2)
+    if a.grad_variants is None:  # full mode: a larger step size, and the gradient tuner at CMA-ES's 4 seeds
+        a.grad_variants = [] if a.quick else ["0.2:16", "0.05:4"]
+    variants = []
+    for v in a.grad_variants:
+        try:
+            parts = v.split(":")
+            lr, n = float(parts[0]), int(parts[1])
+            steps = int(parts[2]) if len(parts) > 2 else max(1, round(a.steps * a.seeds / n))
+        except (ValueError, IndexError):
+            p.error(f"--grad-variants: expected LR:SEEDS[:STEPS], got {v!r}")
+        if not (lr > 0 and n >= 1 and steps >= 1):
+            p.error(f"--grad-variants: need LR > 0, SEEDS >= 1, STEPS >= 1; got {v!r}")
+        variants.append((lr, n, steps))
+    a.grad_variants = variants
     for name in ("steps", "seeds", "val_seeds", "test_seeds", "val_every"):
         if getattr(a, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1")
@@ -143,33 +162,6 @@ def _run(args) -> dict:
     print(f"[tune_vs_cmaes] {args.controller}/{args.depth}, start={args.start}, {sc.n_steps} visual steps, "
           f"{len(jax.devices())} devices, {jnp.dtype(dtype).name}, load {load0[0]:.1f}", file=sys.stderr)
 
-    # ------------------------------------------------------------------ gradient tuner
-    t0 = time.perf_counter()
-    res = T.tune(sc, steps=args.steps, n_seeds=args.seeds, lr=args.lr, val_seeds=args.val_seeds,
-                 test_seeds=args.test_seeds, val_every=args.val_every, seed=args.seed,
-                 progress=getattr(args, "progress", True))
-    grad_wall = time.perf_counter() - t0
-    load_grad = os.getloadavg()
-    T.loss_curve_figure(res, os.path.join(args.out, "gradient_loss.png"),
-                        title=f"gradient tuner: {args.controller}/{args.depth}, start={args.start}")
-    h = res.history
-    grad_curve = {"rollouts": [int(s) * args.seeds for s in h["val_step"]], "steps": list(h["val_step"]),
-                  "val_loss": list(h["val_loss"])}
-    gains_after = {k: np.asarray(v).tolist() for k, v in res.gains_after.items()}
-    gradient = {"steps": args.steps, "n_seeds": args.seeds, "lr": args.lr, "wall_s": grad_wall,
-                "rollouts": args.steps * args.seeds, "best_step": res.best_step, "curve": grad_curve,
-                "test_before": float(np.mean(res.before.contour_rms)),
-                "test_after": float(np.mean(res.after.contour_rms)),
-                "test_before_ci95": float(1.96 * np.std(res.before.contour_rms, ddof=1) / math.sqrt(args.test_seeds)),
-                "test_after_ci95": float(1.96 * np.std(res.after.contour_rms, ddof=1) / math.sqrt(args.test_seeds)),
-                "gains_before": {k: np.asarray(v).tolist() for k, v in res.gains_before.items()},
-                "gains_after": gains_after, "load_end": load_grad[0]}
-    print(f"[gradient] {args.steps} steps x {args.seeds} seeds in {grad_wall:.0f} s (incl. compile): test "
-          f"{gradient['test_before']:.4f} -> {gradient['test_after']:.4f} px "
-          f"({100 * (1 - gradient['test_after'] / gradient['test_before']):.1f} % lower, "
-          f"{gradient['test_before'] / gradient['test_after']:.2f}x)", file=sys.stderr)
-
-    # ------------------------------------------------------------------ cost of one evaluation
     def best_of(f, reps=3):
         ts = []
         for _ in range(reps):
@@ -178,18 +170,66 @@ def _run(args) -> dict:
             ts.append(time.perf_counter() - t)
         return min(ts)
 
-    k16, u16 = T.training_seeds(args.seed, 0, args.seeds)
-    t_grad = best_of(lambda: vg(theta0, k16, u16))
-    t_fwd = best_of(lambda: ev(theta0, k16, u16)[0])
+    # ------------------------------------------------------------------ gradient tuner(s)
+    def gradient_run(lr, n, steps, figure):
+        t = time.perf_counter()
+        res = T.tune(sc, steps=steps, n_seeds=n, lr=lr, val_seeds=args.val_seeds, test_seeds=args.test_seeds,
+                     val_every=args.val_every, seed=args.seed, progress=getattr(args, "progress", True))
+        wall = time.perf_counter() - t
+        if figure:
+            T.loss_curve_figure(res, os.path.join(args.out, figure),
+                                title=f"gradient tuner (Adam, lr {lr}, {n} seeds/step): {args.controller}/"
+                                      f"{args.depth}, start: {args.start}")
+        h = res.history
+        kk, uu = T.training_seeds(args.seed, 0, n)
+        t_grad = best_of(lambda: vg(theta0, kk, uu))
+        t_fwd = best_of(lambda: ev(theta0, kk, uu)[0])
+        b, a_ = np.asarray(res.before.contour_rms), np.asarray(res.after.contour_rms)
+        out = {"steps": steps, "n_seeds": n, "lr": lr, "wall_s": wall, "rollouts": steps * n,
+               "best_step": res.best_step,
+               "curve": {"rollouts": [int(s_) * n for s_ in h["val_step"]], "steps": list(h["val_step"]),
+                         "val_loss": list(h["val_loss"])},
+               "test_before": float(b.mean()), "test_after": float(a_.mean()),
+               "test_before_ci95": float(1.96 * b.std(ddof=1) / math.sqrt(len(b))),
+               "test_after_ci95": float(1.96 * a_.std(ddof=1) / math.sqrt(len(a_))),
+               "gains_before": {k: np.asarray(v).tolist() for k, v in res.gains_before.items()},
+               "gains_after": {k: np.asarray(v).tolist() for k, v in res.gains_after.items()},
+               "grad_step_s": t_grad, "forward_s": t_fwd, "load_end": os.getloadavg()[0]}
+        print(f"[gradient] lr {lr}, {steps} steps x {n} seeds in {wall:.0f} s (incl. compile): test "
+              f"{out['test_before']:.4f} -> {out['test_after']:.4f} px "
+              f"({100 * (1 - out['test_after'] / out['test_before']):.1f} % lower, "
+              f"{out['test_before'] / out['test_after']:.2f}x); gradient step {t_grad:.3f} s, forward {t_fwd:.3f} s "
+              f"({t_grad / t_fwd:.1f}x)", file=sys.stderr)
+        return out
+
+    gradient = gradient_run(args.lr, args.seeds, args.steps, "gradient_loss.png")
+    t_grad, t_fwd = gradient["grad_step_s"], gradient["forward_s"]
     timing = {"grad_step_s": t_grad, "forward_s": t_fwd, "grad_over_forward": t_grad / t_fwd,
               "n_seeds": args.seeds, "load": os.getloadavg()[0]}
-    print(f"[timing] gradient step {t_grad:.3f} s, forward {t_fwd:.3f} s for {args.seeds} seeds: "
-          f"ratio {t_grad / t_fwd:.1f}", file=sys.stderr)
+    variants = []
+    for i, (lr, n, steps) in enumerate(args.grad_variants):
+        variants.append(gradient_run(lr, n, steps, f"gradient_loss_variant{i + 1}.png"))
 
     result = {"scenario": T.scenario_settings(sc), "start": args.start, "gains": list(names), "dim": dim,
               "devices": len(jax.devices()), "dtype": jnp.dtype(dtype).name, "load_start": load0[0],
-              "val_seeds": args.val_seeds, "test_seeds": args.test_seeds, "gradient": gradient, "timing": timing,
-              "args": vars(args)}
+              "val_seeds": args.val_seeds, "test_seeds": args.test_seeds, "gradient": gradient,
+              "gradient_variants": variants, "timing": timing, "args": vars(args)}
+
+    if args.reuse_cma:
+        with open(args.reuse_cma) as fh:
+            old = json.load(fh)
+        same = {k: (old.get(k), result[k]) for k in ("start", "val_seeds", "test_seeds", "gains")}
+        same["scenario"] = (old["scenario"]["fingerprint"], result["scenario"]["fingerprint"])
+        same["seed"] = (old["args"]["seed"], args.seed)
+        same["dtype"] = (old["dtype"], result["dtype"])
+        bad = {k: v for k, v in same.items() if v[0] != v[1]}
+        if bad or "cma" not in old:
+            raise SystemExit(f"--reuse-cma {args.reuse_cma}: not comparable (differs: {bad or 'no CMA-ES runs'})")
+        result["cma"] = old["cma"]
+        result["cma_reused_from"] = args.reuse_cma
+        timing.update({k: v for k, v in old["timing"].items() if k.startswith(("cma_", "equal_time"))})
+        result["comparison"] = _compare(result, np)
+        args.skip_cma = True
 
     # ------------------------------------------------------------------ CMA-ES
     if not args.skip_cma:
@@ -228,7 +268,7 @@ def _run(args) -> dict:
         with open(tmp, "w") as fh:
             fh.write(md)
     result["figures"] = [os.path.join(args.out, "gradient_loss.png")]
-    if not args.skip_cma:
+    if "cma" in result:
         _figure(result, os.path.join(args.out, "tune_vs_cmaes.png"), np)
         result["figures"].append(os.path.join(args.out, "tune_vs_cmaes.png"))
     result["markdown"] = md
@@ -299,27 +339,27 @@ def _first_reach(rollouts, losses, level):
 
 
 def _compare(result, np):
-    """The issue's target: rollouts the gradient tuner needs to reach each CMA-ES
-    run's best held-out (validation) loss, against the rollouts CMA-ES needed."""
-    g = result["gradient"]
-    gr, gv = g["curve"]["rollouts"], g["curve"]["val_loss"]
-    t_grad = result["timing"]["grad_step_s"]
+    """The issue's target: rollouts each gradient run needs to reach each CMA-ES
+    run's best held-out (validation) loss, against the rollouts CMA-ES needed
+    (and the same in modelled compute time)."""
     rows = []
-    for run in result["cma"]:
-        level = run["best_val"]
-        r_cma = _first_reach(run["curve"]["rollouts"], run["curve"]["val_loss"], level)
-        r_grad = _first_reach(gr, gv, level)
-        # CMA-ES at the gradient tuner's budget (equal rollouts)
-        cr, cv = run["curve"]["rollouts"], run["curve"]["val_loss"]
-        at_equal = min(v for r, v in zip(cr, cv) if r <= g["rollouts"])
-        rows.append({
-            "cma_seeds": run["n_seeds"], "repeat": run["repeat"], "cma_best_val": level, "cma_rollouts_to_best": r_cma,
-            "grad_rollouts_to_cma_best": r_grad,
-            "rollout_ratio": (r_cma / r_grad) if r_grad else None,
-            "time_ratio": ((r_cma / (run["popsize"] * run["n_seeds"])) * run["generation_s"]
-                           / ((r_grad / g["n_seeds"]) * t_grad)) if r_grad else None,
-            "cma_best_val_at_equal_rollouts": at_equal, "grad_best_val": float(np.min(gv)),
-        })
+    for g in [result["gradient"]] + result.get("gradient_variants", []):
+        gr, gv = g["curve"]["rollouts"], g["curve"]["val_loss"]
+        for run in result["cma"]:
+            level = run["best_val"]
+            r_cma = _first_reach(run["curve"]["rollouts"], run["curve"]["val_loss"], level)
+            r_grad = _first_reach(gr, gv, level)
+            cr, cv = run["curve"]["rollouts"], run["curve"]["val_loss"]
+            at_equal = min(v for r, v in zip(cr, cv) if r <= g["rollouts"])  # CMA-ES at the gradient's budget
+            t_cma = r_cma / (run["popsize"] * run["n_seeds"]) * run["generation_s"]
+            rows.append({
+                "gradient": f"lr {g['lr']}, {g['n_seeds']} seeds", "cma_seeds": run["n_seeds"],
+                "repeat": run["repeat"], "cma_best_val": level, "cma_rollouts_to_best": r_cma,
+                "grad_rollouts_to_cma_best": r_grad,
+                "rollout_ratio": (r_cma / r_grad) if r_grad else None,
+                "time_ratio": (t_cma / (r_grad / g["n_seeds"] * g["grad_step_s"])) if r_grad else None,
+                "cma_best_val_at_equal_rollouts": at_equal, "grad_best_val": float(np.min(gv)),
+            })
     return rows
 
 
@@ -361,6 +401,11 @@ def _markdown(r) -> str:
         f"{g['steps'] * t['grad_step_s']:.0f} | {g['wall_s']:.0f} (incl. compile) | "
         f"{_fmt(min(g['curve']['val_loss']))} | {_fmt(g['test_after'])} ± {_fmt(g['test_after_ci95'])} |",
     ]
+    for v in r.get("gradient_variants", []):
+        lines.append(
+            f"| gradient (Adam, lr {v['lr']}) | {v['n_seeds']} | {v['rollouts']} | {v['steps']} | "
+            f"{v['steps'] * v['grad_step_s']:.0f} | {v['wall_s']:.0f} (incl. compile) | "
+            f"{_fmt(min(v['curve']['val_loss']))} | {_fmt(v['test_after'])} ± {_fmt(v['test_after_ci95'])} |")
     for c in r.get("cma", []):
         lines.append(
             f"| CMA-ES (σ0 {c['sigma0']}, λ {c['popsize']}, run {c['repeat']}) | {c['n_seeds']} | {c['rollouts']} | "
@@ -369,27 +414,28 @@ def _markdown(r) -> str:
     lines += ["", "Held-out (validation) loss of the current iterate (Adam's θ, CMA-ES's mean) at a number of "
               "training rollouts (last evaluation at or below it):", ""]
     marks = sorted({m for m in (80, 160, 320, 640, 1280, 2560, 5120, 10240, 20480, 40960)
-                    if m <= max([g["rollouts"]] + [c["rollouts"] for c in r.get("cma", [])])})
+                    if m <= max([g["rollouts"]] + [v["rollouts"] for v in r.get("gradient_variants", [])]
+                                + [c["rollouts"] for c in r.get("cma", [])])})
 
     def at(curve, m):
         vals = [v for x, v in zip(curve["rollouts"], curve["val_loss"]) if x <= m]
         return vals[-1] if vals and max(curve["rollouts"]) >= m else None
 
-    head = "| rollouts | gradient | " + " | ".join(
-        f"CMA-ES {c['n_seeds']} seeds (run {c['repeat']})" for c in r.get("cma", [])) + " |"
-    lines += [head, "|" + "---|" * (2 + len(r.get("cma", [])))]
+    cols = [(f"gradient (lr {v['lr']}, {v['n_seeds']} seeds)", v["curve"]) for v in [g] + r.get("gradient_variants", [])]
+    cols += [(f"CMA-ES {c['n_seeds']} seeds (run {c['repeat']})", c["curve"]) for c in r.get("cma", [])]
+    lines += ["| rollouts | " + " | ".join(name for name, _ in cols) + " |", "|---|" + "---|" * len(cols)]
     for m in marks:
-        lines.append(f"| {m} | {_fmt(at(g['curve'], m))} | " + " | ".join(
-            _fmt(at(c["curve"], m)) for c in r.get("cma", [])) + " |")
+        lines.append(f"| {m} | " + " | ".join(_fmt(at(curve, m)) for _, curve in cols) + " |")
     if r.get("comparison"):
         lines += ["", "Target: the gradient tuner reaches CMA-ES's best held-out loss with ≥ 5× fewer rollouts.", "",
-                  "| CMA-ES run | its best val loss | CMA-ES rollouts to it | gradient rollouts to it | rollout ratio | "
-                  "compute ratio | CMA-ES at the gradient's budget | gradient best |",
-                  "|---|---|---|---|---|---|---|---|"]
+                  "| gradient run | CMA-ES run | its best val loss | CMA-ES rollouts to it | gradient rollouts to it | "
+                  "rollout ratio | compute ratio | CMA-ES at the gradient's budget | gradient best |",
+                  "|---|---|---|---|---|---|---|---|---|"]
         for c in r["comparison"]:
+            reach = c["grad_rollouts_to_cma_best"]
             lines.append(
-                f"| {c['cma_seeds']} seeds, run {c['repeat']} | {_fmt(c['cma_best_val'])} | {c['cma_rollouts_to_best']} | "
-                f"{_fmt(c['grad_rollouts_to_cma_best'], 'd') if c['grad_rollouts_to_cma_best'] is not None else 'not reached'} | "
+                f"| {c['gradient']} | {c['cma_seeds']} seeds, run {c['repeat']} | {_fmt(c['cma_best_val'])} | "
+                f"{c['cma_rollouts_to_best']} | {reach if reach is not None else 'not reached'} | "
                 f"{_fmt(c['rollout_ratio'], '.1f')} | {_fmt(c['time_ratio'], '.1f')} | "
                 f"{_fmt(c['cma_best_val_at_equal_rollouts'])} | {_fmt(c['grad_best_val'])} |")
     return "\n".join(lines) + "\n"
@@ -406,12 +452,14 @@ def _figure(r, path, np):
 
     g, t = r["gradient"], r["timing"]
     fig, axes = plt.subplots(1, 2, figsize=(12.5, 4.6), sharey=True)
-    colors = {r["gradient"]["n_seeds"]: "#d95f02", 4: "#7570b3", 8: "#e7298a", 32: "#66a61e"}
+    colors = {16: "#d95f02", 4: "#7570b3", 8: "#e7298a", 32: "#66a61e"}
     for ax, xkey in zip(axes, ("rollouts", "time")):
-        gx = np.asarray(g["curve"]["rollouts"], float)
-        gxs = gx / g["n_seeds"] * t["grad_step_s"] if xkey == "time" else gx
-        ax.plot(np.maximum(gxs, gxs[1] / 2 if len(gxs) > 1 else 1), g["curve"]["val_loss"], "o-", color="#1b9e77",
-                ms=3.5, lw=2, label=f"gradient (Adam), {g['n_seeds']} seeds/step", zorder=5)
+        for v, col, mk in zip([g] + r.get("gradient_variants", []), ("#1b9e77", "#1f78b4", "#a6761d", "#e6ab02"),
+                              ("o", "s", "^", "D")):
+            gx = np.asarray(v["curve"]["rollouts"], float)
+            gxs = gx / v["n_seeds"] * v["grad_step_s"] if xkey == "time" else gx
+            ax.plot(np.maximum(gxs, gxs[1] / 2 if len(gxs) > 1 else 1), v["curve"]["val_loss"], mk + "-", color=col,
+                    ms=3, lw=2, label=f"gradient (Adam lr {v['lr']}), {v['n_seeds']} seeds/step", zorder=5)
         for c in r["cma"]:
             cx = np.asarray(c["curve"]["rollouts"], float)
             cxs = cx / (c["popsize"] * c["n_seeds"]) * c["generation_s"] if xkey == "time" else cx

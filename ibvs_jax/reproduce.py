@@ -95,6 +95,12 @@ LABELS = {
 CORNER_RADIUS_PX = 40.0
 CORNER_BEFORE_PX = 5.0
 CORNER_AFTER_PX = 20.0
+#: The apex of a corner: [−APEX_BEFORE_PX, +APEX_AFTER_PX] of arc length around its sharpest point
+#: (the error peak lags the curvature peak by a few px).
+APEX_BEFORE_PX = 5.0
+APEX_AFTER_PX = 10.0
+#: A robustness-sweep point is marked unstable above this multiple of the best variant's value there.
+UNSTABLE_FACTOR = 10.0
 
 STUDIES = ("pi_vs_smc", "observer", "camera_view", "tuning", "rates", "robustness")
 
@@ -143,7 +149,7 @@ LEVELS = {
         noise_px=(0.0, 0.25, 0.5, 1.0, 1.5, 2.0), mu_scales=(0.9, 0.95, 1.0, 1.05, 1.1),
         delays=(0, 1, 2, 3), delay_controllers=("pi", "smc_tanh"), outlier_probs=(0.0, 0.01, 0.02, 0.05),
         tune_steps=30, tune_seeds=16, tune_val=16, tune_lr=0.05,
-        sr50_crossover_hz=(3.0, 4.0, 5.0, 6.0, 7.0), sr50_gain_scale=(0.75, 1.0, 1.25, 1.5),
+        sr50_crossover_hz=(6.0, 8.0, 10.0, 12.5, 15.0, 20.0), sr50_gain_scale=(0.5, 0.75, 1.0),
         sr1k_latency_steps=(1, 20),
         gif_step_s=0.2, cmaes=True,
     ),
@@ -152,7 +158,7 @@ LEVELS = {
         noise_px=(0.0, 0.5, 1.0, 2.0), mu_scales=(0.9, 1.0, 1.1),
         delays=(1, 3), delay_controllers=("smc_tanh",), outlier_probs=(0.0, 0.02),
         tune_steps=8, tune_seeds=8, tune_val=8, tune_lr=0.1,
-        sr50_crossover_hz=(4.0, 6.0), sr50_gain_scale=(1.0, 1.5), sr1k_latency_steps=(),
+        sr50_crossover_hz=(8.0, 12.5), sr50_gain_scale=(0.75, 1.0), sr1k_latency_steps=(),
         gif_step_s=0.25, cmaes=False,
     ),
     "smoke": Settings(
@@ -311,6 +317,19 @@ def _fmt(st: dict, nd: int = 3) -> str:
         return "n/a"
     ci = st.get("ci95")
     return f"{st['mean']:.{nd}f} ± {ci:.{nd}f}" if ci is not None and np.isfinite(ci) else f"{st['mean']:.{nd}f}"
+
+
+def _fmt_gains(g: dict) -> str:
+    """``{"smc.k": 8.0, "smc.Ks": [30, 30]}`` → ``k = 8, Ks = (30, 30)``."""
+    def num(v):
+        return f"{v:.4g}"
+
+    parts = []
+    for k, v in g.items():
+        v = np.asarray(v, dtype=np.float64)
+        txt = num(float(v)) if v.ndim == 0 else "(" + ", ".join(num(x) for x in v.ravel()) + ")"
+        parts.append(f"{k.split('.')[-1]} = {txt}")
+    return ", ".join(parts)
 
 
 def _fmt_diff(d: dict, nd: int = 3) -> str:
@@ -598,6 +617,25 @@ class PathInfo:
         i = int(np.argmax(self.kappa))
         self.sharpest = self.point[i]
         self.sharpest_radius = 1.0 / max(self.kappa[i], 1e-12)
+        # Connected "near a corner" regions on the closed grid (0 = none, 1.. in arc order).
+        self.region = np.zeros(len(self.near), dtype=int)
+        k = 0
+        for j in range(len(self.near)):
+            if self.near[j]:
+                if j == 0 or not self.near[j - 1]:
+                    k += 1
+                self.region[j] = k
+        if k > 1 and self.near[0] and self.near[-1]:  # a region across the start point
+            self.region[self.region == k] = 1
+            k -= 1
+        self.n_regions = k
+        self.region_radius = [1.0 / max(float(self.kappa[self.region == r].max()), 1e-12) for r in range(1, k + 1)]
+        self.region_arc = [float(self.arc[self.region == r][np.argmax(self.kappa[self.region == r])])
+                           for r in range(1, k + 1)]
+        self.apex = np.zeros(len(self.near), dtype=int)  # r where grid point is at corner r's apex, else 0
+        for r, a0 in enumerate(self.region_arc, start=1):
+            d = (self.arc - a0 + L / 2) % L - L / 2  # signed circular arc distance
+            self.apex[(d >= -APEX_BEFORE_PX) & (d <= APEX_AFTER_PX)] = r
 
     def index(self, xi: np.ndarray) -> np.ndarray:
         """Nearest grid index of parameters ``xi`` (any lap)."""
@@ -633,11 +671,26 @@ def corner_breakdown(sc: Scenario, b: Batch) -> dict:
     N = sc.path.n_segments
     lap = _lap2(b, N)
     near = path_info(sc.path).corner_mask(b.xi)
+    info = path_info(sc.path)
+    region = info.region[info.index(b.xi)]
+    apex = info.apex[info.index(b.xi)]
     return {
         "contour_corner": _masked_mean(b.cont, lap & near), "contour_straight": _masked_mean(b.cont, lap & ~near),
         "tracking_corner": _masked_mean(b.track, lap & near), "tracking_straight": _masked_mean(b.track, lap & ~near),
         "fraction_near_corner": float((lap & near).sum() / max(lap.sum(), 1)),
+        "per_corner": [_masked_mean(b.cont, lap & (region == r)) for r in range(1, info.n_regions + 1)],
+        "per_apex": [_masked_mean(b.cont, lap & (apex == r)) for r in range(1, info.n_regions + 1)],
     }
+
+
+def _per_corner(sc: Scenario, a: dict, b: dict) -> list:
+    """Paired lap-2 mean contour error a − b near each corner region (from :func:`corner_breakdown`)."""
+    info = path_info(sc.path)
+    return [{"corner": r + 1, "radius_px": info.region_radius[r], "arc_px": info.region_arc[r],
+             "a": ci95(a["per_corner"][r]), "b": ci95(b["per_corner"][r]),
+             "a_minus_b": paired(a["per_corner"][r], b["per_corner"][r]),
+             "apex_a": ci95(a["per_apex"][r]), "apex_b": ci95(b["per_apex"][r]),
+             "apex_a_minus_b": paired(a["per_apex"][r], b["per_apex"][r])} for r in range(info.n_regions)]
 
 
 # --------------------------------------------------------------------------- study: PI vs SMC (Fig. 6-8)
@@ -705,8 +758,10 @@ def _along_path_figure(run: _Run, sc: Scenario, items: list, path: str, title: s
     N = sc.path.n_segments
     info = path_info(sc.path)
     b0 = items[0][1]
-    lap = _lap2(b0, N)
+    lap = np.flatnonzero(_lap2(b0, N))
     idx = info.index(b0.xi[lap])
+    order = np.argsort(info.arc[idx], kind="stable")  # the last samples of lap 2 may round onto arc 0
+    lap, idx = lap[order], idx[order]
     arc, kap, near = info.arc[idx], info.kappa[idx], info.near[idx]
     with _style():
         fig, (ax, axd) = plt.subplots(2, 1, figsize=(11, 5.6), sharex=True, gridspec_kw=dict(height_ratios=[1.5, 1]))
@@ -760,10 +815,11 @@ def study_pi_vs_smc(run: _Run) -> dict:
         "definition": f"lap-2 samples within −{CORNER_BEFORE_PX:.0f}/+{CORNER_AFTER_PX:.0f} px of arc length of a "
                       f"portion with radius of curvature < {CORNER_RADIUS_PX:.0f} px",
         "fraction_near_corner": cb_s["fraction_near_corner"],
-        "pi": {k: ci95(v) for k, v in cb_p.items() if k != "fraction_near_corner"},
-        "smc": {k: ci95(v) for k, v in cb_s.items() if k != "fraction_near_corner"},
+        "pi": {k: ci95(v) for k, v in cb_p.items() if k not in ("fraction_near_corner", "per_corner")},
+        "smc": {k: ci95(v) for k, v in cb_s.items() if k not in ("fraction_near_corner", "per_corner")},
         "smc_minus_pi": {k: paired(cb_s[k], cb_p[k]) for k in ("contour_corner", "contour_straight",
                                                                 "tracking_corner", "tracking_straight")},
+        "per_corner_smc_minus_pi": _per_corner(sc, cb_s, cb_p),
     }
     run.status("figures 6-8")
     p6 = _contour_figure(run, sc, pi, "PI", C["pi"], run.fig_path("fig6_pi_contour.png"))
@@ -781,8 +837,8 @@ def study_pi_vs_smc(run: _Run) -> dict:
     pa = _along_path_figure(run, sc, [("PI", pi, C["pi"], "-"), ("SMC-tanh", smc, C["smc_tanh"], "-")],
                             run.fig_path("contour_error_along_path.png"),
                             "Where the contour error arises: PI vs SMC-tanh (fixed depth) along the contour")
-    run.add_figure("along_path", pa, "Contour error against position on the contour (lap 2, mean over seeds): "
-                                     "the corners (shaded) are where the controllers differ.")
+    run.add_figure("along_path", pa, "Contour error against position on the contour (lap 2, mean over seeds, "
+                                     "corners shaded) and the paired difference SMC-tanh − PI.")
     return res
 
 
@@ -806,7 +862,24 @@ def study_observer(run: _Run) -> dict:
     o0 = run.evaluate(with_noise(run.scenario("smc_tanh/observer"), sigma_px=0.0), "observer, σ = 0",
                       n=run.s.chunk, series=False)
     res["noise_free"] = {"fixed": summarize(f0), "observer": summarize(o0),
-                         "observer_minus_fixed": {k: paired(o0.m[k], f0.m[k]) for k in CATEGORIES}}
+                         "observer_minus_fixed": {k: paired(o0.m[k], f0.m[k]) for k in CATEGORIES},
+                         "note": "σ = 0 and no faults: every seed is the same deterministic run (CI 0)"}
+    # Controls (leaf changes): the 15 %-short fixed depth also scales the whole command by ≈ 0.85
+    # (a lower loop gain that amplifies noise less). (i) a calibrated fixed depth (the true depth at the
+    # image centre); (ii) the observer with the feedback gains k, K_s scaled by 0.85 (≈ the same
+    # effective feedback gain as the short fixed depth, exact feed-forward).
+    nominal = float(sc.fixed_depth) / _sim.DEFAULTS["fixed_depth_factor"]
+    fcal = run.evaluate(sc.replace(fixed_depth=_like(sc.fixed_depth, nominal)), "fixed depth, calibrated",
+                        series=False)
+    og = run.evaluate(scale_visual_gains(run.scenario("smc_tanh/observer"), _sim.DEFAULTS["fixed_depth_factor"]),
+                      "observer, feedback gains × 0.85", series=False)
+    res["controls"] = {
+        "fixed_calibrated": {"fixed_depth_m": nominal, **summarize(fcal),
+                             "minus_fixed": {k: paired(fcal.m[k], fixed.m[k]) for k in CATEGORIES}},
+        "observer_gain085": {"note": "observer, k and K_s × 0.85", **summarize(og),
+                             "minus_fixed": {k: paired(og.m[k], fixed.m[k]) for k in CATEGORIES},
+                             "minus_observer": {k: paired(og.m[k], obs.m[k]) for k in CATEGORIES}},
+    }
     N = sc.path.n_segments
     lap_o = _lap2(obs, N)
     res["depth"] = {
@@ -838,12 +911,16 @@ def study_observer(run: _Run) -> dict:
             p = _save(fig, run.fig_path(fname))
         run.add_figure(key, p, f"Fig. {key[3:]} analogue: {what} against time for (a) the fixed depth and (b) the "
                                f"depth observer (SMC-tanh).")
-    p11 = _bar_figure([("fixed depth", fixed, C["fixed"], None), ("depth observer", obs, C["observer"], None)],
+    p11 = _bar_figure([("fixed depth (0.85 Z)", fixed, C["fixed"], None),
+                       ("depth observer", obs, C["observer"], None),
+                       ("control: fixed depth, calibrated", fcal, C["fixed"], "//"),
+                       ("control: observer, gains × 0.85", og, C["observer"], "//")],
                       CATEGORIES, run.fig_path("fig11_observer_vs_fixed.png"),
                       f"Fig. 11 analogue: SMC-tanh with fixed depth vs depth observer, lap 2, {obs.n} seeds "
-                      f"(subtitles: paired difference)", ref=0, cmp=1)
+                      f"(subtitles: paired difference; hatched: controls)", ref=0, cmp=1)
     run.add_figure("fig11", p11, "Fig. 11 analogue: average tracking and contour errors with a fixed depth and with "
-                                 "the depth observer, 95 % CIs.")
+                                 "the depth observer, 95 % CIs; hatched: a calibrated fixed depth, and the observer "
+                                 "with the feedback gains scaled like the short fixed depth scales them.")
     with _style():
         fig, (ax, axe) = plt.subplots(2, 1, figsize=(11, 5.0), sharex=True, gridspec_kw=dict(height_ratios=[1.6, 1]))
         t = obs.t
@@ -905,20 +982,18 @@ def study_camera_view(run: _Run) -> dict:
 
 def _tuned(run: _Run) -> dict:
     """Gradient-tune PI and SMC-tanh (fixed depth) with the same tuner, loss and seeds (memoised)."""
-    if "_tuned" in run._batches:
-        return run._batches["_tuned"]
-    s = run.s
-    out = {}
-    if s.tune_steps > 0:
-        for ctrl in ("smc_tanh", "pi"):
+    if "_tuned" not in run._batches:
+        s = run.s
+        out = {}
+        for ctrl in ("smc_tanh", "pi") if s.tune_steps > 0 else ():
             run.status(f"tuning {ctrl} ({s.tune_steps} steps × {s.tune_seeds} seeds)")
-            sc = _replicate_gains(run.scenario(f"{ctrl}/fixed"), _tune.default_gains(run.scenario(f"{ctrl}/fixed")))
-            res = _tune.tune(sc, steps=s.tune_steps, n_seeds=s.tune_seeds, val_seeds=s.tune_val, lr=s.tune_lr,
-                             test_seeds=s.tune_val, val_every=max(1, s.tune_steps // 6), seed=TUNE_SEED,
-                             progress=run.progress)
-            out[ctrl] = res
-    run._batches["_tuned"] = out
-    return out
+            base = run.scenario(f"{ctrl}/fixed")
+            sc = _replicate_gains(base, _tune.default_gains(base))
+            out[ctrl] = _tune.tune(sc, steps=s.tune_steps, n_seeds=s.tune_seeds, val_seeds=s.tune_val,
+                                   lr=s.tune_lr, test_seeds=s.tune_val, val_every=max(1, s.tune_steps // 6),
+                                   seed=TUNE_SEED, progress=run.progress)
+        run._batches["_tuned"] = out
+    return run._batches["_tuned"]
 
 
 def _replicate_gains(sc: Scenario, names: Sequence[str]) -> Scenario:
@@ -1006,6 +1081,7 @@ def study_tuning(run: _Run) -> dict:
     sc = run.scenario("smc_tanh/fixed")
     cs, cp = corner_breakdown(sc, tb["smc_tanh"]), corner_breakdown(sc, tb["pi"])
     res["fair"]["corners_smc_minus_pi"] = {k: paired(cs[k], cp[k]) for k in ("contour_corner", "contour_straight")}
+    res["fair"]["per_corner_smc_minus_pi"] = _per_corner(sc, cs, cp)
     run.status("tuning figures")
     with _style():
         fig, ax = plt.subplots(figsize=(8, 3.8))
@@ -1034,7 +1110,8 @@ def study_tuning(run: _Run) -> dict:
                                       ("SMC-tanh (tuned)", tb["smc_tanh"], C["smc_tanh"], "-")],
                             run.fig_path("contour_error_along_path_tuned.png"),
                             "Where the contour error arises after fair tuning: tuned PI vs tuned SMC-tanh")
-    run.add_figure("along_path_tuned", pa, "Contour error along the contour for the tuned PI and tuned SMC-tanh.")
+    run.add_figure("along_path_tuned", pa, "Contour error along the contour for the tuned PI and tuned SMC-tanh, "
+                                           "and their paired difference.")
     res["cmaes"] = _cmaes(run)
     return res
 
@@ -1056,7 +1133,7 @@ def study_rates(run: _Run) -> dict:
                     "average), with 1 frame (1 ms) or 20 frames (20 ms, the dual-rate latency) of latency.",
            "dual": summarize(dual)}
     # 50 Hz single rate: grid over the joint crossover × visual gain scale (leaf changes: one compile).
-    out = {"dual-rate (50 Hz / 1 kHz)": dual}
+    out = {"dual rate (50 Hz / 1 kHz)": dual}
     grid = []
     if s.sr50_crossover_hz and s.sr50_gain_scale:
         base = run.scenario("smc_tanh/fixed/rate=50")
@@ -1077,18 +1154,35 @@ def study_rates(run: _Run) -> dict:
             b50 = run.evaluate(sc, "single-rate 50 Hz (re-tuned)")
             res["single50"] = {"crossover_hz": best["crossover_hz"], "gain_scale": best["gain_scale"],
                                **summarize(b50),
-                               "minus_dual": {k: paired(b50.m[k], dual.m[k]) for k in CATEGORIES + ("contour_rms",)}}
-            out["single-rate 50 Hz (re-tuned)"] = b50
+                               "minus_dual": {k: paired(b50.m[k], dual.m[k]) for k in CATEGORIES + ("contour_rms",
+                                                                                                     "tracking_rms")}}
+            out["single 50 Hz (re-tuned)"] = b50
     else:
         res["note"] = f"single-rate loops not run at level {s.level!r}"
+    def add(key, label, b):
+        res[key] = {"label": label, **summarize(b),
+                    "minus_dual": {k: paired(b.m[k], dual.m[k]) for k in CATEGORIES + ("contour_rms", "tracking_rms")}}
+        out[label] = b
+
+    if "single50" in res:
+        res["single50"]["label"] = "single 50 Hz (re-tuned)"
+    sigma = _sim.DEFAULTS["sigma_px"]
     for lat in s.sr1k_latency_steps:
         name = f"smc_tanh/fixed/rate=1k/lat={lat}"
         b = run.evaluate(run.scenario(name), f"single-rate 1 kHz, latency {lat} ms", config=name)
-        res[f"single1k_lat{lat}"] = {**summarize(b),
-                                     "minus_dual": {k: paired(b.m[k], dual.m[k]) for k in CATEGORIES + ("contour_rms",)}}
-        out[f"single-rate 1 kHz ({lat} ms latency)"] = b
+        add(f"single1k_lat{lat}", f"single 1 kHz, {lat} ms latency", b)
+    if s.sr1k_latency_steps:
+        # Control: the same noise power per second as the 50 Hz camera (σ·√20 per 1 kHz frame), so the
+        # 1 kHz camera's advantage is not just averaging 20× more frames.
+        lat = max(s.sr1k_latency_steps)
+        sig = sigma * math.sqrt(0.02 / 0.001)
+        b = run.evaluate(with_noise(run.scenario(f"smc_tanh/fixed/rate=1k/lat={lat}"), sigma_px=sig),
+                         "single-rate 1 kHz, noise-equivalent")
+        add(f"single1k_lat{lat}_noise_equiv", f"single 1 kHz, {lat} ms, σ = {sig:.2f} px", b)
+        res[f"single1k_lat{lat}_noise_equiv"]["note"] = (
+            f"σ = {sig:.2f} px per 1 kHz frame: the same noise power per second as σ = {sigma:g} px at 50 Hz")
     run.status("rates figure")
-    cols = ["#1b9e77", "#7570b3", "#e7298a", "#66a61e"]
+    cols = ["#1b9e77", "#7570b3", "#e7298a", "#66a61e", "#e6ab02"]
     groups = [(k, b, cols[i % len(cols)], None) for i, (k, b) in enumerate(out.items())]
     p = _bar_figure(groups, CATEGORIES, run.fig_path("rates_dual_vs_single.png"),
                     f"Dual-rate vs single-rate loops (SMC-tanh, fixed depth, {dual.n} seeds; in brackets: paired "
@@ -1129,9 +1223,12 @@ def study_robustness(run: _Run) -> dict:
     plt = _plt()
     s = run.s
     tuned = _tuned(run)
-    variants = {"PI (hand)": ("pi", None), "SMC-tanh (hand)": ("smc_tanh", None)}
-    for ctrl, r in tuned.items():
-        variants[f"{'PI' if ctrl == 'pi' else 'SMC-tanh'} (tuned)"] = (ctrl, r.gains_after)
+    variants = {"PI (hand)": ("pi", None)}
+    if "pi" in tuned:
+        variants["PI (tuned)"] = ("pi", tuned["pi"].gains_after)
+    variants["SMC-tanh (hand)"] = ("smc_tanh", None)
+    if "smc_tanh" in tuned:
+        variants["SMC-tanh (tuned)"] = ("smc_tanh", tuned["smc_tanh"].gains_after)
 
     def scen(ctrl, gains, config):
         return _tuned_scenario(run, ctrl, gains, config) if gains else run.scenario(config)
@@ -1179,6 +1276,23 @@ def study_robustness(run: _Run) -> dict:
                 {"value": r["value"], "contour_rms": paired(r["_contour_rms"], rb[r["value"]]["_contour_rms"]),
                  "tracking_max": paired(r["_tracking_max"], rb[r["value"]]["_tracking_max"])}
                 for r in data[sw][a] if r["value"] in rb]
+    # A point is "unstable" when its mean is over UNSTABLE_FACTOR × the best variant's at the same value
+    # (e.g. the hand PI at 3 frames of delay); the figure draws it as an arrow at the top.
+    for sw, d in data.items():
+        for metric in ("contour_rms", "tracking_max"):
+            best = {}
+            for rows in d.values():
+                for r in rows:
+                    if r[metric]["mean"] is not None:
+                        best[r["value"]] = min(best.get(r["value"], np.inf), r[metric]["mean"])
+            for rows in d.values():
+                for r in rows:
+                    m = r[metric]["mean"]
+                    r.setdefault("unstable", False)
+                    if m is None or r["n_nonfinite"] or m > UNSTABLE_FACTOR * best[r["value"]]:
+                        r["unstable"] = True
+    res["unstable_rule"] = (f"mean over {UNSTABLE_FACTOR:g}× the best variant's at the same value, or a "
+                            f"non-finite run")
     res["sweeps"] = {sw: {vn: [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows]
                           for vn, rows in d.items()} for sw, d in data.items()}
     run.status("robustness figure")
@@ -1189,19 +1303,34 @@ def study_robustness(run: _Run) -> dict:
         for j, (sw, (xlabel, _)) in enumerate(sweeps.items()):
             for i, metric in enumerate(("contour_rms", "tracking_max")):
                 ax = axes[i, j]
+                top = max([r[metric]["mean"] for rows in data[sw].values() for r in rows
+                           if r[metric]["mean"] is not None and not r["unstable"]] or [1.0])
                 for vname, rows in data[sw].items():
                     col, ls, mk, mfc = style[vname]
-                    xs = [r["value"] for r in rows if r[metric]["mean"] is not None]
-                    ys = np.array([r[metric]["mean"] for r in rows if r[metric]["mean"] is not None])
-                    es = np.array([r[metric]["ci95"] or 0 for r in rows if r[metric]["mean"] is not None])
-                    if not xs:
-                        continue
-                    ax.errorbar(xs, ys, yerr=es, color=col, ls=ls, marker=mk, mfc=mfc or col, ms=4.5, lw=1.3,
-                                capsize=2.5, label=vname)
+                    ok = [r for r in rows if r[metric]["mean"] is not None and not r["unstable"]]
+                    if ok:
+                        ax.errorbar([r["value"] for r in ok], [r[metric]["mean"] for r in ok],
+                                    yerr=[r[metric]["ci95"] or 0 for r in ok], color=col, ls=ls, marker=mk,
+                                    mfc=mfc or col, ms=4.5, lw=1.3, capsize=2.5, label=vname)
+                    for r in rows:
+                        if r["unstable"]:
+                            val = r[metric]["mean"]
+                            ax.annotate(f"{vname}: unstable\n({val:.0f} px)" if val is not None else
+                                        f"{vname}: non-finite", xy=(r["value"], top * 1.12),
+                                        xytext=(r["value"], top * 0.9), ha="right", fontsize=7, color=col,
+                                        arrowprops=dict(arrowstyle="->", color=col, lw=1))
                 ax.set_xlabel(xlabel)
                 ax.set_ylabel(f"{LABELS[metric]} (px)")
                 if metric == "tracking_max" and sw == "outliers":
+                    import matplotlib.ticker as mticker
+
                     ax.set_yscale("log")
+                    ax.yaxis.set_major_formatter(mticker.FormatStrFormatter("%g"))
+                    ax.yaxis.set_minor_formatter(mticker.FormatStrFormatter("%g"))
+                    ax.tick_params(axis="y", which="minor", labelsize=7)
+                    ax.set_ylim(top=top * 1.4)
+                else:
+                    ax.set_ylim(top=top * 1.15)
         axes[0, 0].legend(loc="upper left")
         fig.suptitle(f"Robustness, fixed depth, {s.n_sweep} seeds per point (mean ± 95 % CI); top: lap-2 RMS contour "
                      f"error, bottom: lap-2 max tracking error", fontsize=10.5)
@@ -1230,12 +1359,21 @@ def claims(results: dict) -> list:
                     "condition": "hand gains, PI = linearised SMC", "verdict": claim_verdict(v), "per_category": v,
                     "numbers": {k: st["smc_minus_pi"][k] for k in CATEGORIES}})
         cd = st["corners"]["smc_minus_pi"]
+        rc, rs = cd["contour_corner"].get("rel_pct"), cd["contour_straight"].get("rel_pct")
+        pc = st["corners"].get("per_corner_smc_minus_pi", [])
+        per = {}
+        for c in pc:
+            per[f"corner {c['corner']} (r = {c['radius_px']:.0f} px)"] = verdict(c["a_minus_b"])
+            per[f"corner {c['corner']} apex"] = verdict(c["apex_a_minus_b"])
         out.append({"id": "smc_better_at_corners", "claim": "SMC yields a significantly smaller contour error around "
                                                             "the portion of the contour with large curvature "
                                                             "(Fig. 6/7)",
-                    "condition": "hand gains", "verdict": {"better": "holds", "tie": "does not hold",
-                                                           "worse": "does not hold (reversed)",
-                                                           "n/a": "n/a"}[verdict(cd["contour_corner"])],
+                    "condition": "hand gains; every corner (radius < 40 px) separately",
+                    "verdict": claim_verdict(per) if per else {"better": "holds", "tie": "does not hold",
+                                                               "worse": "does not hold", "n/a": "n/a"}[
+                        verdict(cd["contour_corner"])],
+                    "per_category": per, "per_corner": pc,
+                    "advantage_larger_at_corners": bool(rc is not None and rs is not None and rc < rs),
                     "numbers": cd})
     tu = results.get("tuning")
     if tu and "fair" in tu:
@@ -1261,6 +1399,19 @@ def claims(results: dict) -> list:
                     "noise_free_per_category": {k: verdict(ob["noise_free"]["observer_minus_fixed"][k])
                                                 for k in CATEGORIES},
                     "numbers": {k: d[k] for k in CATEGORIES}})
+        cg = ob.get("controls", {}).get("observer_gain085")
+        if cg:
+            dg = cg["minus_fixed"]
+            vg = {k: verdict(dg[k]) for k in CATEGORIES}
+            out.append({"id": "observer_beats_fixed_equal_gain",
+                        "claim": "(the same, at equal effective feedback gain: observer with k, K_s × 0.85)",
+                        "condition": "SMC-tanh, σ = 0.5 px", "verdict": claim_verdict(vg), "per_category": vg,
+                        "numbers": {k: dg[k] for k in CATEGORIES}})
+        d0 = ob["noise_free"]["observer_minus_fixed"]
+        v0 = {k: verdict(d0[k]) for k in CATEGORIES}
+        out.append({"id": "observer_beats_fixed_noise_free", "claim": "(the same, without image noise)",
+                    "condition": "SMC-tanh hand gains, σ = 0", "verdict": claim_verdict(v0), "per_category": v0,
+                    "numbers": {k: d0[k] for k in CATEGORIES}})
     return out
 
 
@@ -1299,6 +1450,20 @@ def _img(figs, key):
     return f"![{f['caption']}]({f['path']})\n\n*{f['caption']}*\n" if f else ""
 
 
+def _per_corner_table(rows: list, b_label: str, a_label: str) -> str:
+    out = []
+    for r in rows:
+        for part, (ka, kb, kd) in (("whole corner", ("a", "b", "a_minus_b")),
+                                   ("apex", ("apex_a", "apex_b", "apex_a_minus_b"))):
+            out.append([f"{r['corner']}", f"{r['arc_px']:.0f}", f"{r['radius_px']:.0f}", part, _fmt(r[kb]),
+                        _fmt(r[ka]), _fmt_diff(r[kd]), verdict(r[kd])])
+    return (_table(out, ["corner", "at arc (px)", "min radius (px)", "window", b_label, a_label,
+                         f"{a_label} − {b_label}", f"{a_label} is"])
+            + f"\nWindows: whole corner = {CORNER_BEFORE_PX:.0f} px before to {CORNER_AFTER_PX:.0f} px after the "
+              f"portion with radius < {CORNER_RADIUS_PX:.0f} px; apex = {APEX_BEFORE_PX:.0f} px before to "
+              f"{APEX_AFTER_PX:.0f} px after the sharpest point.\n")
+
+
 def _table(rows: list, header: Sequence[str]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
@@ -1326,13 +1491,19 @@ def render_report(doc: dict) -> str:
     for c in doc["claims"]:
         nums = c.get("numbers", {})
         if c["id"] == "smc_better_at_corners":
-            detail = f"contour error near corners SMC − PI: {_fmt_diff(nums.get('contour_corner'))}"
+            detail = "; ".join(f"corner at {p['arc_px']:.0f} px (radius {p['radius_px']:.0f} px): "
+                               f"{p['a_minus_b']['rel_pct']:+.1f} % ± {p['a_minus_b']['rel_ci95_pct']:.1f} % "
+                               f"(apex {p['apex_a_minus_b']['rel_pct']:+.1f} % ± "
+                               f"{p['apex_a_minus_b']['rel_ci95_pct']:.1f} %)"
+                               for p in c.get("per_corner", []) if p["a_minus_b"]["rel_pct"] is not None)
+            detail += (f"; all corners together {nums['contour_corner']['rel_pct']:+.1f} %, elsewhere "
+                       f"{nums['contour_straight']['rel_pct']:+.1f} %")
         elif c["id"] == "observer_beats_fixed":
             detail = "; ".join(f"{LABELS[k]}: {nums[k]['rel_pct']:+.1f} %" for k in CATEGORIES
                                if nums.get(k) and nums[k]["rel_pct"] is not None)
-            detail += (f"; improvement tracking {c['mean_improvement_pct']['tracking']:+.1f} % vs contour "
-                       f"{c['mean_improvement_pct']['contour']:+.1f} %; noise-free: "
-                       + ", ".join(f"{k} {v}" for k, v in c["noise_free_per_category"].items()))
+            detail += (f"; mean improvement: tracking {c['mean_improvement_pct']['tracking']:+.1f} %, contour "
+                       f"{c['mean_improvement_pct']['contour']:+.1f} % (mainly in tracking: "
+                       f"{'yes' if c['mainly_tracking'] else 'no'})")
         else:
             detail = "; ".join(f"{LABELS[k]}: {nums[k]['rel_pct']:+.1f} % ± {nums[k]['rel_ci95_pct']:.1f} %"
                                for k in CATEGORIES if nums.get(k) and nums[k]["rel_pct"] is not None)
@@ -1350,7 +1521,8 @@ def render_report(doc: dict) -> str:
     if "pi_vs_smc" in R:
         st = R["pi_vs_smc"]
         L.append("## PI vs SMC-tanh, fixed depth (Fig. 6, 7, 8)\n")
-        L.append(f"Setup: {st['setup']}. Gains: SMC {st['gains']['smc']}, PI {st['gains']['pi']}. "
+        L.append(f"Setup: {st['setup']}. Gains: SMC {_fmt_gains(st['gains']['smc'])}; PI "
+                 f"{_fmt_gains(st['gains']['pi'])}. "
                  f"{st['smc']['n_seeds']} seeds (the paper: 10 runs).\n")
         L.append(_img(figs, "fig6") + "\n" + _img(figs, "fig7"))
         L.append(_img(figs, "fig8"))
@@ -1364,6 +1536,9 @@ def render_report(doc: dict) -> str:
         L.append(_table([[k.replace("_", " "), _fmt(co["pi"][k]), _fmt(co["smc"][k]), _fmt_diff(co["smc_minus_pi"][k])]
                          for k in ("contour_corner", "contour_straight", "tracking_corner", "tracking_straight")],
                         ["mean error (px)", "PI", "SMC-tanh", "SMC − PI"]))
+        if co.get("per_corner_smc_minus_pi"):
+            L.append("Per corner (lap-2 mean contour error near each corner region):\n")
+            L.append(_per_corner_table(co["per_corner_smc_minus_pi"], "PI", "SMC-tanh"))
         L.append(_img(figs, "along_path"))
     if "observer" in R:
         ob = R["observer"]
@@ -1375,6 +1550,16 @@ def render_report(doc: dict) -> str:
         L.append(_table([[LABELS[k], _fmt_diff(ob["observer_minus_fixed"][k]), ob["verdicts"][k],
                           _fmt_diff(ob["noise_free"]["observer_minus_fixed"][k])] for k in CATEGORIES],
                         ["", "observer − fixed (σ = 0.5 px)", "observer is", "observer − fixed, noise-free"]))
+        co = ob.get("controls")
+        if co:
+            L.append("Controls (same seeds): a fixed depth that is short by 15 % also scales the command by ≈ 0.85, "
+                     "i.e. lowers the loop gain, which amplifies the image noise less.\n")
+            L.append(_table([[LABELS[k], _fmt(ob["fixed"][k]), _fmt(ob["observer"][k]),
+                              _fmt(co["fixed_calibrated"][k]), _fmt(co["observer_gain085"][k]),
+                              _fmt_diff(co["observer_gain085"]["minus_fixed"][k])] for k in CATEGORIES],
+                            ["lap 2 (px)", "fixed 0.85 Z", "observer", "fixed, calibrated",
+                             "observer, k & K_s × 0.85", "observer ×0.85 − fixed 0.85 Z"]))
+        L.append(f"Noise-free runs: {ob['noise_free']['note']}.\n")
         d = ob["depth"]
         L.append(f"Depth: true tip depth on lap 2 {d['true_depth_lap2_m']['min']:.3f}–{d['true_depth_lap2_m']['max']:.3f}"
                  f" m; fixed value {d['fixed_depth_m']:.3f} m (relative error {100 * d['fixed_rel_err_lap2']['mean']:.1f}"
@@ -1400,7 +1585,7 @@ def render_report(doc: dict) -> str:
             rows = []
             for ctrl, lab in (("pi", "PI"), ("smc_tanh", "SMC-tanh")):
                 t = tu[ctrl]
-                rows.append([lab, t["gains_hand"], t["gains_tuned"], t["best_step"],
+                rows.append([lab, _fmt_gains(t["gains_hand"]), _fmt_gains(t["gains_tuned"]), t["best_step"],
                              _fmt(t["hand"]["contour_rms"]), _fmt(t["tuned"]["contour_rms"]),
                              _fmt_diff(t["tuned_minus_hand"]["contour_rms"])])
             L.append(_table(rows, ["", "hand gains", "tuned gains", "best step", "contour RMS, hand",
@@ -1412,6 +1597,8 @@ def render_report(doc: dict) -> str:
                                                                                        "SMC is"]))
             L.append(f"Near corners: {_fmt_diff(fair['corners_smc_minus_pi']['contour_corner'])}; elsewhere: "
                      f"{_fmt_diff(fair['corners_smc_minus_pi']['contour_straight'])}.\n")
+            if fair.get("per_corner_smc_minus_pi"):
+                L.append(_per_corner_table(fair["per_corner_smc_minus_pi"], "PI (tuned)", "SMC-tanh (tuned)"))
             L.append(_img(figs, "along_path_tuned"))
         cm = tu.get("cmaes", {})
         L.append("### Gradient tuner vs CMA-ES\n")
@@ -1419,7 +1606,7 @@ def render_report(doc: dict) -> str:
         if cm.get("status") == "ok":
             L.append(_img(figs, "cmaes"))
             md = cm.get("markdown", "")
-            md = "\n".join(("#" + ln) if ln.startswith("# ") else ln for ln in md.splitlines())
+            md = "\n".join(("###" + ln) if ln.startswith("# ") else ln for ln in md.splitlines())
             L.append(md + f"\n\n(Full output in `{cm['out']}/`; {cm['wall_s']:.0f} s.)\n")
     if "rates" in R:
         ra = R["rates"]
@@ -1427,12 +1614,12 @@ def render_report(doc: dict) -> str:
         L.append(f"{ra['setup']}\n")
         L.append(_img(figs, "rates") + "\n" + _img(figs, "rates_grid"))
         groups = {"dual-rate": ra["dual"]}
-        if "single50" in ra:
-            groups[f"single 50 Hz (joint {ra['single50']['crossover_hz']:g} Hz, α = {ra['single50']['gain_scale']:g})"] = \
-                ra["single50"]
-        for k in ra:
-            if k.startswith("single1k_lat"):
-                groups[f"single 1 kHz, {k[len('single1k_lat'):]} ms latency"] = ra[k]
+        variants = [k for k, v in ra.items() if isinstance(v, dict) and "label" in v and "minus_dual" in v]
+        for k in variants:
+            lab = ra[k]["label"]
+            if k == "single50":
+                lab += f": joint {ra[k]['crossover_hz']:g} Hz, α = {ra[k]['gain_scale']:g}"
+            groups[lab] = ra[k]
         L.append(_table(metric_rows(groups), ["lap 2 (px)"] + list(groups)))
         nv = ra.get("single50_naive")
         if nv:
@@ -1440,11 +1627,10 @@ def render_report(doc: dict) -> str:
                      f"{nv['n_seeds']} runs non-finite; contour RMS {_fmt(nv['contour_rms'])} px.\n")
         if ra.get("note"):
             L.append(f"{ra['note']}.\n")
-        for k, lab in [("single50", "single 50 Hz − dual")] + [(k, f"{k} − dual") for k in ra if
-                                                                 k.startswith("single1k_lat")]:
-            if k in ra:
-                L.append(f"* {lab}: contour RMS {_fmt_diff(ra[k]['minus_dual']['contour_rms'])}; tracking max "
-                         f"{_fmt_diff(ra[k]['minus_dual']['tracking_max'])}\n")
+        for k in variants:
+            L.append(f"* {ra[k]['label']} − dual-rate: contour RMS {_fmt_diff(ra[k]['minus_dual']['contour_rms'])}; "
+                     f"tracking max {_fmt_diff(ra[k]['minus_dual']['tracking_max'])}"
+                     + (f" ({ra[k]['note']})" if ra[k].get("note") else "") + "\n")
         L.append("\n")
     if "robustness" in R:
         rb = R["robustness"]
@@ -1453,7 +1639,8 @@ def render_report(doc: dict) -> str:
         L.append(_img(figs, "robustness"))
         for sw, d in rb["sweeps"].items():
             vals = sorted({r["value"] for rows in d.values() for r in rows})
-            rows = [[vn] + [next((_fmt(r["contour_rms"]) for r in rows_ if r["value"] == v), "—") for v in vals]
+            rows = [[vn] + [next((_fmt(r["contour_rms"]) + (" (unstable)" if r.get("unstable") else "")
+                                  for r in rows_ if r["value"] == v), "—") for v in vals]
                     for vn, rows_ in d.items()]
             L.append(f"**{sw}** — lap-2 RMS contour error (px):\n")
             L.append(_table(rows, ["", *[f"{v:g}" for v in vals]]))

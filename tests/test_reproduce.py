@@ -73,7 +73,7 @@ def test_claims_from_constructed_results():
     cats = R.CATEGORIES
     studies = {
         "pi_vs_smc": {"verdicts": {k: "better" for k in cats}, "smc_minus_pi": {k: better for k in cats},
-                      "corners": {"smc_minus_pi": {"contour_corner": better}}},
+                      "corners": {"smc_minus_pi": {"contour_corner": better, "contour_straight": worse}}},
         "observer": {"verdicts": {k: ("worse" if k == "tracking_mean" else "better") for k in cats},
                      "observer_minus_fixed": {k: (worse if k == "tracking_mean" else better) for k in cats},
                      "noise_free": {"observer_minus_fixed": {k: better for k in cats}}},
@@ -81,6 +81,8 @@ def test_claims_from_constructed_results():
     c = {x["id"]: x for x in R.claims(studies)}
     assert c["smc_beats_pi"]["verdict"] == "holds"
     assert c["smc_better_at_corners"]["verdict"] == "holds"
+    assert c["smc_better_at_corners"]["advantage_larger_at_corners"] is True  # −10 % there vs +5 % elsewhere
+    assert c["observer_beats_fixed_noise_free"]["verdict"] == "holds"
     assert c["observer_beats_fixed"]["verdict"] == "mixed"
     # tracking: mean of (+5 %, −10 %) → 2.5 % better; contour: 10 % better → not "mainly tracking"
     assert c["observer_beats_fixed"]["mean_improvement_pct"]["tracking"] == pytest.approx(2.5)
@@ -126,6 +128,10 @@ def test_corner_mask_on_rounded_rectangle():
     expected = 4 * (math.pi * r / 2 + R.CORNER_AFTER_PX + R.CORNER_BEFORE_PX) / length
     frac = info.near.mean()
     assert abs(frac - expected) < 4 * 4.0 / length, (frac, expected)
+    # Four separate corner regions, each with the corner's radius (within the C2 overshoot).
+    assert info.n_regions == 4
+    np.testing.assert_allclose(info.region_radius, r, rtol=0.2)
+    assert sorted(np.bincount(info.region)[1:] > 0) == [True] * 4
     # The middle of a long edge is not near a corner; the middle of a corner arc is.
     mid_edge = np.argmin(np.abs(info.point[:, 1] - (256.0 + h / 2)) + np.abs(info.point[:, 0] - 320.0))
     assert not info.near[mid_edge]
