@@ -451,7 +451,7 @@ def _figure(r, path, np):
     from ibvs_jax import _io
 
     g, t = r["gradient"], r["timing"]
-    fig, axes = plt.subplots(1, 2, figsize=(12.5, 4.6), sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(12.5, 5.4), sharey=True)
     colors = {16: "#d95f02", 4: "#7570b3", 8: "#e7298a", 32: "#66a61e"}
     for ax, xkey in zip(axes, ("rollouts", "time")):
         for v, col, mk in zip([g] + r.get("gradient_variants", []), ("#1b9e77", "#1f78b4", "#a6761d", "#e6ab02"),
@@ -459,7 +459,8 @@ def _figure(r, path, np):
             gx = np.asarray(v["curve"]["rollouts"], float)
             gxs = gx / v["n_seeds"] * v["grad_step_s"] if xkey == "time" else gx
             ax.plot(np.maximum(gxs, gxs[1] / 2 if len(gxs) > 1 else 1), v["curve"]["val_loss"], mk + "-", color=col,
-                    ms=3, lw=2, label=f"gradient (Adam lr {v['lr']}), {v['n_seeds']} seeds/step", zorder=5)
+                    ms=3.5, lw=2, markevery=max(1, len(gxs) // 25),
+                    label=f"gradient (Adam lr {v['lr']}), {v['n_seeds']} seeds/step", zorder=5)
         for c in r["cma"]:
             cx = np.asarray(c["curve"]["rollouts"], float)
             cxs = cx / (c["popsize"] * c["n_seeds"]) * c["generation_s"] if xkey == "time" else cx
@@ -481,9 +482,15 @@ def _figure(r, path, np):
             ax.set_xlabel("compute time (s, modelled: steps × gradient time, generations × population time)")
         ax.set_xscale("log")
         ax.set_yscale("log")
+        allv = [x for c in [g] + r.get("gradient_variants", []) + r["cma"] for x in c["curve"]["val_loss"]
+                if x is not None and np.isfinite(x)]
+        lo, hi = 0.95 * min(allv), 1.05 * max(v for v in allv if v <= 1.5 * g["curve"]["val_loss"][0])
+        ax.set_ylim(lo, hi)
+        ticks = [x for x in (0.01, 0.02, 0.03, 0.05, 0.07, 0.1, 0.12, 0.14, 0.15, 0.16, 0.17, 0.18, 0.2, 0.25, 0.3,
+                             0.4, 0.5, 0.7, 1, 1.5, 2, 3, 5, 7, 10, 20) if lo <= x <= hi]
+        ax.yaxis.set_major_locator(mticker.FixedLocator(ticks))
         ax.yaxis.set_major_formatter(mticker.FormatStrFormatter("%g"))
-        ax.yaxis.set_minor_formatter(mticker.FormatStrFormatter("%g"))
-        ax.tick_params(axis="y", which="minor", labelsize=8)
+        ax.yaxis.set_minor_formatter(mticker.NullFormatter())
         ax.grid(alpha=0.3, which="both")
     handles, labels = axes[0].get_legend_handles_labels()
     fig.legend(handles, labels, fontsize=8.5, loc="lower center", ncol=min(len(labels), 4), frameon=False,

@@ -23,6 +23,9 @@ def atomic_path(path: str | os.PathLike, suffix: str = ""):
     os.makedirs(d, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=suffix or os.path.splitext(path)[1])
     os.close(fd)
+    mask = os.umask(0)  # mkstemp creates 0600; give the result the usual umask permissions
+    os.umask(mask)
+    os.chmod(tmp, 0o666 & ~mask)
     try:
         yield tmp
         os.replace(tmp, path)

@@ -95,10 +95,10 @@ LABELS = {
 CORNER_RADIUS_PX = 40.0
 CORNER_BEFORE_PX = 5.0
 CORNER_AFTER_PX = 20.0
-#: The apex of a corner: [−APEX_BEFORE_PX, +APEX_AFTER_PX] of arc length around its sharpest point
-#: (the error peak lags the curvature peak by a few px).
-APEX_BEFORE_PX = 5.0
-APEX_AFTER_PX = 10.0
+#: The error peak of a corner: ±PEAK_HALF_PX of arc length around the lap-2 sample where the seed-mean
+#: contour error, averaged over the two compared configurations, is largest in that corner's window
+#: (the same window for both: it lags the curvature peak by ~10 px).
+PEAK_HALF_PX = 6.0
 #: A robustness-sweep point is marked unstable above this multiple of the best variant's value there.
 UNSTABLE_FACTOR = 10.0
 
@@ -632,10 +632,6 @@ class PathInfo:
         self.region_radius = [1.0 / max(float(self.kappa[self.region == r].max()), 1e-12) for r in range(1, k + 1)]
         self.region_arc = [float(self.arc[self.region == r][np.argmax(self.kappa[self.region == r])])
                            for r in range(1, k + 1)]
-        self.apex = np.zeros(len(self.near), dtype=int)  # r where grid point is at corner r's apex, else 0
-        for r, a0 in enumerate(self.region_arc, start=1):
-            d = (self.arc - a0 + L / 2) % L - L / 2  # signed circular arc distance
-            self.apex[(d >= -APEX_BEFORE_PX) & (d <= APEX_AFTER_PX)] = r
 
     def index(self, xi: np.ndarray) -> np.ndarray:
         """Nearest grid index of parameters ``xi`` (any lap)."""
@@ -671,26 +667,36 @@ def corner_breakdown(sc: Scenario, b: Batch) -> dict:
     N = sc.path.n_segments
     lap = _lap2(b, N)
     near = path_info(sc.path).corner_mask(b.xi)
-    info = path_info(sc.path)
-    region = info.region[info.index(b.xi)]
-    apex = info.apex[info.index(b.xi)]
     return {
         "contour_corner": _masked_mean(b.cont, lap & near), "contour_straight": _masked_mean(b.cont, lap & ~near),
         "tracking_corner": _masked_mean(b.track, lap & near), "tracking_straight": _masked_mean(b.track, lap & ~near),
         "fraction_near_corner": float((lap & near).sum() / max(lap.sum(), 1)),
-        "per_corner": [_masked_mean(b.cont, lap & (region == r)) for r in range(1, info.n_regions + 1)],
-        "per_apex": [_masked_mean(b.cont, lap & (apex == r)) for r in range(1, info.n_regions + 1)],
     }
 
 
-def _per_corner(sc: Scenario, a: dict, b: dict) -> list:
-    """Paired lap-2 mean contour error a − b near each corner region (from :func:`corner_breakdown`)."""
+def _per_corner(sc: Scenario, ba: Batch, bb: Batch) -> list:
+    """Paired lap-2 mean contour error ``ba − bb`` near each corner region, over the
+    whole region and over its error peak (see :data:`PEAK_HALF_PX`)."""
     info = path_info(sc.path)
-    return [{"corner": r + 1, "radius_px": info.region_radius[r], "arc_px": info.region_arc[r],
-             "a": ci95(a["per_corner"][r]), "b": ci95(b["per_corner"][r]),
-             "a_minus_b": paired(a["per_corner"][r], b["per_corner"][r]),
-             "apex_a": ci95(a["per_apex"][r]), "apex_b": ci95(b["per_apex"][r]),
-             "apex_a_minus_b": paired(a["per_apex"][r], b["per_apex"][r])} for r in range(info.n_regions)]
+    N = sc.path.n_segments
+    lap = _lap2(ba, N)
+    idx = info.index(ba.xi)
+    region, arc = info.region[idx], info.arc[idx]
+    curve = 0.5 * (ba.cont.mean(axis=0) + bb.cont.mean(axis=0))
+    L = info.length
+    out = []
+    for r in range(1, info.n_regions + 1):
+        m = lap & (region == r)
+        if not m.any():
+            continue
+        j = np.flatnonzero(m)[int(np.argmax(curve[m]))]
+        pk = lap & (np.abs((arc - arc[j] + L / 2) % L - L / 2) <= PEAK_HALF_PX)
+        a_r, b_r = _masked_mean(ba.cont, m), _masked_mean(bb.cont, m)
+        a_p, b_p = _masked_mean(ba.cont, pk), _masked_mean(bb.cont, pk)
+        out.append({"corner": r, "radius_px": info.region_radius[r - 1], "arc_px": info.region_arc[r - 1],
+                    "peak_arc_px": float(arc[j]), "a": ci95(a_r), "b": ci95(b_r), "a_minus_b": paired(a_r, b_r),
+                    "peak_a": ci95(a_p), "peak_b": ci95(b_p), "peak_a_minus_b": paired(a_p, b_p)})
+    return out
 
 
 # --------------------------------------------------------------------------- study: PI vs SMC (Fig. 6-8)
@@ -819,7 +825,7 @@ def study_pi_vs_smc(run: _Run) -> dict:
         "smc": {k: ci95(v) for k, v in cb_s.items() if k not in ("fraction_near_corner", "per_corner")},
         "smc_minus_pi": {k: paired(cb_s[k], cb_p[k]) for k in ("contour_corner", "contour_straight",
                                                                 "tracking_corner", "tracking_straight")},
-        "per_corner_smc_minus_pi": _per_corner(sc, cb_s, cb_p),
+        "per_corner_smc_minus_pi": _per_corner(sc, smc, pi),
     }
     run.status("figures 6-8")
     p6 = _contour_figure(run, sc, pi, "PI", C["pi"], run.fig_path("fig6_pi_contour.png"))
@@ -1081,7 +1087,7 @@ def study_tuning(run: _Run) -> dict:
     sc = run.scenario("smc_tanh/fixed")
     cs, cp = corner_breakdown(sc, tb["smc_tanh"]), corner_breakdown(sc, tb["pi"])
     res["fair"]["corners_smc_minus_pi"] = {k: paired(cs[k], cp[k]) for k in ("contour_corner", "contour_straight")}
-    res["fair"]["per_corner_smc_minus_pi"] = _per_corner(sc, cs, cp)
+    res["fair"]["per_corner_smc_minus_pi"] = _per_corner(sc, tb["smc_tanh"], tb["pi"])
     run.status("tuning figures")
     with _style():
         fig, ax = plt.subplots(figsize=(8, 3.8))
@@ -1364,7 +1370,7 @@ def claims(results: dict) -> list:
         per = {}
         for c in pc:
             per[f"corner {c['corner']} (r = {c['radius_px']:.0f} px)"] = verdict(c["a_minus_b"])
-            per[f"corner {c['corner']} apex"] = verdict(c["apex_a_minus_b"])
+            per[f"corner {c['corner']} error peak"] = verdict(c["peak_a_minus_b"])
         out.append({"id": "smc_better_at_corners", "claim": "SMC yields a significantly smaller contour error around "
                                                             "the portion of the contour with large curvature "
                                                             "(Fig. 6/7)",
@@ -1454,14 +1460,16 @@ def _per_corner_table(rows: list, b_label: str, a_label: str) -> str:
     out = []
     for r in rows:
         for part, (ka, kb, kd) in (("whole corner", ("a", "b", "a_minus_b")),
-                                   ("apex", ("apex_a", "apex_b", "apex_a_minus_b"))):
+                                   (f"error peak (at {r['peak_arc_px']:.0f} px)",
+                                    ("peak_a", "peak_b", "peak_a_minus_b"))):
             out.append([f"{r['corner']}", f"{r['arc_px']:.0f}", f"{r['radius_px']:.0f}", part, _fmt(r[kb]),
                         _fmt(r[ka]), _fmt_diff(r[kd]), verdict(r[kd])])
-    return (_table(out, ["corner", "at arc (px)", "min radius (px)", "window", b_label, a_label,
+    return (_table(out, ["corner", "sharpest at arc (px)", "min radius (px)", "window", b_label, a_label,
                          f"{a_label} − {b_label}", f"{a_label} is"])
             + f"\nWindows: whole corner = {CORNER_BEFORE_PX:.0f} px before to {CORNER_AFTER_PX:.0f} px after the "
-              f"portion with radius < {CORNER_RADIUS_PX:.0f} px; apex = {APEX_BEFORE_PX:.0f} px before to "
-              f"{APEX_AFTER_PX:.0f} px after the sharpest point.\n")
+              f"portion with radius < {CORNER_RADIUS_PX:.0f} px; error peak = ±{PEAK_HALF_PX:.0f} px around the "
+              f"largest seed-mean contour error in the corner (both configurations averaged: the same window for "
+              f"both).\n")
 
 
 def _table(rows: list, header: Sequence[str]) -> str:
@@ -1493,8 +1501,8 @@ def render_report(doc: dict) -> str:
         if c["id"] == "smc_better_at_corners":
             detail = "; ".join(f"corner at {p['arc_px']:.0f} px (radius {p['radius_px']:.0f} px): "
                                f"{p['a_minus_b']['rel_pct']:+.1f} % ± {p['a_minus_b']['rel_ci95_pct']:.1f} % "
-                               f"(apex {p['apex_a_minus_b']['rel_pct']:+.1f} % ± "
-                               f"{p['apex_a_minus_b']['rel_ci95_pct']:.1f} %)"
+                               f"(error peak {p['peak_a_minus_b']['rel_pct']:+.1f} % ± "
+                               f"{p['peak_a_minus_b']['rel_ci95_pct']:.1f} %)"
                                for p in c.get("per_corner", []) if p["a_minus_b"]["rel_pct"] is not None)
             detail += (f"; all corners together {nums['contour_corner']['rel_pct']:+.1f} %, elsewhere "
                        f"{nums['contour_straight']['rel_pct']:+.1f} %")

@@ -110,6 +110,26 @@ def test_heldout_metrics_match_independent_monte_carlo(poor, tuned):
     assert not (kd(keys) & kd(val_keys)) and not (kd(keys) & kd(train_keys)) and not (kd(val_keys) & kd(train_keys))
 
 
+def test_robust_objective_draws_a_calibration_error_per_seed(short, tuned):
+    # Robust tuning: with an Uncertainty each seed also draws its own model/plant
+    # mismatch. Reference: monte_carlo of sim.perturb_scenario with the same
+    # calibration key, seed by seed (shares monte_carlo's compilation above).
+    unc = ij.sim.make_uncertainty(mu_scale=0.05, cam_rot=0.01, cam_pos=0.005, l_scale=0.02, depth_scale=0.1,
+                                  friction_scale=0.3)
+    names = T.default_gains(short)
+    _, ev = T.cached_objective(short, names, unc)
+    keys, ukeys = T.training_seeds(0, 0, SEEDS)
+    theta = {n: jnp.log(T.get_path(short, n)) for n in names}
+    loss, m = ev(theta, keys, ukeys)
+    ref = np.array([ij.monte_carlo(ij.sim.perturb_scenario(short, unc, ukeys[i]), keys=keys).contour_rms[i]
+                    for i in range(SEEDS)])
+    np.testing.assert_allclose(m.contour_rms, ref, rtol=1e-4)
+    np.testing.assert_allclose(loss, np.mean(ref), rtol=1e-4)
+    nominal = np.asarray(ij.monte_carlo(short, keys=keys).contour_rms)
+    assert np.min(np.abs(ref / nominal - 1)) > 1e-3  # every seed's calibration error matters
+    assert len({round(float(x), 4) for x in ref}) == SEEDS  # and differs from seed to seed
+
+
 def test_start_gains_returned_when_no_step_beats_them(short):
     # Gradient *ascent* makes every step worse on validation: best-by-validation
     # must then hand back the starting gains (best_step 0).
