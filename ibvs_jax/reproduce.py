@@ -1202,18 +1202,23 @@ def study_rates(run: _Run) -> dict:
             for g in grid:
                 if g["n_nonfinite"] == 0 and g["contour_rms"]["mean"] is not None:
                     Z[als.index(g["gain_scale"]), fcs.index(g["crossover_hz"])] = g["contour_rms"]["mean"]
-            im = ax.imshow(Z, cmap="viridis_r", aspect="auto", origin="lower")
+            from matplotlib.colors import LogNorm
+
+            zmin = np.nanmin(Z) if np.isfinite(Z).any() else 1.0
+            im = ax.imshow(Z, cmap="viridis_r", aspect="auto", origin="lower", norm=LogNorm())
             for i in range(len(als)):
                 for j in range(len(fcs)):
-                    ax.text(j, i, "unstable" if not np.isfinite(Z[i, j]) else f"{Z[i, j]:.2f}", ha="center",
-                            va="center", fontsize=8, color="w" if np.isfinite(Z[i, j]) and Z[i, j] > np.nanmedian(Z)
-                            else "k")
+                    z = Z[i, j]
+                    bad = not np.isfinite(z) or z > UNSTABLE_FACTOR * zmin
+                    ax.text(j, i, (f"unstable\n({z:.0f})" if np.isfinite(z) else "non-finite") if bad else f"{z:.2f}",
+                            ha="center", va="center", fontsize=7.5,
+                            color="w" if np.isfinite(z) and z > np.sqrt(zmin * np.nanmax(Z)) else "k")
             ax.set_xticks(range(len(fcs)), [f"{f:g}" for f in fcs])
             ax.set_yticks(range(len(als)), [f"{a:g}" for a in als])
             ax.set_xlabel("joint PI crossover at 50 Hz (Hz)")
             ax.set_ylabel("visual gain scale α")
             ax.grid(False)
-            fig.colorbar(im, ax=ax, label="lap-2 RMS contour error (px)")
+            fig.colorbar(im, ax=ax, label="lap-2 RMS contour error (px, log)")
             ax.set_title(f"Single-rate 50 Hz: selection grid ({s.chunk} selection seeds)")
             fig.tight_layout()
             pg = _save(fig, run.fig_path("rates_single50_grid.png"))
@@ -1269,19 +1274,6 @@ def study_robustness(run: _Run) -> dict:
                              "tracking_max": ci95(b.m["tracking_max"]), "n_nonfinite": int((~b.finite).sum()),
                              "_contour_rms": b.m["contour_rms"], "_tracking_max": b.m["tracking_max"]})
             data[sw][vname] = rows
-    # Paired SMC − PI at each sweep point (hand and tuned pairs).
-    pairs = {"hand": ("SMC-tanh (hand)", "PI (hand)"), "tuned": ("SMC-tanh (tuned)", "PI (tuned)")}
-    res["smc_minus_pi"] = {}
-    for sw in sweeps:
-        res["smc_minus_pi"][sw] = {}
-        for pname, (a, b) in pairs.items():
-            if a not in data[sw] or b not in data[sw]:
-                continue
-            rb = {r["value"]: r for r in data[sw][b]}
-            res["smc_minus_pi"][sw][pname] = [
-                {"value": r["value"], "contour_rms": paired(r["_contour_rms"], rb[r["value"]]["_contour_rms"]),
-                 "tracking_max": paired(r["_tracking_max"], rb[r["value"]]["_tracking_max"])}
-                for r in data[sw][a] if r["value"] in rb]
     # A point is "unstable" when its mean is over UNSTABLE_FACTOR × the best variant's at the same value
     # (e.g. the hand PI at 3 frames of delay); the figure draws it as an arrow at the top.
     for sw, d in data.items():
@@ -1299,6 +1291,20 @@ def study_robustness(run: _Run) -> dict:
                         r["unstable"] = True
     res["unstable_rule"] = (f"mean over {UNSTABLE_FACTOR:g}× the best variant's at the same value, or a "
                             f"non-finite run")
+    # Paired SMC − PI at each sweep point (hand and tuned pairs).
+    pairs = {"hand": ("SMC-tanh (hand)", "PI (hand)"), "tuned": ("SMC-tanh (tuned)", "PI (tuned)")}
+    res["smc_minus_pi"] = {}
+    for sw in sweeps:
+        res["smc_minus_pi"][sw] = {}
+        for pname, (a, b) in pairs.items():
+            if a not in data[sw] or b not in data[sw]:
+                continue
+            rb = {r["value"]: r for r in data[sw][b]}
+            res["smc_minus_pi"][sw][pname] = [
+                {"value": r["value"], "contour_rms": paired(r["_contour_rms"], rb[r["value"]]["_contour_rms"]),
+                 "tracking_max": paired(r["_tracking_max"], rb[r["value"]]["_tracking_max"]),
+                 "unstable": [n for n, x in ((a, r), (b, rb[r["value"]])) if x["unstable"]]}
+                for r in data[sw][a] if r["value"] in rb]
     res["sweeps"] = {sw: {vn: [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows]
                           for vn, rows in d.items()} for sw, d in data.items()}
     run.status("robustness figure")
@@ -1331,9 +1337,10 @@ def study_robustness(run: _Run) -> dict:
                     import matplotlib.ticker as mticker
 
                     ax.set_yscale("log")
+                    # A 1-2-5 ladder: matplotlib's default minor labels overlap near each decade.
+                    ax.yaxis.set_major_locator(mticker.FixedLocator([0.5, 1, 2, 5, 10, 20, 50, 100, 200]))
                     ax.yaxis.set_major_formatter(mticker.FormatStrFormatter("%g"))
-                    ax.yaxis.set_minor_formatter(mticker.FormatStrFormatter("%g"))
-                    ax.tick_params(axis="y", which="minor", labelsize=7)
+                    ax.yaxis.set_minor_formatter(mticker.NullFormatter())
                     ax.set_ylim(top=top * 1.4)
                 else:
                     ax.set_ylim(top=top * 1.15)
@@ -1654,7 +1661,8 @@ def render_report(doc: dict) -> str:
             L.append(_table(rows, ["", *[f"{v:g}" for v in vals]]))
             for pname, lst in rb["smc_minus_pi"].get(sw, {}).items():
                 L.append(f"SMC − PI ({pname}), contour RMS: " + "; ".join(
-                    f"{r['value']:g}: {r['contour_rms']['rel_pct']:+.1f} % ({verdict(r['contour_rms'])})"
+                    f"{r['value']:g}: {r['contour_rms']['rel_pct']:+.1f} % ({verdict(r['contour_rms'])}"
+                    + (f"; unstable: {', '.join(r['unstable'])}" if r.get("unstable") else "") + ")"
                     for r in lst if r["contour_rms"]["rel_pct"] is not None) + "\n")
             L.append("\n")
     L.append("## Seeds, versions, runtime\n")
