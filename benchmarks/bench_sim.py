@@ -152,11 +152,9 @@ def _worker(cfg: dict) -> dict:
             sc_r = jax.device_put(sc, repl)
             fwd = jax.jit(batch._loss)
             fwd_c, fwd_compile, fwd_mem = _compile(fwd, sc_r, keys)
-            # The argument layout of batch.sharded_value_and_grad, so that its own
-            # call below hits this compiled executable.
-            sc_b = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + jnp.shape(x)), sc)
-            sc_b = jax.device_put(sc_b, seed_sh)
-            _, grad_compile, grad_mem = _compile(batch._vg_per_seed, sc_b, keys)
+            # The program and argument layout of batch.sharded_value_and_grad, so
+            # that its own call below hits this compiled executable.
+            _, grad_compile, grad_mem = _compile(batch._vg_partial_sums(mesh), sc_r, keys)
             call_fwd = lambda: fwd_c(sc_r, keys)  # noqa: E731
             call_grad = lambda: batch.sharded_value_and_grad(sc, keys1)  # noqa: E731
         else:

@@ -207,31 +207,53 @@ def loss(sc: Scenario, keys: jax.Array) -> jax.Array:
 
 
 def sharded_value_and_grad(sc: Scenario, keys: jax.Array, devices=None):
-    """(loss, grad) with the seed axis sharded over ``devices``.
+    """``(loss, grad)`` of :func:`loss` with the seed axis sharded over ``devices``.
 
-    With gains shared by all seeds, XLA sums their gradient across devices
-    inside the reverse scan, which serialises the devices. Instead the scenario
-    is broadcast to one copy per seed (sharded like the keys), per-seed
-    gradients are computed independently, and summed once at the end
-    (SPEC §5: 0.8 s vs 1.85 s in the prototype).
+    The loss is a mean over seeds, so each device computes the value and the
+    gradient of its *own* seeds' sum (``shard_map``: no communication inside
+    the program), and the ``n_dev`` partial sums are added on the host. Two
+    reasons: a gradient of gains shared by all seeds would otherwise be
+    all-reduced inside the reverse scan, which serialises the devices (SPEC
+    §5); and XLA:CPU host devices share the machine's thread pool, where an
+    in-program all-reduce can wait on a device that never gets a thread and
+    abort the process after 40 s (seen with ``jax.checkpoint`` on 2 cores).
+    Same numbers as ``jax.value_and_grad(loss)`` up to summation order.
     """
     mesh = seed_mesh(devices)
     n_dev = mesh.devices.size
     n = keys.shape[0]
     if n % n_dev:
         raise ValueError(f"the number of seeds ({n}) must be a multiple of the device count ({n_dev}) for sharded gradients.")
-    sh = NamedSharding(mesh, P("seed"))
-    sc_b = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), sc)
-    sc_b = jax.device_put(sc_b, sh)
-    keys = jax.device_put(keys, sh)
-    val, g = _vg_per_seed(sc_b, keys)
-    return val / n, jax.tree_util.tree_map(lambda x: jnp.sum(x, axis=0) / n, g)
+    keys = jax.device_put(keys, NamedSharding(mesh, P("seed")))
+    sc_r = jax.device_put(sc, NamedSharding(mesh, P()))
+    val, g = _vg_partial_sums(mesh)(sc_r, keys)
+    # np.asarray gathers each device's partial sum by copy: no collective.
+    val = jnp.asarray(np.sum(np.asarray(val), dtype=np.float64) / n, dtype=np.asarray(val).dtype)
+    g = jax.tree_util.tree_map(
+        lambda x: jnp.asarray(np.sum(np.asarray(x), axis=0, dtype=np.float64) / n, dtype=x.dtype), g)
+    return val, g
 
 
-@jax.jit
-def _vg_per_seed(sc_b, keys):
-    def f(sc_b):
-        m = jax.vmap(rollout_metrics, in_axes=(0, 0))(sc_b, keys)
-        return loss_from_metrics(jax.tree_util.tree_map(lambda x: x[0], sc_b), m) * keys.shape[0]
+def _vg_local(sc: Scenario, keys: jax.Array):
+    """Value and gradient of the *sum* over ``keys`` of the per-seed loss, with
+    a leading device axis of length 1 (the body of the shard_map)."""
 
-    return jax.value_and_grad(f)(sc_b)
+    def f(sc):
+        m = jax.vmap(rollout_metrics, in_axes=(None, 0))(sc, keys)
+        return loss_from_metrics(sc, m) * keys.shape[0]
+
+    val, g = jax.value_and_grad(f)(sc)
+    return val[None], jax.tree_util.tree_map(lambda x: x[None], g)
+
+
+_VG_CACHE: dict = {}
+
+
+def _vg_partial_sums(mesh: Mesh):
+    """Jitted ``(sc replicated, keys sharded) -> per-device (loss sum, grad sum)``
+    for ``mesh`` (memoised per device set)."""
+    key = tuple(d.id for d in mesh.devices.flat)
+    if key not in _VG_CACHE:
+        _VG_CACHE[key] = jax.jit(jax.shard_map(_vg_local, mesh=mesh, in_specs=(P(), P("seed")),
+                                               out_specs=(P("seed"), P("seed")), check_vma=False))
+    return _VG_CACHE[key]

@@ -144,6 +144,18 @@ def _global_norm(tree) -> float:
     return float(jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree_util.tree_leaves(tree))))
 
 
+def _aggregate_weights(per_seed: np.ndarray, risk: str, cvar_alpha: float) -> np.ndarray:
+    """Weights ``w`` with ``_aggregate(l) = w · l`` near ``l`` (its gradient): 1/n for the
+    mean; 1/k on the k worst seeds for the CVaR (ties broken like ``lax.top_k``)."""
+    n = per_seed.shape[0]
+    if risk == "mean":
+        return np.full(n, 1.0 / n)
+    k = max(1, int(round(cvar_alpha * n)))
+    w = np.zeros(n)
+    w[np.asarray(jax.lax.top_k(jnp.asarray(per_seed), k)[1])] = 1.0 / k
+    return w
+
+
 def _aggregate(per_seed: jax.Array, risk: str, cvar_alpha: float) -> jax.Array:
     if risk == "mean":
         return jnp.mean(per_seed)
@@ -153,43 +165,53 @@ def _aggregate(per_seed: jax.Array, risk: str, cvar_alpha: float) -> jax.Array:
 
 def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, risk: str, cvar_alpha: float,
                    devices=None):
-    """Jitted ``(theta, keys, ukeys) -> (loss, (per-seed metrics))`` and its value-and-grad.
+    """``(value_and_grad, evaluate)`` of the tuning objective.
 
-    Per-seed copies of the scenario (sharded like the keys) keep the gradient
-    of shared gains from being all-reduced inside the reverse scan (SPEC §5);
-    their per-seed gradients are summed once at the end.
+    ``value_and_grad(theta, keys, ukeys) -> (loss, grad, per-seed metrics)`` and
+    ``evaluate(theta, keys, ukeys) -> (loss, per-seed metrics)``; ``theta`` is a
+    dict of log-gains, the loss :func:`_aggregate` of the per-seed losses.
+
+    The jitted programs compute per-seed losses and per-seed gradients only
+    (``vmap`` of ``value_and_grad`` with ``theta`` shared): nothing couples the
+    seeds, so with the seed axis sharded XLA inserts no collective. The
+    aggregation over seeds (a mean or a CVaR, i.e. a weighted sum of the
+    per-seed gradients) is done afterwards on the host. That keeps the
+    gradient of shared gains from being all-reduced inside the reverse scan
+    (SPEC §5) and avoids XLA:CPU's in-program rendezvous between host devices,
+    which can starve on a busy machine (see :func:`batch.sharded_value_and_grad`).
+    ``evaluate`` stays traceable: called under an outer ``jit``/``vmap`` it
+    aggregates in the traced program instead.
     """
 
-    mesh = _batch.seed_mesh(devices)
-    n_dev = mesh.devices.size
-    seed_sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seed"))
-
-    def one_seed(theta_i, key, ukey):
-        # The scenario is closed over, not broadcast: only the gains (and the
-        # calibration draw) are per seed, the contour and the rest stay shared.
+    def one_seed(theta, key, ukey):
+        # The scenario is closed over: only the gains (and the calibration
+        # draw) vary, the contour and the rest stay shared.
         sc_i = sc if unc is None else _sim.perturb_scenario(sc, unc, ukey)
         for name in names:
-            sc_i = set_path(sc_i, name, jnp.exp(theta_i[name]).astype(get_path(sc_i, name).dtype))
-        return _batch.rollout_metrics(sc_i, key)
+            sc_i = set_path(sc_i, name, jnp.exp(theta[name]).astype(get_path(sc_i, name).dtype))
+        m = _batch.rollout_metrics(sc_i, key)
+        return _per_seed_loss(sc, m), m
 
-    def per_seed_objective(theta_b, keys, ukeys):
-        m = jax.vmap(one_seed)(theta_b, keys, ukeys)
-        return _aggregate(_per_seed_loss(sc, m), risk, cvar_alpha), m
+    per_seed_vg = jax.jit(jax.vmap(jax.value_and_grad(one_seed, has_aux=True), in_axes=(None, 0, 0)))
+    per_seed_ev = jax.jit(jax.vmap(one_seed, in_axes=(None, 0, 0)))
 
     def value_and_grad(theta, keys, ukeys):
-        n = keys.shape[0]
-        theta_b = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), theta)
-        if n_dev > 1 and n % n_dev == 0:
-            theta_b = jax.lax.with_sharding_constraint(theta_b, seed_sharding)
-        (val, m), g = jax.value_and_grad(per_seed_objective, has_aux=True)(theta_b, keys, ukeys)
-        return val, jax.tree_util.tree_map(lambda x: jnp.sum(x, axis=0), g), m
+        (l, m), g = per_seed_vg(theta, keys, ukeys)
+        l = np.asarray(l)  # gathers the shards by copy
+        w = _aggregate_weights(l, risk, cvar_alpha)
+        val = jnp.asarray(np.dot(w, l.astype(np.float64)), dtype=l.dtype)
+        grad = {k: jnp.asarray(np.tensordot(w, np.asarray(x, np.float64), axes=1), dtype=x.dtype) for k, x in g.items()}
+        return val, grad, m
 
     def evaluate(theta, keys, ukeys):
-        n = keys.shape[0]
-        theta_b = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), theta)
-        return per_seed_objective(theta_b, keys, ukeys)
+        l, m = per_seed_ev(theta, keys, ukeys)
+        if not isinstance(l, jax.core.Tracer):
+            l = jnp.asarray(np.asarray(l))  # aggregate on one device, not across the shards
+        return _aggregate(l, risk, cvar_alpha), m
 
-    return jax.jit(value_and_grad), jax.jit(evaluate)
+    value_and_grad.per_seed = per_seed_vg  # the jitted programs (tests check they hold no collective)
+    evaluate.per_seed = per_seed_ev
+    return value_and_grad, evaluate
 
 
 _OBJECTIVES: collections.OrderedDict = collections.OrderedDict()
