@@ -4,8 +4,8 @@
   hand-built cases);
 * the "near a corner" mask on a shape with known corners;
 * the camera view's projection of the arm against robot + camera;
-* the CI smoke test: the whole pipeline at the ``smoke`` level in a
-  subprocess (float32, 2 host devices, as the CLI runs it), checking that the
+* the CI smoke test: ``ibvs-jax reproduce --quick`` in a subprocess
+  (float32, 2 host devices, through the CLI's ``main``), checking that the
   report, results.json (with the claim verdicts) and every figure are written.
 """
 
@@ -182,23 +182,27 @@ def test_cli_reproduce_options():
 
 
 @pytest.mark.slow
-def test_smoke_run_writes_report_results_and_figures(tmp_path):
+def test_quick_run_writes_report_results_and_figures(tmp_path):
+    # The CI smoke test of the issue: `ibvs-jax reproduce --quick` as a user runs it
+    # (the CLI's main, 2 host devices, a cold compile cache), then every artefact.
     out = tmp_path / "rep"
     env = dict(os.environ, IBVS_JAX_CACHE_DIR=str(tmp_path / "xla"), MPLBACKEND="Agg")
     env.pop("XLA_FLAGS", None)
-    proc = subprocess.run([sys.executable, "-m", "ibvs_jax.reproduce", "--level", "smoke", "--out", str(out),
-                           "--devices", "2", "--json"], capture_output=True, text=True, env=env, timeout=900)
+    cli = "import sys; from ibvs_jax.cli import main; sys.exit(main())"
+    proc = subprocess.run([sys.executable, "-c", cli, "reproduce", "--quick", "--out", str(out), "--devices", "2",
+                           "--json"], capture_output=True, text=True, env=env, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
     doc = json.loads((out / "results.json").read_text())
-    assert doc["meta"]["level"] == "smoke" and doc["meta"]["studies"] == list(R.STUDIES)
+    assert doc["meta"]["level"] == "quick" and doc["meta"]["studies"] == list(R.STUDIES)
     assert summary["claims"] == doc["claims"]
     ids = {c["id"]: c for c in doc["claims"]}
-    assert {"smc_beats_pi", "smc_better_at_corners", "observer_beats_fixed"} <= set(ids)
+    assert {"smc_beats_pi", "smc_better_at_corners", "smc_beats_pi_fair", "observer_beats_fixed",
+            "observer_beats_fixed_equal_gain", "observer_beats_fixed_noise_free"} <= set(ids)
     for c in doc["claims"]:
-        assert c["verdict"] in {"holds", "partly", "mixed", "does not hold", "does not hold (reversed)", "n/a"}
+        assert c["verdict"] in {"holds", "partly", "mixed", "does not hold", "does not hold (reversed)"}, c
     expected = {"fig6", "fig7", "fig8", "along_path", "fig9", "fig10", "fig11", "depth", "fig12", "gif", "rates",
-                "robustness"}
+                "rates_grid", "robustness", "tuning_loss", "tuned_vs_hand", "along_path_tuned"}
     assert expected <= set(doc["figures"])
     report = (out / "report.md").read_text()
     for key, f in doc["figures"].items():
@@ -211,5 +215,11 @@ def test_smoke_run_writes_report_results_and_figures(tmp_path):
     # numbers in the report come from results.json
     st = doc["studies"]["pi_vs_smc"]
     assert f"{st['smc']['contour_mean']['mean']:.3f}" in report
-    assert doc["studies"]["pi_vs_smc"]["smc"]["n_seeds"] == R.LEVELS["smoke"].n_main
-    assert doc["studies"]["tuning"]["status"] == "skipped"
+    assert st["smc"]["n_seeds"] == R.LEVELS["quick"].n_main
+    # the tuner ran and improved both controllers on held-out seeds; CMA-ES is full-level only
+    tun = doc["studies"]["tuning"]
+    assert tun["cmaes"]["status"] == "skipped"
+    for ctrl in ("smc_tanh", "pi"):
+        d = tun[ctrl]["tuned_minus_hand"]["contour_rms"]
+        assert d["diff"] + d["ci95"] < 0, (ctrl, d)
+    assert doc["meta"]["runtime_s"] > 0 and doc["meta"]["versions"]["jax"]
