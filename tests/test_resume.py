@@ -32,6 +32,12 @@ CLI = [sys.executable, "-m", "ibvs_jax.cli", "montecarlo", "--x64", "--devices",
        "--depth", "fixed", "--json", "--seeds", str(N_SEEDS), "--chunk", str(CHUNK)]
 
 
+def _default_sigint():
+    # A shell runs background jobs with SIGINT ignored, and Python only installs
+    # its KeyboardInterrupt handler when SIGINT is at its default: restore it.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _env(cache):
     env = {k: v for k, v in os.environ.items() if not k.startswith(("XLA_", "JAX_"))}
     env["JAX_COMPILATION_CACHE_DIR"] = str(cache)
@@ -54,7 +60,7 @@ def test_cli_sigint_then_resume_loses_nothing(tmp_path):
     out, ref, cache = tmp_path / "mc", tmp_path / "ref", tmp_path / "jax-cache"
     first = out / "montecarlo_chunks" / "chunk_00000.npz"
     p1 = subprocess.Popen(CLI + ["--out", str(out)], env=_env(cache), stdout=subprocess.PIPE,
-                          stderr=subprocess.PIPE, text=True)
+                          stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint)
     try:
         deadline = time.monotonic() + 400
         while not first.exists():
