@@ -32,10 +32,11 @@ CLI = [sys.executable, "-m", "ibvs_jax.cli", "montecarlo", "--x64", "--devices",
        "--depth", "fixed", "--json", "--seeds", str(N_SEEDS), "--chunk", str(CHUNK)]
 
 
-def _default_sigint():
-    # A shell runs background jobs with SIGINT ignored, and Python only installs
-    # its KeyboardInterrupt handler when SIGINT is at its default: restore it.
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
+# A shell starts background jobs with SIGINT ignored, and Python only installs
+# its KeyboardInterrupt handler when SIGINT is at its default: the interrupted
+# run restores it first (in the child, not with preexec_fn: no fork of JAX's threads).
+SIGINT_CLI = [sys.executable, "-c", "import runpy, signal; signal.signal(signal.SIGINT, signal.default_int_handler); "
+              "runpy.run_module('ibvs_jax.cli', run_name='__main__', alter_sys=True)"] + CLI[3:]
 
 
 def _env(cache):
@@ -59,8 +60,8 @@ def _stat(path):
 def test_cli_sigint_then_resume_loses_nothing(tmp_path):
     out, ref, cache = tmp_path / "mc", tmp_path / "ref", tmp_path / "jax-cache"
     first = out / "montecarlo_chunks" / "chunk_00000.npz"
-    p1 = subprocess.Popen(CLI + ["--out", str(out)], env=_env(cache), stdout=subprocess.PIPE,
-                          stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint)
+    p1 = subprocess.Popen(SIGINT_CLI + ["--out", str(out)], env=_env(cache), stdout=subprocess.PIPE,
+                          stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 400
         while not first.exists():
