@@ -1514,8 +1514,8 @@ def render_report(doc: dict) -> str:
             detail += (f"; all corners together {nums['contour_corner']['rel_pct']:+.1f} %, elsewhere "
                        f"{nums['contour_straight']['rel_pct']:+.1f} %")
         elif c["id"] == "observer_beats_fixed":
-            detail = "; ".join(f"{LABELS[k]}: {nums[k]['rel_pct']:+.1f} %" for k in CATEGORIES
-                               if nums.get(k) and nums[k]["rel_pct"] is not None)
+            detail = "; ".join(f"{LABELS[k]}: {nums[k]['rel_pct']:+.1f} % ± {nums[k]['rel_ci95_pct']:.1f} %"
+                               for k in CATEGORIES if nums.get(k) and nums[k]["rel_pct"] is not None)
             detail += (f"; mean improvement: tracking {c['mean_improvement_pct']['tracking']:+.1f} %, contour "
                        f"{c['mean_improvement_pct']['contour']:+.1f} % (mainly in tracking: "
                        f"{'yes' if c['mainly_tracking'] else 'no'})")
