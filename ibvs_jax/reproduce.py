@@ -121,6 +121,10 @@ class Settings:
     sr1k_latency_steps: 1 kHz single-rate variants (measurement latency in
       1 ms frames; empty: skipped). gif_step_s: simulated time between GIF frames.
     cmaes: run the CMA-ES comparison if ``experiments/tune_vs_cmaes.py`` provides it.
+    tune_restart_steps / _lr / _div: a second tuning start for each controller,
+      the hand gains ÷ ``tune_restart_div`` (0 steps: skipped). The loss is not
+      convex (two basins, see the report), so the fair comparison is also made
+      with the better of the two starts, chosen on validation seeds.
     """
 
     level: str
@@ -141,6 +145,9 @@ class Settings:
     sr1k_latency_steps: tuple
     gif_step_s: float
     cmaes: bool
+    tune_restart_steps: int = 0
+    tune_restart_lr: float = 0.1
+    tune_restart_div: float = 10.0
 
 
 LEVELS = {
@@ -151,7 +158,7 @@ LEVELS = {
         tune_steps=30, tune_seeds=16, tune_val=16, tune_lr=0.05,
         sr50_crossover_hz=(6.0, 8.0, 10.0, 12.5, 15.0, 20.0), sr50_gain_scale=(0.5, 0.75, 1.0),
         sr1k_latency_steps=(1, 20),
-        gif_step_s=0.2, cmaes=True,
+        gif_step_s=0.2, cmaes=True, tune_restart_steps=60, tune_restart_lr=0.1,
     ),
     "quick": Settings(
         level="quick", chunk=32, n_main=64, n_sweep=32,
@@ -159,7 +166,7 @@ LEVELS = {
         delays=(1, 3), delay_controllers=("smc_tanh",), outlier_probs=(0.0, 0.02),
         tune_steps=8, tune_seeds=8, tune_val=8, tune_lr=0.1,
         sr50_crossover_hz=(8.0, 12.5), sr50_gain_scale=(0.75, 1.0), sr1k_latency_steps=(),
-        gif_step_s=0.25, cmaes=False,
+        gif_step_s=0.25, cmaes=False, tune_restart_steps=4, tune_restart_lr=0.1,
     ),
     "smoke": Settings(
         level="smoke", chunk=4, n_main=4, n_sweep=4,
@@ -999,7 +1006,59 @@ def _tuned(run: _Run) -> dict:
                                    lr=s.tune_lr, test_seeds=s.tune_val, val_every=max(1, s.tune_steps // 6),
                                    seed=TUNE_SEED, progress=run.progress)
         run._batches["_tuned"] = out
+        restart = {}
+        for ctrl in out if s.tune_restart_steps > 0 else ():
+            run.status(f"tuning {ctrl} from hand gains ÷ {s.tune_restart_div:g} ({s.tune_restart_steps} steps)")
+            base = run.scenario(f"{ctrl}/fixed")
+            names = _tune.default_gains(base)
+            low = with_gains(base, {n: np.asarray(_tune.get_path(base, n)) / s.tune_restart_div for n in names})
+            restart[ctrl] = _tune.tune(_replicate_gains(low, names), steps=s.tune_restart_steps,
+                                       n_seeds=s.tune_seeds, val_seeds=s.tune_val, lr=s.tune_restart_lr,
+                                       test_seeds=s.tune_val, val_every=max(1, s.tune_restart_steps // 6),
+                                       seed=TUNE_SEED, progress=run.progress)
+        run._batches["_tuned_restart"] = restart
     return run._batches["_tuned"]
+
+
+def _best_val(r) -> float:
+    v = np.asarray(r.history["val_loss"], dtype=np.float64)
+    return float(np.nanmin(v)) if v.size and np.isfinite(v).any() else float("inf")
+
+
+def _multistart(run: _Run, tuned: dict, tb: dict) -> dict | None:
+    """The fair comparison again with the better of two tuning starts per controller
+    (hand gains, hand ÷ div; chosen on the tuner's validation seeds, evaluated on the
+    held-out evaluation seeds), and the PI that is the linearisation of the tuned SMC."""
+    restart = run._batches.get("_tuned_restart") or {}
+    if not restart:
+        return None
+    s = run.s
+    out = {"setup": f"second start: hand gains ÷ {s.tune_restart_div:g}, {s.tune_restart_steps} steps, lr "
+                    f"{s.tune_restart_lr:g}, same seeds; the start with the lower best validation loss is kept "
+                    f"(selection on validation seeds, numbers on the {run.s.n_main} evaluation seeds)"}
+    best = {}
+    for ctrl, r in restart.items():
+        b = run.batch(f"tuned (low start) {ctrl}/fixed",
+                      lambda r=r, ctrl=ctrl: (_tuned_scenario(run, ctrl, r.gains_after), f"{ctrl}/fixed"))
+        vh, vl = _best_val(tuned[ctrl]), _best_val(r)
+        sel = "low" if vl < vh else "hand"
+        best[ctrl] = b if sel == "low" else tb[ctrl]
+        out[ctrl] = {"gains_start": _gains_jsonable(r.gains_before), "gains_tuned": _gains_jsonable(r.gains_after),
+                     "best_step": r.best_step, "wall_s": r.wall_s, "val_best_hand_start": vh,
+                     "val_best_low_start": vl, "selected": sel, "tuned": summarize(b),
+                     "low_minus_hand_start": {k: paired(b.m[k], tb[ctrl].m[k]) for k in CATEGORIES + ("contour_rms",)}}
+    out["smc_minus_pi"] = {k: paired(best["smc_tanh"].m[k], best["pi"].m[k]) for k in CATEGORIES + ("contour_rms",
+                                                                                                     "tracking_rms")}
+    out["verdicts"] = {k: verdict(out["smc_minus_pi"][k]) for k in CATEGORIES}
+    # PI = linearisation of the selected tuned SMC (K_p = k + K_s K_b, K_i = k K_s K_b), as for the hand gains.
+    g = restart["smc_tanh"].gains_after if out["smc_tanh"]["selected"] == "low" else tuned["smc_tanh"].gains_after
+    k, Ks, Kb = (np.asarray(g[n], np.float64) for n in ("smc.k", "smc.Ks", "smc.Kb"))
+    lin = {"pi.Kp": k + Ks * Kb, "pi.Ki": k * Ks * Kb}
+    bl = run.batch("PI = linearised tuned SMC", lambda: (with_gains(run.scenario("pi/fixed"), lin), "pi/fixed"))
+    out["pi_linearised"] = {"gains": _gains_jsonable(lin), **summarize(bl),
+                            "smc_minus_pi_lin": {kk: paired(best["smc_tanh"].m[kk], bl.m[kk])
+                                                 for kk in CATEGORIES + ("contour_rms",)}}
+    return out
 
 
 def _replicate_gains(sc: Scenario, names: Sequence[str]) -> Scenario:
@@ -1088,6 +1147,9 @@ def study_tuning(run: _Run) -> dict:
     cs, cp = corner_breakdown(sc, tb["smc_tanh"]), corner_breakdown(sc, tb["pi"])
     res["fair"]["corners_smc_minus_pi"] = {k: paired(cs[k], cp[k]) for k in ("contour_corner", "contour_straight")}
     res["fair"]["per_corner_smc_minus_pi"] = _per_corner(sc, tb["smc_tanh"], tb["pi"])
+    ms = _multistart(run, tuned, tb)
+    if ms:
+        res["multistart"] = ms
     run.status("tuning figures")
     with _style():
         fig, ax = plt.subplots(figsize=(8, 3.8))
@@ -1098,6 +1160,17 @@ def study_tuning(run: _Run) -> dict:
                     label=f"{'PI' if ctrl == 'pi' else 'SMC-tanh'}: training loss (fresh seeds)")
             ax.plot(h["val_step"], h["val_loss"], "o-", color=col, ms=4, lw=1.6,
                     label=f"{'PI' if ctrl == 'pi' else 'SMC-tanh'}: validation loss (best at step {r.best_step})")
+        for ctrl, r in (run._batches.get("_tuned_restart") or {}).items():
+            h = r.history
+            ax.plot(h["val_step"], h["val_loss"], "s--", color=C[ctrl], ms=3.5, lw=1.3,
+                    label=f"{'PI' if ctrl == 'pi' else 'SMC-tanh'}: validation, start hand ÷ {run.s.tune_restart_div:g}")
+        if run._batches.get("_tuned_restart"):
+            import matplotlib.ticker as mticker
+
+            ax.set_yscale("log")
+            ax.yaxis.set_major_locator(mticker.FixedLocator([0.1, 0.15, 0.2, 0.3, 0.5, 1, 2, 3, 5, 10]))
+            ax.yaxis.set_major_formatter(mticker.FormatStrFormatter("%g"))
+            ax.yaxis.set_minor_formatter(mticker.NullFormatter())
         ax.set_xlabel("optimiser step")
         ax.set_ylabel("mean lap-2 RMS contour error (px)")
         ax.set_title("Gradient tuning of PI and SMC-tanh: same tuner, loss and seeds (fixed depth, σ = 0.5 px)")
@@ -1395,6 +1468,12 @@ def claims(results: dict) -> list:
                                                         "by the same gradient tuner on the same loss and seeds",
                     "condition": "tuned gains, held-out seeds", "verdict": claim_verdict(v), "per_category": v,
                     "numbers": {k: tu["fair"]["smc_minus_pi_tuned"][k] for k in CATEGORIES}})
+    if tu and "multistart" in tu:
+        v = tu["multistart"]["verdicts"]
+        out.append({"id": "smc_beats_pi_fair_multistart",
+                    "claim": "(the same, each controller tuned from two starts, the better kept on validation seeds)",
+                    "condition": "tuned gains, best of 2 starts, held-out seeds", "verdict": claim_verdict(v),
+                    "per_category": v, "numbers": {k: tu["multistart"]["smc_minus_pi"][k] for k in CATEGORIES}})
     ob = results.get("observer")
     if ob:
         v = ob["verdicts"]
@@ -1615,6 +1694,30 @@ def render_report(doc: dict) -> str:
             if fair.get("per_corner_smc_minus_pi"):
                 L.append(_per_corner_table(fair["per_corner_smc_minus_pi"], "PI (tuned)", "SMC-tanh (tuned)"))
             L.append(_img(figs, "along_path_tuned"))
+            ms = tu.get("multistart")
+            if ms:
+                L.append("#### A second start: the loss has two basins\n")
+                L.append(f"Setup: {ms['setup']}.\n")
+                rows = []
+                for ctrl, lab in (("pi", "PI"), ("smc_tanh", "SMC-tanh")):
+                    t = ms[ctrl]
+                    rows.append([lab, _fmt_gains(t["gains_start"]), _fmt_gains(t["gains_tuned"]),
+                                 f"{t['val_best_hand_start']:.4f} / {t['val_best_low_start']:.4f}", t["selected"],
+                                 _fmt(t["tuned"]["contour_rms"]), _fmt(t["tuned"]["tracking_max"]),
+                                 _fmt_diff(t["low_minus_hand_start"]["contour_rms"])])
+                L.append(_table(rows, ["", "low start", "tuned from it", "best val loss: hand / low start",
+                                       "kept", "contour RMS (low start)", "tracking max (low start)",
+                                       "low − hand start, contour RMS"]))
+                L.append("Best of the two starts, SMC-tanh − PI (held-out seeds):\n")
+                L.append(_table([[LABELS[k], _fmt_diff(ms["smc_minus_pi"][k]), ms["verdicts"].get(k, "")]
+                                 for k in CATEGORIES + ("contour_rms", "tracking_rms")], ["", "SMC − PI", "SMC is"]))
+                pl = ms["pi_linearised"]
+                L.append(f"The PI that is the linearisation of the kept SMC ({_fmt_gains(pl['gains'])}): contour RMS "
+                         f"{_fmt(pl['contour_rms'])}, tracking max {_fmt(pl['tracking_max'])}; SMC − this PI, contour "
+                         f"RMS: {_fmt_diff(pl['smc_minus_pi_lin']['contour_rms'])}. When the tuned SMC's switching "
+                         f"term has (nearly) vanished, its linearised PI is the same controller: the gradient tuner's "
+                         f"result then says more about which parametrisation reaches the better basin than about "
+                         f"sliding mode vs PI.\n")
         cm = tu.get("cmaes", {})
         L.append("### Gradient tuner vs CMA-ES\n")
         L.append(f"Status: **{cm.get('status', 'n/a')}**" + (f" — {cm['note']}" if cm.get("note") else "") + ".\n")

@@ -197,8 +197,8 @@ def test_quick_run_writes_report_results_and_figures(tmp_path):
     assert doc["meta"]["level"] == "quick" and doc["meta"]["studies"] == list(R.STUDIES)
     assert summary["claims"] == doc["claims"]
     ids = {c["id"]: c for c in doc["claims"]}
-    assert {"smc_beats_pi", "smc_better_at_corners", "smc_beats_pi_fair", "observer_beats_fixed",
-            "observer_beats_fixed_equal_gain", "observer_beats_fixed_noise_free"} <= set(ids)
+    assert {"smc_beats_pi", "smc_better_at_corners", "smc_beats_pi_fair", "smc_beats_pi_fair_multistart",
+            "observer_beats_fixed", "observer_beats_fixed_equal_gain", "observer_beats_fixed_noise_free"} <= set(ids)
     for c in doc["claims"]:
         assert c["verdict"] in {"holds", "partly", "mixed", "does not hold", "does not hold (reversed)"}, c
     expected = {"fig6", "fig7", "fig8", "along_path", "fig9", "fig10", "fig11", "depth", "fig12", "gif", "rates",
@@ -222,4 +222,18 @@ def test_quick_run_writes_report_results_and_figures(tmp_path):
     for ctrl in ("smc_tanh", "pi"):
         d = tun[ctrl]["tuned_minus_hand"]["contour_rms"]
         assert d["diff"] + d["ci95"] < 0, (ctrl, d)
+    # the second tuning start: started at hand ÷ 10, kept by validation loss, and the PI that
+    # linearises the kept SMC (K_p = k + K_s K_b, K_i = k K_s K_b)
+    ms = tun["multistart"]
+    for ctrl in ("smc_tanh", "pi"):
+        hand_g = tun[ctrl]["gains_hand"]
+        for name, g in ms[ctrl]["gains_start"].items():
+            np.testing.assert_allclose(g, np.asarray(hand_g[name]) / R.LEVELS["quick"].tune_restart_div, rtol=1e-5)
+        better = "low" if ms[ctrl]["val_best_low_start"] < ms[ctrl]["val_best_hand_start"] else "hand"
+        assert ms[ctrl]["selected"] == better
+    g = ms["smc_tanh"]["gains_tuned"] if ms["smc_tanh"]["selected"] == "low" else tun["smc_tanh"]["gains_tuned"]
+    k, Ks, Kb = (np.asarray(g[n]) for n in ("smc.k", "smc.Ks", "smc.Kb"))
+    np.testing.assert_allclose(ms["pi_linearised"]["gains"]["pi.Kp"], k + Ks * Kb, rtol=1e-4)
+    np.testing.assert_allclose(ms["pi_linearised"]["gains"]["pi.Ki"], k * Ks * Kb, rtol=1e-4)
+    assert "A second start" in report
     assert doc["meta"]["runtime_s"] > 0 and doc["meta"]["versions"]["jax"]
