@@ -1056,6 +1056,7 @@ def _multistart(run: _Run, tuned: dict, tb: dict) -> dict | None:
     lin = {"pi.Kp": k + Ks * Kb, "pi.Ki": k * Ks * Kb}
     bl = run.batch("PI = linearised tuned SMC", lambda: (with_gains(run.scenario("pi/fixed"), lin), "pi/fixed"))
     out["pi_linearised"] = {"gains": _gains_jsonable(lin), **summarize(bl),
+                            "switching_vanished": bool(np.max(Ks * Kb) < 0.05 * float(np.min(k))),
                             "smc_minus_pi_lin": {kk: paired(best["smc_tanh"].m[kk], bl.m[kk])
                                                  for kk in CATEGORIES + ("contour_rms",)}}
     return out
@@ -1696,7 +1697,7 @@ def render_report(doc: dict) -> str:
             L.append(_img(figs, "along_path_tuned"))
             ms = tu.get("multistart")
             if ms:
-                L.append("#### A second start: the loss has two basins\n")
+                L.append("#### A second tuning start (is the hand-start optimum the best one?)\n")
                 L.append(f"Setup: {ms['setup']}.\n")
                 rows = []
                 for ctrl, lab in (("pi", "PI"), ("smc_tanh", "SMC-tanh")):
@@ -1714,10 +1715,11 @@ def render_report(doc: dict) -> str:
                 pl = ms["pi_linearised"]
                 L.append(f"The PI that is the linearisation of the kept SMC ({_fmt_gains(pl['gains'])}): contour RMS "
                          f"{_fmt(pl['contour_rms'])}, tracking max {_fmt(pl['tracking_max'])}; SMC − this PI, contour "
-                         f"RMS: {_fmt_diff(pl['smc_minus_pi_lin']['contour_rms'])}. When the tuned SMC's switching "
-                         f"term has (nearly) vanished, its linearised PI is the same controller: the gradient tuner's "
-                         f"result then says more about which parametrisation reaches the better basin than about "
-                         f"sliding mode vs PI.\n")
+                         f"RMS: {_fmt_diff(pl['smc_minus_pi_lin']['contour_rms'])}."
+                         + (" The kept SMC's switching term has (nearly) vanished (max K_s K_b < 5 % of k): its "
+                            "linearised PI is the same controller, so the SMC − PI verdict above measures which "
+                            "parametrisation the gradient tuner takes to the better basin, not sliding mode vs PI."
+                            if pl.get("switching_vanished") else "") + "\n")
         cm = tu.get("cmaes", {})
         L.append("### Gradient tuner vs CMA-ES\n")
         L.append(f"Status: **{cm.get('status', 'n/a')}**" + (f" — {cm['note']}" if cm.get("note") else "") + ".\n")

@@ -235,5 +235,5 @@ def test_quick_run_writes_report_results_and_figures(tmp_path):
     k, Ks, Kb = (np.asarray(g[n]) for n in ("smc.k", "smc.Ks", "smc.Kb"))
     np.testing.assert_allclose(ms["pi_linearised"]["gains"]["pi.Kp"], k + Ks * Kb, rtol=1e-4)
     np.testing.assert_allclose(ms["pi_linearised"]["gains"]["pi.Ki"], k * Ks * Kb, rtol=1e-4)
-    assert "A second start" in report
+    assert "A second tuning start" in report
     assert doc["meta"]["runtime_s"] > 0 and doc["meta"]["versions"]["jax"]
