@@ -41,9 +41,9 @@ shards it over the devices), all noise / gain / calibration changes are leaf
 changes (no recompile), and one jitted function per configuration returns both
 the metrics and the per-seed time series the figures need.
 
-Levels: ``full`` (default, ≤ 15 min on 2 cores), ``quick`` (``--quick``,
-fewer seeds and shorter studies, ~2 min) and ``smoke`` (the CI test's level:
-tiny batches, no gradient tuning; numbers meaningless, plumbing only).
+Levels: ``full`` (default, ~5 min on 2 cores), ``quick`` (``--quick``,
+fewer seeds and shorter studies, ~2 min; the CI test's level) and ``smoke``
+(tiny batches, no gradient tuning; numbers meaningless, plumbing only, ~1 min).
 """
 
 from __future__ import annotations
@@ -1892,7 +1892,7 @@ def cli(args) -> int:
 
 def main(argv=None, study: str | None = None, name: str | None = None) -> int:
     """Stand-alone entry point: ``python -m ibvs_jax.reproduce`` (all studies, or
-    ``--studies``; ``--level smoke`` is the CI test's level) and
+    ``--studies``; ``--level smoke`` checks the plumbing in ~1 min) and
     ``experiments/<name>.py`` (one ``study``). Bad arguments: one line, exit 2."""
     name = name or study
     p = argparse.ArgumentParser(prog="python -m ibvs_jax.reproduce" if study is None else f"experiments/{name}.py",
