@@ -125,6 +125,9 @@ class Settings:
       the hand gains ÷ ``tune_restart_div`` (0 steps: skipped). The loss is not
       convex (two basins, see the report), so the fair comparison is also made
       with the better of the two starts, chosen on validation seeds.
+    tune_tracking_w: also tune both controllers (hand start; SMC also from the low
+      start) on contour RMS + w × tracking RMS (0: skipped): is the low-start
+      basin an artefact of a loss that ignores the lag along the path?
     """
 
     level: str
@@ -148,6 +151,7 @@ class Settings:
     tune_restart_steps: int = 0
     tune_restart_lr: float = 0.1
     tune_restart_div: float = 10.0
+    tune_tracking_w: float = 0.0
 
 
 LEVELS = {
@@ -158,7 +162,7 @@ LEVELS = {
         tune_steps=30, tune_seeds=16, tune_val=16, tune_lr=0.05,
         sr50_crossover_hz=(6.0, 8.0, 10.0, 12.5, 15.0, 20.0), sr50_gain_scale=(0.5, 0.75, 1.0),
         sr1k_latency_steps=(1, 20),
-        gif_step_s=0.2, cmaes=True, tune_restart_steps=60, tune_restart_lr=0.1,
+        gif_step_s=0.2, cmaes=True, tune_restart_steps=60, tune_restart_lr=0.1, tune_tracking_w=1.0,
     ),
     "quick": Settings(
         level="quick", chunk=32, n_main=64, n_sweep=32,
@@ -1020,6 +1024,46 @@ def _tuned(run: _Run) -> dict:
     return run._batches["_tuned"]
 
 
+def _tracking_weighted(run: _Run) -> dict | None:
+    """Both controllers tuned on contour RMS + w × tracking RMS from the hand gains, and
+    the SMC also from the low start; evaluated on the evaluation seeds."""
+    s = run.s
+    if s.tune_tracking_w <= 0 or s.tune_steps <= 0:
+        return None
+    out = {"setup": f"loss = contour RMS + {s.tune_tracking_w:g} × tracking RMS (lap 2), otherwise as above; "
+                    f"hand start {s.tune_steps} steps (lr {s.tune_lr:g}), low start (hand ÷ {s.tune_restart_div:g}) "
+                    f"{s.tune_restart_steps} steps (lr {s.tune_restart_lr:g})", "runs": {}}
+    batches = {}
+    runs = [("pi", "hand"), ("smc_tanh", "hand")] + ([("smc_tanh", "low")] if s.tune_restart_steps > 0 else [])
+    for ctrl, start in runs:
+        base = run.scenario(f"{ctrl}/fixed")
+        names = _tune.default_gains(base)
+        sc = base.replace(loss_w_tracking=float(s.tune_tracking_w))
+        if start == "low":
+            sc = with_gains(sc, {n: np.asarray(_tune.get_path(base, n)) / s.tune_restart_div for n in names})
+        steps, lr = (s.tune_steps, s.tune_lr) if start == "hand" else (s.tune_restart_steps, s.tune_restart_lr)
+        run.status(f"tuning {ctrl} on contour + tracking ({start} start, {steps} steps)")
+        r = _tune.tune(_replicate_gains(sc, names), steps=steps, n_seeds=s.tune_seeds, val_seeds=s.tune_val, lr=lr,
+                       test_seeds=s.tune_val, val_every=max(1, steps // 6), seed=TUNE_SEED, progress=run.progress)
+        b = run.batch(f"tuned (contour+tracking, {start} start) {ctrl}/fixed",
+                      lambda r=r, ctrl=ctrl: (_tuned_scenario(run, ctrl, r.gains_after), f"{ctrl}/fixed"))
+        batches[(ctrl, start)] = b
+        w = s.tune_tracking_w
+        out["runs"][f"{ctrl}/{start}"] = {"gains_tuned": _gains_jsonable(r.gains_after), "best_step": r.best_step,
+                                          "val_best": _best_val(r), "wall_s": r.wall_s, "tuned": summarize(b),
+                                          "loss": ci95(np.asarray(b.m["contour_rms"]) + w * np.asarray(b.m["tracking_rms"]))}
+    smc = batches[("smc_tanh", "hand")]
+    if ("smc_tanh", "low") in batches and out["runs"]["smc_tanh/low"]["val_best"] < out["runs"]["smc_tanh/hand"]["val_best"]:
+        smc = batches[("smc_tanh", "low")]
+        out["smc_kept"] = "low"
+    else:
+        out["smc_kept"] = "hand"
+    out["smc_minus_pi"] = {k: paired(smc.m[k], batches[("pi", "hand")].m[k]) for k in CATEGORIES + ("contour_rms",
+                                                                                                     "tracking_rms")}
+    out["verdicts"] = {k: verdict(out["smc_minus_pi"][k]) for k in CATEGORIES}
+    return out
+
+
 def _best_val(r) -> float:
     v = np.asarray(r.history["val_loss"], dtype=np.float64)
     return float(np.nanmin(v)) if v.size and np.isfinite(v).any() else float("inf")
@@ -1151,6 +1195,9 @@ def study_tuning(run: _Run) -> dict:
     ms = _multistart(run, tuned, tb)
     if ms:
         res["multistart"] = ms
+    tw = _tracking_weighted(run)
+    if tw:
+        res["tracking_weighted"] = tw
     run.status("tuning figures")
     with _style():
         fig, ax = plt.subplots(figsize=(8, 3.8))
@@ -1475,6 +1522,12 @@ def claims(results: dict) -> list:
                     "claim": "(the same, each controller tuned from two starts, the better kept on validation seeds)",
                     "condition": "tuned gains, best of 2 starts, held-out seeds", "verdict": claim_verdict(v),
                     "per_category": v, "numbers": {k: tu["multistart"]["smc_minus_pi"][k] for k in CATEGORIES}})
+    if tu and "tracking_weighted" in tu:
+        v = tu["tracking_weighted"]["verdicts"]
+        out.append({"id": "smc_beats_pi_fair_tracking_loss",
+                    "claim": "(the same, both tuned on contour + tracking error)",
+                    "condition": "tuned gains (loss with a tracking term), held-out seeds", "verdict": claim_verdict(v),
+                    "per_category": v, "numbers": {k: tu["tracking_weighted"]["smc_minus_pi"][k] for k in CATEGORIES}})
     ob = results.get("observer")
     if ob:
         v = ob["verdicts"]
@@ -1720,6 +1773,21 @@ def render_report(doc: dict) -> str:
                             "linearised PI is the same controller, so the SMC − PI verdict above measures which "
                             "parametrisation the gradient tuner takes to the better basin, not sliding mode vs PI."
                             if pl.get("switching_vanished") else "") + "\n")
+            tw = tu.get("tracking_weighted")
+            if tw:
+                L.append("#### Tuned on contour + tracking error\n")
+                L.append(f"Setup: {tw['setup']}.\n")
+                rows = []
+                for key, t in tw["runs"].items():
+                    ctrl, start = key.split("/")
+                    rows.append([f"{'PI' if ctrl == 'pi' else 'SMC-tanh'}, {start} start", _fmt_gains(t["gains_tuned"]),
+                                 f"{t['val_best']:.4f}", _fmt(t["loss"]), _fmt(t["tuned"]["contour_rms"]),
+                                 _fmt(t["tuned"]["tracking_rms"]), _fmt(t["tuned"]["tracking_max"])])
+                L.append(_table(rows, ["", "tuned gains", "best val loss", "loss (held-out)", "contour RMS",
+                                       "tracking RMS", "tracking max"]))
+                L.append(f"SMC-tanh ({tw['smc_kept']} start, chosen on validation) − PI, both tuned on this loss:\n")
+                L.append(_table([[LABELS[k], _fmt_diff(tw["smc_minus_pi"][k]), tw["verdicts"].get(k, "")]
+                                 for k in CATEGORIES + ("contour_rms", "tracking_rms")], ["", "SMC − PI", "SMC is"]))
         cm = tu.get("cmaes", {})
         L.append("### Gradient tuner vs CMA-ES\n")
         L.append(f"Status: **{cm.get('status', 'n/a')}**" + (f" — {cm['note']}" if cm.get("note") else "") + ".\n")
