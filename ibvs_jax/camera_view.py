@@ -143,6 +143,23 @@ def _crop_box(view: ViewData, margin: int = 36) -> tuple[int, int, int, int]:
     return max(lo[0], 0), max(lo[1], 0), min(hi[0], view.width), min(hi[1], view.height)
 
 
+def _frames(view: ViewData, start: float, stop: float, period: float, scale: float, crop: bool,
+            label: bool) -> tuple[np.ndarray, list]:
+    """Indices of the frames every ``period`` s in ``[start, stop)`` and the rendered,
+    cropped, scaled RGB frames (shared by :func:`montage` and :func:`animate`)."""
+    idx = frame_indices(view.t, start, stop, period)
+    if len(idx) == 0:
+        raise ValueError(f"no visual steps in [{start}, {stop}) s.")
+    box = _crop_box(view) if crop else (0, 0, view.width, view.height)
+    frames = []
+    for k in idx:
+        fr = render_frame(view, int(k), label=f"{view.t[k]:.2f} s" if label else None, box=box)
+        if scale != 1.0:
+            fr = cv2.resize(fr, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        frames.append(fr)
+    return idx, frames
+
+
 def montage(
     view: ViewData,
     path: str | os.PathLike,
@@ -160,14 +177,7 @@ def montage(
     Each tile is cropped to the contour's bounding box (``crop``) and scaled
     by ``scale``. Returns ``{"path", "n_frames", "times"}``.
     """
-    idx = frame_indices(view.t, start, stop, period)
-    if len(idx) == 0:
-        raise ValueError(f"no visual steps in [{start}, {stop}) s.")
-    box = _crop_box(view) if crop else (0, 0, view.width, view.height)
-    tiles = []
-    for k in idx:
-        fr = render_frame(view, int(k), label=f"{view.t[k]:.2f} s", box=box)
-        tiles.append(cv2.resize(fr, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA))
+    idx, tiles = _frames(view, start, stop, period, scale, crop, label=True)
     h, w = tiles[0].shape[:2]
     cols = max(1, min(int(cols), len(tiles)))
     rows = -(-len(tiles) // cols)
@@ -204,16 +214,8 @@ def animate(
     Returns ``{"path", "n_frames", "frame_ms"}``."""
     from PIL import Image
 
-    idx = frame_indices(view.t, start, stop, step_s)
-    if len(idx) == 0:
-        raise ValueError(f"no visual steps in [{start}, {stop}) s.")
-    box = _crop_box(view) if crop else (0, 0, view.width, view.height)
-    frames = []
-    for k in idx:
-        fr = render_frame(view, int(k), box=box)
-        if scale != 1.0:
-            fr = cv2.resize(fr, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-        frames.append(Image.fromarray(fr).quantize(colors=colors, method=Image.Quantize.MEDIANCUT))
+    _, rgb = _frames(view, start, stop, step_s, scale, crop, label=False)
+    frames = [Image.fromarray(fr).quantize(colors=colors, method=Image.Quantize.MEDIANCUT) for fr in rgb]
     frame_ms = int(round(1000.0 * step_s / speedup))
     with _io.atomic_path(path, ".gif") as tmp:
         frames[0].save(tmp, format="GIF", save_all=True, append_images=frames[1:], duration=frame_ms, loop=0,

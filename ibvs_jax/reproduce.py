@@ -1001,27 +1001,28 @@ def _tuned(run: _Run) -> dict:
     """Gradient-tune PI and SMC-tanh (fixed depth) with the same tuner, loss and seeds (memoised)."""
     if "_tuned" not in run._batches:
         s = run.s
-        out = {}
-        for ctrl in ("smc_tanh", "pi") if s.tune_steps > 0 else ():
-            run.status(f"tuning {ctrl} ({s.tune_steps} steps × {s.tune_seeds} seeds)")
-            base = run.scenario(f"{ctrl}/fixed")
-            sc = _replicate_gains(base, _tune.default_gains(base))
-            out[ctrl] = _tune.tune(sc, steps=s.tune_steps, n_seeds=s.tune_seeds, val_seeds=s.tune_val,
-                                   lr=s.tune_lr, test_seeds=s.tune_val, val_every=max(1, s.tune_steps // 6),
-                                   seed=TUNE_SEED, progress=run.progress)
-        run._batches["_tuned"] = out
-        restart = {}
-        for ctrl in out if s.tune_restart_steps > 0 else ():
-            run.status(f"tuning {ctrl} from hand gains ÷ {s.tune_restart_div:g} ({s.tune_restart_steps} steps)")
-            base = run.scenario(f"{ctrl}/fixed")
-            names = _tune.default_gains(base)
-            low = with_gains(base, {n: np.asarray(_tune.get_path(base, n)) / s.tune_restart_div for n in names})
-            restart[ctrl] = _tune.tune(_replicate_gains(low, names), steps=s.tune_restart_steps,
-                                       n_seeds=s.tune_seeds, val_seeds=s.tune_val, lr=s.tune_restart_lr,
-                                       test_seeds=s.tune_val, val_every=max(1, s.tune_restart_steps // 6),
-                                       seed=TUNE_SEED, progress=run.progress)
-        run._batches["_tuned_restart"] = restart
+        ctrls = ("smc_tanh", "pi") if s.tune_steps > 0 else ()
+        run._batches["_tuned"] = {ctrl: _tune_from(run, ctrl, "hand") for ctrl in ctrls}
+        run._batches["_tuned_restart"] = {ctrl: _tune_from(run, ctrl, "low")
+                                          for ctrl in (ctrls if s.tune_restart_steps > 0 else ())}
     return run._batches["_tuned"]
+
+
+def _tune_from(run: _Run, ctrl: str, start: str, loss_w_tracking: float = 0.0):
+    """``tune()`` of ``ctrl``/fixed from the hand gains (``start="hand"``: ``tune_steps``
+    at ``tune_lr``) or from hand ÷ ``tune_restart_div`` (``"low"``: ``tune_restart_steps``
+    at ``tune_restart_lr``); same seeds for every call."""
+    s = run.s
+    base = run.scenario(f"{ctrl}/fixed")
+    names = _tune.default_gains(base)
+    sc = base.replace(loss_w_tracking=float(loss_w_tracking)) if loss_w_tracking else base
+    if start == "low":
+        sc = with_gains(sc, {n: np.asarray(_tune.get_path(base, n)) / s.tune_restart_div for n in names})
+    steps, lr = (s.tune_steps, s.tune_lr) if start == "hand" else (s.tune_restart_steps, s.tune_restart_lr)
+    loss = " on contour + tracking" if loss_w_tracking else ""
+    run.status(f"tuning {ctrl}{loss} ({start} start, {steps} steps × {s.tune_seeds} seeds)")
+    return _tune.tune(_replicate_gains(sc, names), steps=steps, n_seeds=s.tune_seeds, val_seeds=s.tune_val, lr=lr,
+                      test_seeds=s.tune_val, val_every=max(1, steps // 6), seed=TUNE_SEED, progress=run.progress)
 
 
 def _tracking_weighted(run: _Run) -> dict | None:
@@ -1036,15 +1037,7 @@ def _tracking_weighted(run: _Run) -> dict | None:
     batches = {}
     runs = [("pi", "hand"), ("smc_tanh", "hand")] + ([("smc_tanh", "low")] if s.tune_restart_steps > 0 else [])
     for ctrl, start in runs:
-        base = run.scenario(f"{ctrl}/fixed")
-        names = _tune.default_gains(base)
-        sc = base.replace(loss_w_tracking=float(s.tune_tracking_w))
-        if start == "low":
-            sc = with_gains(sc, {n: np.asarray(_tune.get_path(base, n)) / s.tune_restart_div for n in names})
-        steps, lr = (s.tune_steps, s.tune_lr) if start == "hand" else (s.tune_restart_steps, s.tune_restart_lr)
-        run.status(f"tuning {ctrl} on contour + tracking ({start} start, {steps} steps)")
-        r = _tune.tune(_replicate_gains(sc, names), steps=steps, n_seeds=s.tune_seeds, val_seeds=s.tune_val, lr=lr,
-                       test_seeds=s.tune_val, val_every=max(1, steps // 6), seed=TUNE_SEED, progress=run.progress)
+        r = _tune_from(run, ctrl, start, loss_w_tracking=s.tune_tracking_w)
         b = run.batch(f"tuned (contour+tracking, {start} start) {ctrl}/fixed",
                       lambda r=r, ctrl=ctrl: (_tuned_scenario(run, ctrl, r.gains_after), f"{ctrl}/fixed"))
         batches[(ctrl, start)] = b
@@ -1509,25 +1502,21 @@ def claims(results: dict) -> list:
                     "per_category": per, "per_corner": pc,
                     "advantage_larger_at_corners": bool(rc is not None and rs is not None and rc < rs),
                     "numbers": cd})
-    tu = results.get("tuning")
-    if tu and "fair" in tu:
-        v = tu["fair"]["verdicts"]
-        out.append({"id": "smc_beats_pi_fair", "claim": "SMC outperforms PI in all categories — when both are tuned "
-                                                        "by the same gradient tuner on the same loss and seeds",
-                    "condition": "tuned gains, held-out seeds", "verdict": claim_verdict(v), "per_category": v,
-                    "numbers": {k: tu["fair"]["smc_minus_pi_tuned"][k] for k in CATEGORIES}})
-    if tu and "multistart" in tu:
-        v = tu["multistart"]["verdicts"]
-        out.append({"id": "smc_beats_pi_fair_multistart",
-                    "claim": "(the same, each controller tuned from two starts, the better kept on validation seeds)",
-                    "condition": "tuned gains, best of 2 starts, held-out seeds", "verdict": claim_verdict(v),
-                    "per_category": v, "numbers": {k: tu["multistart"]["smc_minus_pi"][k] for k in CATEGORIES}})
-    if tu and "tracking_weighted" in tu:
-        v = tu["tracking_weighted"]["verdicts"]
-        out.append({"id": "smc_beats_pi_fair_tracking_loss",
-                    "claim": "(the same, both tuned on contour + tracking error)",
-                    "condition": "tuned gains (loss with a tracking term), held-out seeds", "verdict": claim_verdict(v),
-                    "per_category": v, "numbers": {k: tu["tracking_weighted"]["smc_minus_pi"][k] for k in CATEGORIES}})
+    tu = results.get("tuning") or {}
+    for key, diff, cid, claim, cond in (
+            ("fair", "smc_minus_pi_tuned", "smc_beats_pi_fair",
+             "SMC outperforms PI in all categories — when both are tuned by the same gradient tuner on the same "
+             "loss and seeds", "tuned gains, held-out seeds"),
+            ("multistart", "smc_minus_pi", "smc_beats_pi_fair_multistart",
+             "(the same, each controller tuned from two starts, the better kept on validation seeds)",
+             "tuned gains, best of 2 starts, held-out seeds"),
+            ("tracking_weighted", "smc_minus_pi", "smc_beats_pi_fair_tracking_loss",
+             "(the same, both tuned on contour + tracking error)",
+             "tuned gains (loss with a tracking term), held-out seeds")):
+        if key in tu:
+            v = tu[key]["verdicts"]
+            out.append({"id": cid, "claim": claim, "condition": cond, "verdict": claim_verdict(v), "per_category": v,
+                        "numbers": {k: tu[key][diff][k] for k in CATEGORIES}})
     ob = results.get("observer")
     if ob:
         v = ob["verdicts"]

@@ -144,13 +144,18 @@ def _global_norm(tree) -> float:
     return float(jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree_util.tree_leaves(tree))))
 
 
+def _cvar_k(n: int, cvar_alpha: float) -> int:
+    """Number of worst seeds the CVaR averages."""
+    return max(1, int(round(cvar_alpha * n)))
+
+
 def _aggregate_weights(per_seed: np.ndarray, risk: str, cvar_alpha: float) -> np.ndarray:
     """Weights ``w`` with ``_aggregate(l) = w · l`` near ``l`` (its gradient): 1/n for the
     mean; 1/k on the k worst seeds for the CVaR (ties broken like ``lax.top_k``)."""
     n = per_seed.shape[0]
     if risk == "mean":
         return np.full(n, 1.0 / n)
-    k = max(1, int(round(cvar_alpha * n)))
+    k = _cvar_k(n, cvar_alpha)
     w = np.zeros(n)
     w[np.asarray(jax.lax.top_k(jnp.asarray(per_seed), k)[1])] = 1.0 / k
     return w
@@ -159,7 +164,7 @@ def _aggregate_weights(per_seed: np.ndarray, risk: str, cvar_alpha: float) -> np
 def _aggregate(per_seed: jax.Array, risk: str, cvar_alpha: float) -> jax.Array:
     if risk == "mean":
         return jnp.mean(per_seed)
-    k = max(1, int(round(cvar_alpha * per_seed.shape[0])))
+    k = _cvar_k(per_seed.shape[0], cvar_alpha)
     return jnp.mean(jax.lax.top_k(per_seed, k)[0])  # CVaR_α: mean of the worst α fraction
 
 
