@@ -219,9 +219,10 @@ def sharded_value_and_grad(sc: Scenario, keys: jax.Array, devices=None):
     abort the process after 40 s (seen with ``jax.checkpoint`` on 2 cores).
     Same numbers as ``jax.value_and_grad(loss)`` up to summation order.
     """
+    _sim.validate_scenario(sc)
+    n = _checks.check_keys(keys)
     mesh = seed_mesh(devices)
     n_dev = mesh.devices.size
-    n = keys.shape[0]
     if n % n_dev:
         raise ValueError(f"the number of seeds ({n}) must be a multiple of the device count ({n_dev}) for sharded gradients.")
     keys = jax.device_put(keys, NamedSharding(mesh, P("seed")))
