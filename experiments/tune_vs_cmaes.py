@@ -1,11 +1,11 @@
 """Gradient tuner vs CMA-ES on the same loss and the same rollout budget (issue 5, SPEC §6).
 
-Both optimise the same function: :func:`ibvs_jax.tune.make_objective`'s
+Both optimise the same function: :func:`ibvs_jax.tuning.make_objective`'s
 ``evaluate`` — mean over training seeds of the lap-2 RMS contour error (px) —
 of the same gains (default: smc.k, smc.Ks, smc.Kb and, with the observer,
 observer.k1..k3; 9 numbers) in log space, from the same start, with the same
 stream of fresh training seeds (step / generation ``g`` uses
-``tune.training_seeds(seed, g, n)``; all candidates of one CMA-ES generation
+``tuning.training_seeds(seed, g, n)``; all candidates of one CMA-ES generation
 share that set: common random numbers). Both are scored on the same held-out
 seeds: ``validation`` (32) every few steps / every generation — the curves
 of the figure, and the selection of the returned gains — and ``test`` (64),
@@ -128,7 +128,7 @@ def _run(args) -> dict:
 
     import ibvs_jax as ij
     from ibvs_jax import _io
-    from ibvs_jax import tune as T
+    from ibvs_jax import tuning as T
 
     os.makedirs(args.out, exist_ok=True)
     load0 = os.getloadavg()

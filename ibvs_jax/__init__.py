@@ -12,13 +12,14 @@ seeds and differentiates with ``jax.grad``::
 
 Components are importable on their own: ``ibvs_jax.contour``,
 ``ph_spline``, ``feedrate``, ``interpolator``, ``camera``, ``observer``,
-``controllers``, ``robot``, ``metrics``.
+``controllers``, ``robot``, ``metrics``; gain tuning is ``ij.tune`` (module
+``ibvs_jax.tuning``).
 """
 
 __version__ = "0.1.0"
 
 from . import camera, contour, controllers, feedrate, interpolator, metrics, observer, ph_spline, robot  # noqa: F401
-from . import checks  # noqa: F401
+from . import checks, tuning  # noqa: F401
 from .batch import loss, monte_carlo, seed_keys, sharded_value_and_grad  # noqa: F401
 from .camera import CameraParams, NoiseParams, make_camera, make_noise  # noqa: F401
 from .checks import (  # noqa: F401
@@ -45,3 +46,4 @@ from .sim import (  # noqa: F401
     make_scenario,
     simulate,
 )
+from .tuning import TuneResult, tune  # noqa: F401  (ij.tune is the function; the module is ibvs_jax.tuning)

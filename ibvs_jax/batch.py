@@ -46,12 +46,35 @@ def _check_count(name: str, n) -> int:
     return int(n)
 
 
-def rollout_metrics(sc: Scenario, key: jax.Array) -> Metrics:
-    """Simulate and evaluate one seed (pure, not jitted: compose freely)."""
-    return _metrics._evaluate(sc, _sim._simulate(sc, key))
+def rollout_metrics(sc: Scenario, key: jax.Array, window: int | None = 10) -> Metrics:
+    """Simulate and evaluate one seed (pure, not jitted: compose freely).
+    ``window``: contour-search window (knots around ξ; None: global)."""
+    return _metrics._evaluate(sc, _sim._simulate(sc, key), window)
 
 
 _batched = jax.jit(jax.vmap(rollout_metrics, in_axes=(None, 0)))
+
+
+def _rollout_metrics_global(sc: Scenario, key: jax.Array) -> Metrics:
+    return rollout_metrics(sc, key, None)
+
+
+_batched_global = jax.jit(jax.vmap(_rollout_metrics_global, in_axes=(None, 0)))
+
+
+def _global_contour_fallback(sc: Scenario, keys: jax.Array, mb: Metrics, devices=None) -> Metrics:
+    """Recompute, with a global closest-point search, the contour errors of the
+    seeds whose windowed search may have missed (``n_contour_far > 0``)."""
+    far = np.flatnonzero(np.asarray(mb.n_contour_far) > 0)
+    if far.size == 0:
+        return mb
+    mg = map_seeds(_batched_global, sc, keys[jnp.asarray(far)], devices=devices)
+    fields = {}
+    for name in ("contour_mean", "contour_rms", "contour_max"):
+        x = np.array(getattr(mb, name))
+        x[far] = np.asarray(getattr(mg, name))
+        fields[name] = jnp.asarray(x)
+    return mb._replace(**fields)
 
 
 def seed_mesh(devices=None) -> Mesh:
@@ -160,17 +183,20 @@ def monte_carlo(
       checkpoint_dir: write each finished chunk there atomically and reuse
         chunks found there (resume after an interruption).
     Returns:
-      Metrics whose leaves have a leading axis of length ``n_seeds``.
+      Metrics whose leaves have a leading axis of length ``n_seeds``. Contour
+      errors are exact: seeds with ``n_contour_far > 0`` (tip outside the
+      search window around ξ) are re-evaluated with a global search.
     """
     _sim.validate_scenario(sc)
     if keys is None:
         keys = seed_keys(seed, _check_count("n_seeds", n_seeds))
     else:
         _checks.check_keys(keys)
-    return map_seeds(
+    mb = map_seeds(
         _batched, sc, keys, chunk_size=chunk_size, devices=devices, progress=progress, desc="monte carlo",
         checkpoint_dir=checkpoint_dir,
     )
+    return _global_contour_fallback(sc, keys, mb, devices)
 
 
 def loss_from_metrics(sc: Scenario, m: Metrics) -> jax.Array:
@@ -197,9 +223,13 @@ def loss(sc: Scenario, keys: jax.Array) -> jax.Array:
     (plus the optional weighted terms of :func:`loss_from_metrics`).
 
     Differentiable: ``jax.grad(loss)(sc, keys)`` is a Scenario-shaped gradient
-    (reverse mode through the whole horizon; the inner joint scan is
-    rematerialised with ``jax.checkpoint`` so memory grows with visual steps,
-    not joint steps).
+    (reverse mode through the whole horizon; each *visual* step is
+    rematerialised with ``jax.checkpoint`` — ``sim.CHECKPOINT_OUTER`` — so the
+    forward pass stores one loop carry per visual step and none per joint step).
+    The contour error uses the windowed closest-point search (an upper bound
+    where the tip is far from the command; ``Metrics.n_contour_far`` counts
+    those steps). With ``controller="smc_sign"`` the value is right but the
+    gradient is not (``d sign/dS = 0``): tune ``"smc_tanh"`` instead.
     """
     _sim.validate_scenario(sc)
     _checks.check_keys(keys)

@@ -322,7 +322,7 @@ def cmd_montecarlo(args) -> int:
 
 
 def cmd_tune(args) -> int:
-    from ibvs_jax import tune as _tune
+    from ibvs_jax import tuning as _tune
 
     return _tune.cli(args, _scenario, _summary)
 

@@ -8,7 +8,11 @@ All errors are measured on the true, noise-free projected tip ``f(t)``:
   closed curve anywhere (the CNC contour error), computed by a coarse search
   around the interpolator's ξ followed by Newton projection on the spline.
 
-Only the second lap (``N ≤ ξ < 2N``, N knots per lap) counts, as in the paper.
+Only the second lap counts, as in the paper. It is selected by the feed-rate
+profile's distance, ``L ≤ D(t) < 2L`` and ``t ≤ duration`` (L the lap length),
+not by the interpolator's ξ: ξ may stop a hair short of ``2N`` (the float32
+``exact`` interpolator ends at ``2N − 1.2e-4``), which would count the
+settle-phase samples at rest.
 """
 
 from __future__ import annotations
@@ -31,6 +35,10 @@ class Metrics(NamedTuple):
     chatter: N·m, mean |Δτ| per joint step (summed over joints), lap 2.
     n_dropped, n_outliers, n_out_of_view, n_near_singular: visual steps in the whole run;
     n_saturated: joint steps with a saturated torque; all_finite: bool; lap2_steps: visual steps in lap 2.
+    n_contour_far: lap-2 steps whose closest contour point was not inside the ±``window`` knots searched
+      around the command's ξ (tip far from the command). :func:`evaluate` and ``monte_carlo`` then
+      recompute that rollout's contour errors with a global search (exact); inside a traced loss the
+      windowed value is kept (an upper bound of the distance) — the count says how often.
     """
 
     tracking_mean: jax.Array
@@ -51,6 +59,7 @@ class Metrics(NamedTuple):
     n_saturated: jax.Array
     all_finite: jax.Array
     lap2_steps: jax.Array
+    n_contour_far: jax.Array
 
 
 def _point_d1_d2(spline: PHSpline, s: jax.Array):
@@ -62,31 +71,52 @@ def _point_d1_d2(spline: PHSpline, s: jax.Array):
     return _ph._horner_vec(c0, t), _ph._horner_vec(c1, t), _ph._horner_vec(c2, t)
 
 
-def closest_parameter(spline: PHSpline, f: jax.Array, s0: jax.Array, window: int = 10, newton_iters: int = 5) -> jax.Array:
-    """Parameter of the point of ``spline`` closest to ``f`` within ``window``
-    segments of ``s0``.
+def _nearest_knot(spline: PHSpline, f: jax.Array, s0: jax.Array, window: int | None):
+    """Nearest knot (as a parameter) to ``f`` among ``floor(s0) ± window`` (all
+    knots when ``window`` is None), and whether it lies on the window's edge."""
+    n = spline.n_segments
+    if window is None or 2 * window + 1 >= n:
+        # Global: every knot, unwrapped to the lap of s0 so ξ-continuity is kept.
+        base = n * jnp.floor(s0 / n)
+        d2 = jnp.sum((spline.knots - f[..., None, :]) ** 2, axis=-1)  # (…, N)
+        k = jnp.argmin(d2, axis=-1).astype(s0.dtype)
+        # Pick the copy of knot k nearest to s0 (k, k ± N).
+        cands = base[..., None] + k[..., None] + jnp.asarray([-n, 0, n], s0.dtype)
+        s = jnp.take_along_axis(cands, jnp.argmin(jnp.abs(cands - s0[..., None]), -1)[..., None], -1)[..., 0]
+        return s, jnp.zeros(s.shape, bool)
+    offs = jnp.arange(-window, window + 1, dtype=s0.dtype)
+    cand = jnp.floor(s0)[..., None] + offs  # (…, 2W+1) integer parameters = knots
+    idx = (cand - n * jnp.floor(cand / n)).astype(jnp.int32) % n
+    d2 = jnp.sum((spline.knots[idx] - f[..., None, :]) ** 2, axis=-1)
+    i = jnp.argmin(d2, axis=-1)
+    s = jnp.take_along_axis(cand, i[..., None], axis=-1)[..., 0]
+    return s, (i == 0) | (i == 2 * window)
+
+
+def closest_parameter(spline: PHSpline, f: jax.Array, s0: jax.Array, window: int | None = 10, newton_iters: int = 5,
+                      *, return_far: bool = False):
+    """Parameter of the point of ``spline`` closest to ``f``, searched within
+    ``window`` segments of ``s0`` (``window=None``: over the whole curve).
 
     The nearest knot among ``floor(s0) − window … floor(s0) + window`` picks the
     basin (knots are ~1 px apart on the default contour, the tip lags the
     command by a few segments at most); Newton on ``g(s) = (r(s) − f)·r'(s) = 0``
     with ``g' = |r'|² + (r − f)·r''`` refines it (steps clipped to ±0.5
-    segment; 5 iterations converge to ~1e-10 px). A tip farther than
-    ``window`` segments from the command gets the closest point inside the
-    window (an upper bound of the true distance).
+    segment; 5 iterations converge to ~1e-10 px). When the nearest knot is on
+    the window's edge the true closest point may lie outside it: the result
+    is then the closest point inside the window, an upper bound of the
+    distance, and ``return_far=True`` reports it (``window=None`` is exact:
+    all N knots, O(N) per point).
 
     Args:
       f: (…, 2) px.  s0: (…) initial parameter (e.g. the interpolator's ξ).
     Returns:
-      (…) parameter s* (unwrapped near s0), no gradient (use :func:`contour_distance`).
+      (…) parameter s* (unwrapped near s0), no gradient (use :func:`contour_distance`);
+      with ``return_far``, also a (…) bool: nearest knot on the window's edge.
     """
     f = jax.lax.stop_gradient(f)
     s0 = jax.lax.stop_gradient(s0)
-    n = spline.n_segments
-    offs = jnp.arange(-window, window + 1, dtype=s0.dtype)
-    cand = jnp.floor(s0)[..., None] + offs  # (…, 2W+1) integer parameters = knots
-    idx = (cand - n * jnp.floor(cand / n)).astype(jnp.int32) % n
-    d2 = jnp.sum((spline.knots[idx] - f[..., None, :]) ** 2, axis=-1)
-    s = jnp.take_along_axis(cand, jnp.argmin(d2, axis=-1)[..., None], axis=-1)[..., 0]
+    s, far = _nearest_knot(spline, f, s0, window)
 
     def newton(s, _):
         r, d1, d2_ = _point_d1_d2(spline, s)
@@ -97,21 +127,25 @@ def closest_parameter(spline: PHSpline, f: jax.Array, s0: jax.Array, window: int
         return s - jnp.clip(g / gp, -0.5, 0.5), None
 
     s, _ = jax.lax.scan(newton, s, None, length=newton_iters)
-    return s
+    return (s, far) if return_far else s
 
 
-def contour_distance(spline: PHSpline, f: jax.Array, s0: jax.Array) -> jax.Array:
-    """Distance (px) from ``f`` (…, 2) to the closed curve, searched near ``s0``.
+def contour_distance(spline: PHSpline, f: jax.Array, s0: jax.Array, window: int | None = 10, *,
+                     return_far: bool = False):
+    """Distance (px) from ``f`` (…, 2) to the closed curve, searched within
+    ``window`` knots of ``s0`` (``None``: globally; see :func:`closest_parameter`).
 
     Differentiable in ``f``: at the optimum ∂d/∂f = (f − r(s*))/d (envelope
-    theorem), so s* carries no gradient.
+    theorem), so s* carries no gradient. ``return_far=True`` also returns the
+    (…) bool flag "closest point possibly outside the window" (distance overstated).
     """
-    s = closest_parameter(spline, f, s0)
+    s, far = closest_parameter(spline, f, s0, window, return_far=True)
     diff = f - spline.point(s)
     d2 = jnp.sum(diff * diff, -1)
     safe = d2 > 0
     # NaN stays NaN (a diverged run must not score 0 px); the inner where keeps the gradient finite at 0.
-    return jnp.where(safe, jnp.sqrt(jnp.where(safe, d2, 1.0)), jnp.where(jnp.isnan(d2), d2, 0.0))
+    d = jnp.where(safe, jnp.sqrt(jnp.where(safe, d2, 1.0)), jnp.where(jnp.isnan(d2), d2, 0.0))
+    return (d, far) if return_far else d
 
 
 def _masked_stats(x, mask):
@@ -124,9 +158,19 @@ def _masked_stats(x, mask):
 
 
 def lap_mask(sc, roll, lap: int = 2) -> jax.Array:
-    """Visual steps on lap ``lap`` (1-based): ``(lap−1) N ≤ ξ < lap N``."""
-    N = sc.path.n_segments
-    return (roll.xi >= (lap - 1) * N) & (roll.xi < lap * N)
+    """Visual steps on lap ``lap`` (1-based), by the feed-rate profile's distance:
+    ``(lap−1) L ≤ D(t) < lap L`` and ``t ≤ duration`` (L = ``sc.path.length``).
+
+    Independent of the interpolator method and of float rounding of ξ; the
+    settle-phase samples at rest (``t > duration``) never count.
+    """
+    from .sim import profile as _profile  # late import: sim imports this module's users
+
+    prof = _profile(sc)
+    L = sc.path.length
+    t = roll.t
+    D = prof.distance(t)
+    return (D >= (lap - 1) * L) & (D < lap * L) & (t <= prof.duration)
 
 
 def _norm(v):
@@ -135,11 +179,12 @@ def _norm(v):
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, n2, 1.0)), jnp.where(jnp.isnan(n2), n2, 0.0))
 
 
-def _evaluate(sc, roll) -> Metrics:
+def _evaluate(sc, roll, window: int | None = 10) -> Metrics:
     lap = min(2, sc.feed.laps)
     mask = lap_mask(sc, roll, lap)
     track = _norm(roll.f - roll.f_star)
-    cont = contour_distance(jax.lax.stop_gradient(sc.path), roll.f, roll.xi)  # the contour is data
+    # The contour is data: no gradient into the spline.
+    cont, far = contour_distance(jax.lax.stop_gradient(sc.path), roll.f, roll.xi, window, return_far=True)
     t_mean, t_rms, t_max = _masked_stats(track, mask)
     c_mean, c_rms, c_max = _masked_stats(cont, mask)
     derr = jnp.abs(roll.z_hat - roll.z_true) / roll.z_true
@@ -155,15 +200,25 @@ def _evaluate(sc, roll) -> Metrics:
         n_dropped=roll.dropped.sum(), n_outliers=roll.outlier.sum(), n_out_of_view=roll.out_of_view.sum(),
         n_near_singular=roll.near_singular.sum(), n_saturated=roll.saturated.sum(),
         all_finite=jnp.all(roll.finite) & jnp.isfinite(c_rms) & jnp.isfinite(t_rms),
-        lap2_steps=n_lap,
+        lap2_steps=n_lap, n_contour_far=jnp.sum(mask & far),
     )
 
 
-evaluate_jit = jax.jit(_evaluate)
+def _with_global_contour(m: Metrics, m_global: Metrics) -> Metrics:
+    """``m`` with the contour errors of the global search (``n_contour_far`` kept)."""
+    return m._replace(contour_mean=m_global.contour_mean, contour_rms=m_global.contour_rms,
+                      contour_max=m_global.contour_max)
+
+
+evaluate_jit = jax.jit(_evaluate, static_argnames="window")
 
 
 def evaluate(sc, roll) -> Metrics:
     """Lap-2 :class:`Metrics` of one rollout (jitted).
+
+    Contour errors are exact: where the windowed search around ξ may have
+    missed the closest point (``n_contour_far > 0``: the tip far from the
+    command), they are recomputed with a global search over all knots.
 
     Raises:
       TypeError / ValueError: ``roll`` is not a Rollout of ``sc`` (wrong length).
@@ -171,4 +226,7 @@ def evaluate(sc, roll) -> Metrics:
     from . import checks as _checks  # late import: checks imports sim
 
     _checks.check_rollout_matches(sc, roll)
-    return evaluate_jit(sc, roll)
+    m = evaluate_jit(sc, roll)
+    if int(m.n_contour_far) > 0:
+        m = _with_global_contour(m, evaluate_jit(sc, roll, window=None))
+    return m

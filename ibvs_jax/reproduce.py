@@ -72,7 +72,7 @@ from . import controllers as _ctrl
 from . import metrics as _metrics
 from . import robot as _robot
 from . import sim as _sim
-from . import tune as _tune
+from . import tuning as _tune
 from .metrics import Metrics
 from .sim import Scenario
 
@@ -382,7 +382,7 @@ def with_mu_scale(sc: Scenario, scale: float) -> Scenario:
 
 
 def with_gains(sc: Scenario, gains: dict) -> Scenario:
-    """Write ``{dotted name: value}`` (as in :data:`ibvs_jax.tune.GAINS`) into ``sc``."""
+    """Write ``{dotted name: value}`` (as in :data:`ibvs_jax.tuning.GAINS`) into ``sc``."""
     for name, v in gains.items():
         sc = _tune.set_path(sc, name, _like(_tune.get_path(sc, name), v))
     return sc
@@ -1149,8 +1149,10 @@ def _cmaes(run: _Run) -> dict:
         keep = {k: res[k] for k in ("gradient", "timing", "comparison", "dim", "gains", "wall_s") if k in res}
         return {"status": "ok", "wall_s": time.perf_counter() - t0, "markdown": res.get("markdown", ""),
                 "result": keep, "out": os.path.relpath(out, run.out)}
-    except Exception as exc:  # noqa: BLE001  (optional study: never sink the run)
-        return {"status": "failed", "note": f"{type(exc).__name__}: {' '.join(str(exc).split())[:300]}"}
+    except Exception as exc:
+        # Not swallowed: a failed comparison fails the tuning study (and reproduce's exit status).
+        raise RuntimeError(f"CMA-ES comparison (experiments/{script.name}): {type(exc).__name__}: "
+                           f"{' '.join(str(exc).split())[:300]}") from exc
 
 
 def study_tuning(run: _Run) -> dict:
@@ -1620,6 +1622,9 @@ def render_report(doc: dict) -> str:
              f"Built-in default object (1040 px lap, 60 px/s, 2 laps, metrics on lap 2). "
              f"All numbers: mean ± 95 % CI (Student t) over seeds; comparisons are *paired* (same noise seeds for "
              f"every configuration).\n")
+    if meta.get("failed"):
+        L.append("> **Failed studies** (their sections are missing; `reproduce` exited with status 1): "
+                 + "; ".join(f"`{k}`: {v}" for k, v in meta["failed"].items()) + "\n")
     if meta["level"] != "full":
         L.append(f"> **Note:** this is the `{meta['level']}` level (fewer seeds, shorter studies); run "
                  f"`ibvs-jax reproduce --out DIR` for the full numbers.\n")
@@ -1878,12 +1883,19 @@ def run(out_dir, quick: bool = False, progress: bool = True, *, level: str | Non
 
         bar = tqdm(total=len(names), desc=f"reproduce ({level})", unit="study", file=sys.stderr)
         r._bar = bar
+    failed = {}
     try:
         for name in names:
             if bar is not None:
                 bar.set_description(f"reproduce ({level}): {name}")
             t0 = time.perf_counter()
-            r.results[name] = _STUDY_FNS[name](r)
+            try:
+                r.results[name] = _STUDY_FNS[name](r)
+            except Exception as exc:  # noqa: BLE001  (recorded, the other studies still run; re-raised below)
+                if os.environ.get("IBVS_JAX_DEBUG"):
+                    raise
+                failed[name] = f"{type(exc).__name__}: {' '.join(str(exc).split())[:400]}"
+                r.results.pop(name, None)
             r.timings[name] = time.perf_counter() - t0
             if bar is not None:
                 bar.update(1)
@@ -1894,7 +1906,7 @@ def run(out_dir, quick: bool = False, progress: bool = True, *, level: str | Non
         "meta": {"level": level, "settings": dataclasses.asdict(r.s), "runtime_s": time.perf_counter() - t_start,
                  "timings": r.timings, "versions": _versions(), "configs": sorted(r.configs),
                  "seeds": {"eval": EVAL_SEED, "select": SELECT_SEED, "tune": TUNE_SEED}, "notes": r.notes,
-                 "studies": names},
+                 "studies": names, "failed": failed},
         "studies": _strip(r.results),
         "figures": r.figures,
     }
@@ -1904,7 +1916,21 @@ def run(out_dir, quick: bool = False, progress: bool = True, *, level: str | Non
     text = render_report(doc)
     with _io.atomic_path(out / "report.md", ".md") as tmp:
         Path(tmp).write_text(text)
+    if failed:
+        raise StudyError(failed, out)
     return doc
+
+
+class StudyError(RuntimeError):
+    """One or more studies failed; the others' results, ``results.json`` and
+    ``report.md`` are on disk (``meta.failed`` names the failures)."""
+
+    def __init__(self, failed: dict, out):
+        self.failed = dict(failed)
+        first, msg = next(iter(self.failed.items()))
+        more = f" (and {len(self.failed) - 1} more: {', '.join(list(self.failed)[1:])})" if len(self.failed) > 1 else ""
+        super().__init__(f"study {first!r} failed: {msg}{more}; the other studies' results are in "
+                         f"{os.fspath(Path(out) / 'results.json')}")
 
 
 def _enable_compile_cache() -> str | None:
@@ -1937,7 +1963,11 @@ def cli(args) -> int:
     """``ibvs-jax reproduce`` (devices already set up by :func:`ibvs_jax.cli.main`)."""
     level = getattr(args, "level", None) or ("quick" if args.quick else "full")
     _enable_compile_cache()
-    doc = run(args.out, level=level, progress=not args.json, studies=getattr(args, "studies", None))
+    try:
+        doc = run(args.out, level=level, progress=not args.json, studies=getattr(args, "studies", None))
+    except StudyError as exc:
+        sys.stderr.write(f"ibvs-jax reproduce: error: {' '.join(str(exc).split())}\n")
+        return 1
     if args.json:
         print(json.dumps({"claims": doc["claims"], "meta": doc["meta"], "report": str(Path(args.out) / "report.md")}))
     else:

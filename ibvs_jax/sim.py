@@ -489,7 +489,8 @@ class Rollout(NamedTuple):
     f_star_dot [T,2] px/s; f_meas [T,2] measurement used by the controller
     (delayed); f_ref [T,2] command it was compared with; e [T,2] = f_meas − f_ref;
     v_c [T,2] px/s; q, qd [T,2] rad, rad/s (true, at the start of the visual
-    step); qd_cmd [T,2] rad/s; tau [T,2] N·m (mean over the 20 joint steps);
+    step); qd_cmd [T,2] rad/s; p_dot [T,2] m/s tip velocity of the controller's model
+    (J_R(q̂) q̇_est from the encoders; drives the observer); tau [T,2] N·m (mean over the 20 joint steps);
     tau_peak [T,2] max |τ| within the step; dtau [T] Σ|Δτ| over the joint steps
     (chattering); z_hat [T] m depth used in J_I; z_true [T] m true tip depth;
     xi [T] interpolator parameter (unwrapped: lap 2 is ξ ∈ [N, 2N)); dropped,
@@ -508,6 +509,7 @@ class Rollout(NamedTuple):
     q: jax.Array
     qd: jax.Array
     qd_cmd: jax.Array
+    p_dot: jax.Array
     tau: jax.Array
     tau_peak: jax.Array
     dtau: jax.Array
@@ -529,6 +531,7 @@ class _Carry(NamedTuple):
     x_hat: jax.Array
     f_last: jax.Array
     meas_buf: jax.Array
+    vc_buf: jax.Array
 
 
 def command_trajectory(sc: Scenario) -> _interp.InterpolatedPath:
@@ -565,6 +568,7 @@ def _simulate(sc: Scenario, key: jax.Array) -> Rollout:
     js0 = _robot.init_joint_state(sc.robot, q0, quantize_encoders=sc.quantize_encoders)
     f0 = _camera.project(sc.camera, _robot.forward_kinematics(sc.robot, q0))
     y0 = cmd.f_star[0] if sc.observer_input == "command" else f0
+    measured_obs = sc.depth_mode == "observer" and sc.observer_input == "measured" and d > 0
     x_hat0 = _observer.observer_init(y0 - c0m, sc.observer_z0)
     carry0 = _Carry(
         joint=js0,
@@ -573,6 +577,9 @@ def _simulate(sc: Scenario, key: jax.Array) -> Rollout:
         x_hat=x_hat0,
         f_last=f0,
         meas_buf=jnp.repeat(f0[None], max(d, 1), axis=0),
+        # Camera velocities of the last d steps: the measured-input observer pairs the
+        # delayed feature with the velocity of the same instant (the arm starts at rest).
+        vc_buf=jnp.zeros((max(d, 1) if measured_obs else 1, 3), dtype),
     )
 
     def inner(js, tau_prev, qd_cmd):
@@ -626,12 +633,20 @@ def _simulate(sc: Scenario, key: jax.Array) -> Rollout:
         r_dot = _ctrl.feature_to_tip_velocity(cam_m, f_used, z_hat, v_c)
         J_m = _robot.jacobian(rob_m, q_m)
         qd_cmd, near_sing = _ctrl.dls_solve(J_m, r_dot, sc.dls_w0, sc.dls_lambda)
+        p_dot = jnp.sum(J_m * js.qd_est, axis=-1)  # model tip velocity J q̇_est (m/s), fusable
+        vc_buf = c.vc_buf
         if sc.depth_mode == "observer":
-            p_dot = jnp.sum(J_m * js.qd_est, axis=-1)  # J q̇, fusable
             V_c = _camera.camera_velocity(cam_m, p_dot)
+            if measured_obs:
+                # y is the measurement of instant k − d: use V_c of that instant too
+                # (the observer runs d frames behind, on consistent data).
+                V_obs = c.vc_buf[0]
+                vc_buf = jnp.concatenate([c.vc_buf[1:], V_c[None]], axis=0)
+            else:
+                V_obs = V_c
             y = (f_star if sc.observer_input == "command" else f_used) - c0m
             x_hat = _observer.observer_step(
-                sc.observer, c.x_hat, y, V_c, cam_m.mu, sc.Tv, substeps=sc.observer_substeps
+                sc.observer, c.x_hat, y, V_obs, cam_m.mu, sc.Tv, substeps=sc.observer_substeps
             )
         else:
             x_hat = c.x_hat
@@ -640,11 +655,12 @@ def _simulate(sc: Scenario, key: jax.Array) -> Rollout:
         # Only state-dependent signals leave the scan, packed into one vector per
         # step: one dynamic-update-slice instead of ~20 (measurably cheaper on CPU).
         out = dict(
-            f=f_true, f_meas=f_used, v_c=v_c, q=js.q, qd=js.qd, qd_cmd=qd_cmd, tau=tau_mean, tau_peak=tau_peak,
+            f=f_true, f_meas=f_used, v_c=v_c, q=js.q, qd=js.qd, qd_cmd=qd_cmd, p_dot=p_dot, tau=tau_mean, tau_peak=tau_peak,
             dtau=dtau, z_hat=z_hat, z_true=z_true, dropped=m.dropped, outlier=m.outlier, out_of_view=m.out_of_view,
             near_singular=near_sing, saturated=nsat, finite=finite,
         )
-        new = _Carry(joint=js_new, tau_prev=tau_last, e_int=e_int, x_hat=x_hat, f_last=m.f_meas, meas_buf=meas_buf)
+        new = _Carry(joint=js_new, tau_prev=tau_last, e_int=e_int, x_hat=x_hat, f_last=m.f_meas, meas_buf=meas_buf,
+                     vc_buf=vc_buf)
         return new, _pack(out, dtype)
 
     xs = (cmd.f_star, cmd.f_star_dot, f_ref_all, draws)
@@ -660,7 +676,7 @@ def _simulate(sc: Scenario, key: jax.Array) -> Rollout:
 
 _BOOL_SIGNALS = ("dropped", "outlier", "out_of_view", "near_singular", "finite")
 _INT_SIGNALS = ("saturated",)
-_SIGNAL_SIZES = dict(f=2, f_meas=2, v_c=2, q=2, qd=2, qd_cmd=2, tau=2, tau_peak=2, dtau=1, z_hat=1, z_true=1,
+_SIGNAL_SIZES = dict(f=2, f_meas=2, v_c=2, q=2, qd=2, qd_cmd=2, p_dot=2, tau=2, tau_peak=2, dtau=1, z_hat=1, z_true=1,
                      dropped=1, outlier=1, out_of_view=1, near_singular=1, saturated=1, finite=1)
 
 

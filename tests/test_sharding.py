@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ibvs_jax import tune as T
+from ibvs_jax import tuning as T
 
 _SCRIPT = textwrap.dedent(r"""
     import json, re, sys
@@ -29,7 +29,7 @@ _SCRIPT = textwrap.dedent(r"""
     jax.config.update("jax_enable_x64", True)
     from jax.sharding import NamedSharding, PartitionSpec as P
     import ibvs_jax as ij
-    from ibvs_jax import batch, tune as T
+    from ibvs_jax import batch, tuning as T
     assert len(jax.devices()) == 2, jax.devices()
     COLL = r"\b(all-reduce|all-gather|collective-permute|all-to-all|reduce-scatter)"
     out = {}

@@ -42,7 +42,7 @@ GRAD_CASES = {
 
 @pytest.mark.parametrize("controller", list(GRAD_CASES))
 def test_grad_matches_central_differences(controller):
-    from ibvs_jax.tune import get_path, set_path
+    from ibvs_jax.tuning import get_path, set_path
 
     sc = _short(controller=controller, depth_mode="observer")
     keys = ij.seed_keys(3, 2)

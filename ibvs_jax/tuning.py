@@ -385,13 +385,20 @@ def tune(
     Returns:
       :class:`TuneResult`.
     Raises:
-      ValueError: bad settings (0 steps or seeds, unknown or unused gain names,
+      ValueError: bad settings (``controller="smc_sign"``, whose gradient is wrong;
+        0 steps or seeds, unknown or unused gain names,
         a learning rate ≤ 0, ...), before anything is compiled;
         :class:`CheckpointError` (a ``ValueError``) on ``resume=True`` with an
         unreadable checkpoint or one written with other settings.
       TypeError: wrong types (``optimizer`` not an optax transformation, ...).
     """
     _sim.validate_scenario(sc)
+    if sc.controller == "smc_sign":
+        # d sign(S)/dS = 0 almost everywhere: jax.grad would keep only the terms
+        # that bypass the switching law, a wrong descent direction.
+        raise ValueError("controller='smc_sign' cannot be tuned by gradient (sign(S) has zero derivative, so the "
+                         "gradient misses the switching term); tune controller='smc_tanh' (eq. 27; a large K_b "
+                         "approaches sign) instead.")
     steps = _check_int("steps", steps, 1)
     n_seeds = _check_int("n_seeds", n_seeds, 1)
     val_seeds = _check_int("val_seeds", val_seeds, 1)
