@@ -47,6 +47,12 @@ def pytree_dataclass(cls: type[T]) -> type[T]:
     return cls
 
 
+def is_tracer(x: Any) -> bool:
+    """``x`` is traced (inside jit/vmap/grad): its value is unknown, checks on it are skipped.
+    ``jax.core.Tracer`` is one of the few names ``jax.core`` keeps public (jax 0.10)."""
+    return isinstance(x, jax.core.Tracer)
+
+
 def float_dtype() -> Any:
     """The default float dtype: float64 under ``jax_enable_x64``, else float32."""
     return jnp.float64 if jax.config.jax_enable_x64 else jnp.float32

@@ -37,7 +37,7 @@ from typing import Any, Iterable
 import jax
 import numpy as np
 
-from ._pytree import check_choice
+from ._pytree import check_choice, is_tracer
 
 #: Upper bound on the simulated horizon, visual steps (10,000 s at 50 Hz).
 #: Guards against absurd feed rates (``feed_rate=1e-6`` would allocate ~1e12 steps).
@@ -63,8 +63,7 @@ class NonFiniteError(FloatingPointError, ValueError):
 # --------------------------------------------------------------------------- helpers
 
 
-def _is_tracer(x: Any) -> bool:
-    return isinstance(x, jax.core.Tracer)
+_is_tracer = is_tracer
 
 
 def _fmt(arr: np.ndarray) -> str:

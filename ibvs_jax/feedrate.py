@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._pytree import check_choice, check_positive, float_dtype, pytree_dataclass, static_field
+from ._pytree import check_choice, check_positive, float_dtype, is_tracer, pytree_dataclass, static_field
 
 __all__ = ["Profile", "FeedrateTypeError", "trapezoid", "scurve", "make_profile", "KINDS"]
 
@@ -237,8 +237,7 @@ def _nonneg(x: jax.Array) -> jax.Array:
     return jnp.maximum(x, jnp.zeros_like(x))
 
 
-def _is_tracer(x: Any) -> bool:
-    return isinstance(x, jax.core.Tracer)
+_is_tracer = is_tracer
 
 
 def _check_limit(name: str, value: Any) -> None:

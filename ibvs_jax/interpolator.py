@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._pytree import check_choice, check_positive
+from ._pytree import check_choice, check_positive, is_tracer
 from .ph_spline import PHSpline
 
 __all__ = [
@@ -177,7 +177,7 @@ def interpolate(
     check_choice("interpolator method", method, METHODS)
     if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
         raise ValueError(f"n_steps must be an integer >= 1; got {n_steps!r}.")
-    if not isinstance(dt, jax.core.Tracer):
+    if not is_tracer(dt):
         check_positive("dt", dt, "s")
     dtype = spline.coef.dtype
     dt = jnp.asarray(dt, dtype)

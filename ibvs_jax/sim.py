@@ -16,7 +16,6 @@ parameters are leaves (traced, differentiable), strings and sizes are static.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import NamedTuple
 
@@ -38,6 +37,7 @@ from ._pytree import (
     check_finite,
     check_nonnegative,
     check_positive,
+    is_tracer,
     pytree_dataclass,
     static_field,
 )
@@ -60,6 +60,9 @@ INTEGRATORS = ("euler", "rk4")
 #: vs 2.3 s, XLA temp memory 45 MB vs 71 MB. Set both False to store everything.
 CHECKPOINT_OUTER = True
 CHECKPOINT_INNER = False
+#: Use :func:`robot.joint_hold` (fused) for the default integrator; False runs
+#: :func:`robot.joint_hold_reference` (for benchmarks and the equality test).
+FUSED_JOINT_LOOP = True
 
 
 @pytree_dataclass
@@ -420,7 +423,7 @@ def validate_scenario(sc: Scenario) -> Scenario:
     check_choice("integrator", sc.integrator, INTEGRATORS)
     check_choice("profile", sc.feed.profile, PROFILES)
     leaves = jax.tree_util.tree_leaves_with_path(sc)
-    if any(isinstance(x, jax.core.Tracer) for _, x in leaves):
+    if any(is_tracer(x) for _, x in leaves):
         return sc
     for kp, x in leaves:
         arr = np.asarray(x)
@@ -583,23 +586,17 @@ def _simulate(sc: Scenario, key: jax.Array) -> Rollout:
     )
 
     def inner(js, tau_prev, qd_cmd):
-        # Statistics are accumulated in the carry rather than stacked as scan
-        # outputs: no per-joint-step stores.
-        def body(c, _):
-            js, tau_prev, tau_sum, tau_peak, dtau, nsat = c
-            js, out = _robot.joint_step(
-                sc.robot, js, qd_cmd, sc.Tj, method=sc.integrator,
-                quantize_encoders=sc.quantize_encoders, substeps=sc.joint_substeps,
-            )
-            tau = out.tau
-            sat = jnp.any(jnp.abs(tau) >= sc.robot.tau_max * (1.0 - 1e-6)).astype(dtype)
-            return (js, tau, tau_sum + tau, jnp.maximum(tau_peak, jnp.abs(tau)),
-                    dtau + jnp.abs(tau - tau_prev).sum(), nsat + sat), None
-
-        z2 = jnp.zeros(2, dtype)
-        init = (js, tau_prev, z2, z2, jnp.zeros((), dtype), jnp.zeros((), dtype))
-        (js, tau_last, tau_sum, tau_peak, dtau, nsat), _ = jax.lax.scan(body, init, None, length=n_sub)
-        return js, tau_last, tau_sum / n_sub, tau_peak, dtau, nsat
+        # The fused hold (per-joint scalars, one contiguous vector per carried
+        # quantity under vmap) for the default integrator; the generic
+        # joint_step loop otherwise. Statistics live in the carry: no
+        # per-joint-step stores.
+        if sc.integrator == "euler" and sc.joint_substeps == 1 and FUSED_JOINT_LOOP:
+            js, st = _robot.joint_hold(sc.robot, js, tau_prev, qd_cmd, sc.Tj, n_sub,
+                                       quantize_encoders=sc.quantize_encoders)
+        else:
+            js, st = _robot.joint_hold_reference(sc.robot, js, tau_prev, qd_cmd, sc.Tj, n_sub, method=sc.integrator,
+                                                 quantize_encoders=sc.quantize_encoders, substeps=sc.joint_substeps)
+        return js, st.tau_last, st.tau_mean, st.tau_peak, st.dtau, st.n_saturated
 
     if CHECKPOINT_INNER:
         inner = jax.checkpoint(inner)

@@ -39,7 +39,7 @@ import dataclasses
 import json
 import os
 import time
-from typing import Any, Sequence
+from typing import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -49,6 +49,7 @@ import optax
 from . import _io
 from . import batch as _batch
 from . import sim as _sim
+from ._pytree import is_tracer
 from .metrics import Metrics
 from .sim import Scenario, Uncertainty
 
@@ -210,7 +211,7 @@ def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, 
 
     def evaluate(theta, keys, ukeys):
         l, m = per_seed_ev(theta, keys, ukeys)
-        if not isinstance(l, jax.core.Tracer):
+        if not is_tracer(l):
             l = jnp.asarray(np.asarray(l))  # aggregate on one device, not across the shards
         return _aggregate(l, risk, cvar_alpha), m
 

@@ -1,0 +1,58 @@
+"""The fused loop pieces equal their readable references (issue 12).
+
+``robot.joint_hold`` (the 1 kHz hold period on per-joint scalars) against
+``robot.joint_hold_reference`` (``joint_step`` in a scan), and the closed loop
+built on either: same metrics to round-off in float64.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ibvs_jax as ij
+from ibvs_jax import batch, robot, sim
+
+
+def _random_states(n, seed=0):
+    rng = np.random.default_rng(seed)
+    return robot.JointState(
+        q=jnp.asarray(rng.uniform([-1.0, 0.3], [1.0, 2.5], (n, 2))),
+        qd=jnp.asarray(rng.normal(0, 0.5, (n, 2))),
+        q_meas_prev=jnp.asarray(rng.uniform([-1.0, 0.3], [1.0, 2.5], (n, 2))),
+        qd_est=jnp.asarray(rng.normal(0, 0.5, (n, 2))),
+        e_int=jnp.asarray(rng.normal(0, 0.01, (n, 2))),
+    ), jnp.asarray(rng.normal(0, 5.0, (n, 2))), jnp.asarray(rng.normal(0, 2.0, (n, 2)))
+
+
+@pytest.mark.parametrize("quantize", [False, True])
+def test_joint_hold_equals_the_reference(quantize):
+    p = robot.default_robot()
+    js, tau_prev, qd_cmd = _random_states(64)
+    # Large commands saturate some joints: the anti-windup branch is exercised too.
+    qd_cmd = qd_cmd.at[:8].multiply(40.0)
+    f = jax.jit(jax.vmap(lambda s, t, c: robot.joint_hold(p, s, t, c, 1e-3, 20, quantize_encoders=quantize)))
+    g = jax.jit(jax.vmap(lambda s, t, c: robot.joint_hold_reference(p, s, t, c, 1e-3, 20,
+                                                                    quantize_encoders=quantize)))
+    a, b = f(js, tau_prev, qd_cmd), g(js, tau_prev, qd_cmd)
+    assert float(jnp.max(b[1].n_saturated)) > 0  # the saturated branch ran
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-12, atol=1e-12)
+
+
+def test_closed_loop_metrics_equal_with_the_fused_hold(monkeypatch):
+    """Whole rollout, float64: fused vs reference joint loop, metrics to 1e-10."""
+    sc = ij.make_scenario(feed_rate=240.0, laps=1, n_steps=120, quantize_encoders=False)
+    keys = ij.seed_keys(2, 2)
+
+    def run():  # a fresh jit: the switch is read at trace time
+        return jax.jit(jax.vmap(batch.rollout_metrics, in_axes=(None, 0)))(sc, keys)
+
+    monkeypatch.setattr(sim, "FUSED_JOINT_LOOP", True)
+    m_fused = run()
+    monkeypatch.setattr(sim, "FUSED_JOINT_LOOP", False)
+    m_ref = run()
+    for name in ("tracking_rms", "contour_rms", "contour_max", "tau_peak", "chatter", "depth_err_mean"):
+        np.testing.assert_allclose(np.asarray(getattr(m_fused, name)), np.asarray(getattr(m_ref, name)),
+                                   rtol=1e-10, err_msg=name)
+    assert np.array_equal(np.asarray(m_fused.n_saturated), np.asarray(m_ref.n_saturated))
