@@ -46,15 +46,28 @@ the controller's feed-forward then see that jitter. ``mode="smooth"`` removes it
 2. sub-pixel refinement (``subpixel=True``): move every point along its normal
    to where the gray level crosses the local mid-level between the object and
    background gray values read ±3 px away (bilinear interpolation; two passes,
-   the second window centred on the first crossing). This undoes the 0–1 px
-   inward offset of OpenCV's boundary-pixel centres (mean ≈ 0.4 px). Structures
+   the second window centred on the first crossing; at most 3 px). This undoes
+   the 0–1 px inward offset of OpenCV's boundary-pixel centres (mean ≈ 0.4 px).
+   On thin parts — where the clean mask shows the far edge within 4 px along
+   the normal: a leg, an ear, a handle or a slot a few px wide — one window end
+   would read the wrong class, so there the crossing is taken at the global
+   mid-level (halfway between the two classes' median gray levels). Structures
    the morphological clean-up removed (a hair across the edge) are painted with
    the background / object level first, so they do not pull the edge either;
 3. smooth with a periodic "twiced" Gaussian (gain ``1 − (1 − g)²``, σ =
    ``smoothing`` = 3 px): it removes the residual noise (image noise, bilinear
    interpolation) without most of the κσ²/2 inward shrinkage of a plain
    Gaussian at sharp corners (test rectangle with 12 px corner radius:
-   Hausdorff 0.13 px twiced, 0.45 px with a plain Gaussian of the same σ);
+   Hausdorff 0.13 px twiced, 0.45 px with a plain Gaussian of the same σ).
+   Sharp, small features are spared: where the outline turns sharply within a
+   few σ of arc length (the tip of a part a few px wide, a sharp corner, the
+   bottom of a narrow slot) this smoothing cuts the feature, by ≈ 0.5 σ at a
+   hairpin, and shortens the perimeter. Where it moves the outline more than
+   0.25 px away from a lightly smoothed copy (twiced Gaussian of σ/3), the
+   light copy is kept, over 3σ of arc on each side, handed over smoothly. On
+   :func:`default_image` (≤ 0.09 px apart) and the other outlines with no such
+   feature the result is exactly the twiced Gaussian. Not with
+   ``subpixel=False``: the raw chain's staircase looks like such features;
 4. resample at uniform arc length, ``spacing_px`` = 1.2 px by default (the
    default object's 1040 px lap then has 866 points, like the paper's 868
    command points per lap; ``n_points=868`` gives exactly that), starting at the
@@ -66,7 +79,19 @@ outline (Hausdorff; 0.14 px on :func:`default_image`), the pixel chain within
 0.94–1.06 px (1.05 px on :func:`default_image`). The curvature of a periodic
 C2 spline through the smooth points is within 0.002 px⁻¹ RMS of an ellipse's
 exact curvature (0.004–0.019 px⁻¹); through the pixel chain it is off by
-0.76 px⁻¹ RMS, with ±2 px⁻¹ spikes.
+0.76 px⁻¹ RMS, with ±2 px⁻¹ spikes. On silhouettes with legs, ears, antennae
+and a handle 3–8 px wide and slots 4–7 px wide (blur 0.7–1.2 px, noise 2–4
+gray levels, both polarities): within 0.68–0.86 px (Hausdorff) of the
+binarised image's own iso-outline and 0.33–0.48 px of the gray-level
+iso-contour, perimeter 0.35–0.63 % short (with neither step 3's feature rule
+nor step 2's thin-part mid-level: 1.03–1.39 px, 0.73–1.29 px, 2.2–2.7 % short,
+from the leg tips and slot bottoms the smoothing cut off); the PH
+spline through them has no loops or cusps (min σ / mean σ ≥ 0.93).
+
+The morphological clean-up still removes what is narrower than its kernel
+(hairs, but also the last pixels of a pointed tip — 2.5–5.5 px of a spike
+with a 16° point — and fills slots narrower than ≈ 3 px); ``morph_kernel=0`` keeps
+them, for images without hairs or specks.
 """
 
 from __future__ import annotations
@@ -126,8 +151,17 @@ _MODES = ("smooth", "all_pixels")
 _PRE_SPACING = 0.5  # px, resampling step used internally by the smoothing
 _PROFILE_HALF = 3.0  # px, half length of the normal gray-level profile
 _PROFILE_STEP = 0.25  # px
-_MAX_SHIFT = 2.0  # px, largest accepted sub-pixel correction
+# px, largest accepted sub-pixel correction (3, not 2: the pre-smoothed start can
+# lie 2 px inside the tip of a part 3 px wide)
+_MAX_SHIFT = 3.0
 _PRE_SIGMA = 1.5  # px, Gaussian on the pixel chain before the sub-pixel step (normals, start)
+# Feature-preserving final smoothing (see _smooth_keeping_features); defaults for smoothing = 3 px:
+_LIGHT_SIGMA = 1.0 / 3.0  # × smoothing: σ of the light twiced Gaussian kept at sharp features (1 px)
+_SHARP_SHIFT = 0.25  # px: the strong smoothing may move the outline this far from the light one
+_SHARP_GUARD = 3.0  # × smoothing: arc length each side of a sharp feature kept light (9 px)
+#: px along the normal where the clean mask is probed for a thin part (far edge within the profile)
+_THIN_PROBE = np.arange(2.0, _PROFILE_HALF + 1.0 + 1e-9, 0.5)
+_THIN_MARGIN = 0.1  # × class contrast: how far past the mid-level a thin part's profile must reach
 
 
 # --------------------------------------------------------------------------- geometry helpers
@@ -187,6 +221,42 @@ def _gaussian_smooth_closed(points: np.ndarray, sigma_samples: float, twice: boo
     if twice:
         gain = 1.0 - (1.0 - gain) ** 2
     return np.real(np.fft.ifft(np.fft.fft(points, axis=0) * gain[:, None], axis=0))
+
+
+def _smooth_keeping_features(
+    points: np.ndarray, sigma_samples: float, exempt: np.ndarray | None = None
+) -> np.ndarray:
+    """Twiced Gaussian (σ = ``sigma_samples``) that spares sharp, small features.
+
+    ``points``: closed curve at uniform arc length; ``exempt``: (N,) bool, points
+    never treated as a feature (outline made by the clean-up). A twiced Gaussian
+    of σ leaves arcs of radius ≫ σ alone, but where the outline turns sharply
+    within a few σ of arc length (the tip of a leg or an ear a few px wide, a
+    sharp corner, the bottom of a narrow slot) it cuts the feature, by ≈ 0.5 σ
+    at a hairpin, and shortens the perimeter. So: ``strong`` = twiced Gaussian
+    of σ, ``light`` = twiced Gaussian of ``_LIGHT_SIGMA`` · σ (removes the
+    sub-pixel step's noise only); where they are more than ``_SHARP_SHIFT`` px
+    apart — the strong one moves the outline — the result is ``light`` over
+    ``_SHARP_GUARD`` · σ of arc length on each side (so that the strong kernel
+    does not reach the feature), handed over smoothly (that zone blurred by a
+    Gaussian of σ): ``strong − keep · (strong − light)``, ``keep`` ∈ [0, 1].
+    Where the two never differ by ``_SHARP_SHIFT`` (e.g. :func:`default_image`,
+    ≤ 0.09 px) the result is exactly ``strong``.
+    """
+    strong = _gaussian_smooth_closed(points, sigma_samples, twice=True)
+    if sigma_samples <= 0:
+        return strong
+    light = _gaussian_smooth_closed(points, _LIGHT_SIGMA * sigma_samples, twice=True)
+    sharp = np.linalg.norm(strong - light, axis=1) > _SHARP_SHIFT
+    if exempt is not None and exempt.any():  # the strong-light gap they cause spreads over ~σ of arc
+        reach = min(2 * math.ceil(sigma_samples) + 1, len(points))
+        sharp &= ~ndimage.maximum_filter1d(exempt, size=reach, mode="wrap")
+    if not sharp.any():
+        return strong
+    half = math.ceil(_SHARP_GUARD * sigma_samples)
+    zone = ndimage.maximum_filter1d(sharp.astype(np.float64), size=min(2 * half + 1, len(points)), mode="wrap")
+    keep = np.clip(_gaussian_smooth_closed(zone[:, None], sigma_samples)[:, 0], 0.0, 1.0)
+    return strong - keep[:, None] * (strong - light)
 
 
 def _dedupe_closed(points: np.ndarray) -> np.ndarray:
@@ -490,15 +560,27 @@ def _check_nonneg(name: str, val, strict: bool = False) -> float:
 # --------------------------------------------------------------------------- extraction
 
 
-def _sample_profiles(gray: np.ndarray, pts: np.ndarray, normals: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    """Bilinear gray levels at ``pts + d * normals`` for every offset d: (N, len(offsets))."""
+def _sample_profiles(
+    gray: np.ndarray, pts: np.ndarray, normals: np.ndarray, offsets: np.ndarray, order: int = 1
+) -> np.ndarray:
+    """Gray levels at ``pts + d * normals`` for every offset d: (N, len(offsets)).
+
+    ``order=1``: bilinear interpolation; ``order=0``: nearest pixel.
+    """
     q = pts[:, None, :] + offsets[None, :, None] * normals[:, None, :]
     coords = np.stack([q[..., 1].ravel(), q[..., 0].ravel()])  # (row, col)
-    vals = ndimage.map_coordinates(gray, coords, order=1, mode="nearest")
+    vals = ndimage.map_coordinates(gray, coords, order=order, mode="nearest")
     return vals.reshape(q.shape[:2])
 
 
-def _refine_subpixel(gray: np.ndarray, pts: np.ndarray, dark_object: bool, contrast: float) -> np.ndarray:
+def _refine_subpixel(
+    gray: np.ndarray,
+    pts: np.ndarray,
+    dark_object: bool,
+    contrast: float,
+    mask: np.ndarray | None = None,
+    mid_level: float | None = None,
+) -> np.ndarray:
     """Move each point along its outward normal to the local mid-level gray crossing.
 
     The mid-level is the mean of the object and background gray levels read at
@@ -508,6 +590,16 @@ def _refine_subpixel(gray: np.ndarray, pts: np.ndarray, dark_object: bool, contr
     centred off the edge reads a biased mid-level). Points whose local contrast
     is under 30 % of the global class contrast, or whose crossing lies farther
     than ``_MAX_SHIFT`` px, stay where they are.
+
+    Thin parts (with ``mask`` and ``mid_level``): where the clean mask says the
+    object (or the background gap) is narrower than the profile along the
+    normal — background 2–``_PROFILE_HALF`` + 1 px inside, or object as far
+    outside: a leg, an ear, a handle, a slot a few px wide — one profile end
+    lies beyond (or on the blur of) the far edge and reads the wrong class.
+    There the crossing is taken at the global ``mid_level`` instead, and
+    accepted if the profile reaches ``_THIN_MARGIN`` × ``contrast`` past it on
+    both sides (a blurred 3 px part does not reach its class level). Elsewhere
+    nothing changes.
     """
     n = len(pts)
     tang = np.roll(pts, -1, axis=0) - np.roll(pts, 1, axis=0)
@@ -516,14 +608,30 @@ def _refine_subpixel(gray: np.ndarray, pts: np.ndarray, dark_object: bool, contr
     offsets = np.arange(-_PROFILE_HALF, _PROFILE_HALF + 1e-9, _PROFILE_STEP)
     ends = 0.75  # px of profile averaged at each end
     sign = 1.0 if dark_object else -1.0  # outside is brighter for a dark object
+    thin_check = mask is not None and mid_level is not None
+    if thin_check:
+        probe = np.concatenate([-_THIN_PROBE[::-1], _THIN_PROBE])
+        mask_f = mask.astype(np.float64)
     shift = np.zeros(n)
     ok = np.ones(n, dtype=bool)
     for _ in range(2):
-        prof = _sample_profiles(gray, pts + shift[:, None] * normals, normals, offsets)
+        centre = pts + shift[:, None] * normals
+        prof = _sample_profiles(gray, centre, normals, offsets)
         inner = prof[:, offsets <= -_PROFILE_HALF + ends].mean(axis=1)
         outer = prof[:, offsets >= _PROFILE_HALF - ends].mean(axis=1)
-        ok &= sign * (outer - inner) > 0.3 * contrast
-        g = prof - 0.5 * (inner + outer)[:, None]
+        good = sign * (outer - inner) > 0.3 * contrast
+        mid = 0.5 * (inner + outer)
+        if thin_check:
+            side = _sample_profiles(mask_f, centre, normals, probe, order=0)
+            thin = np.any(side[:, probe < 0] < 0.5, axis=1) | np.any(side[:, probe > 0] > 0.5, axis=1)
+            q = sign * (prof - mid_level)  # > 0 on the background side
+            thin_good = (q[:, offsets > 0].max(axis=1) > _THIN_MARGIN * contrast) & (
+                (-q[:, offsets < 0]).max(axis=1) > _THIN_MARGIN * contrast
+            )
+            good = np.where(thin, thin_good, good)
+            mid = np.where(thin, mid_level, mid)
+        ok &= good
+        g = prof - mid[:, None]
         # Crossings between consecutive samples; keep the one nearest the window centre.
         s0, s1 = g[:, :-1], g[:, 1:]
         cross = (np.sign(s0) != np.sign(s1)) & ((s0 != 0) | (s1 != 0))
@@ -583,7 +691,8 @@ def from_image(
 
     Threshold (Otsu by default) → morphological opening then closing (elliptic
     ``morph_kernel`` × ``morph_kernel``; removes specks, hairs, pin-holes and
-    scratches narrower than the kernel) →
+    scratches narrower than the kernel, and the tip of a pointed part where it
+    is that narrow) →
     ``cv2.findContours(RETR_EXTERNAL, CHAIN_APPROX_NONE)`` → the largest exterior
     contour (by enclosed area; holes and smaller objects are ignored) → oriented
     with positive ``(u, v)`` shoelace area, started at "three o'clock" (module
@@ -604,7 +713,8 @@ def from_image(
         dark class, ``THRESH_BINARY_INV``).
       morph_kernel: clean-up kernel size, px (0 or 1: none).
       smoothing: ``"smooth"`` mode: σ of the final (twiced) periodic Gaussian,
-        px of arc length (0: none).
+        px of arc length (0: none); with ``subpixel`` it spares sharp, small
+        features (module docstring, step 3).
       spacing_px: ``"smooth"`` mode: arc-length spacing of the output, px (the
         exact spacing is ``length / round(length / spacing_px)``).
       n_points: ``"smooth"`` mode: exact number of output points instead of
@@ -717,14 +827,31 @@ def from_image(
         _, lab, stats, _ = cv2.connectedComponentsWithStats((mask != raw).astype(np.uint8), connectivity=4)
         big = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] >= 3)
         big = big[big > 0]
-        if len(big):
-            changed = cv2.dilate(np.isin(lab, big).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        cleaned = np.isin(lab, big).astype(np.uint8) if len(big) else None
+        if cleaned is not None:
+            changed = cv2.dilate(cleaned, np.ones((3, 3), np.uint8)).astype(bool)
             g[changed] = np.where(mask[changed] == 1, level_obj, level_bg)
-        pts = _refine_subpixel(g, pts, dark_object, abs(level_bg - level_obj))
+        # Thin parts: the mid-level between the class medians (robust to the
+        # anti-aliased edge pixels that the class means include).
+        mid_level = 0.5 * (float(np.median(gray[raw == 1])) + float(np.median(gray[raw == 0])))
+        pts = _refine_subpixel(g, pts, dark_object, abs(level_bg - level_obj), mask, mid_level)
         _, length = _closed_arclength(pts)
         n0 = max(int(math.ceil(length / _PRE_SPACING)), 8)
         pts = _resample_closed(pts, n0)
-    pts = _gaussian_smooth_closed(pts, smoothing / (length / n0), twice=True)
+        # Spare sharp, small features (tips of thin parts, corners, slot bottoms),
+        # which the twiced Gaussian would cut. Not on the raw pixel chain
+        # (subpixel=False): its staircase looks like such features. Nor where the
+        # clean-up changed the mask (the dent at the mouth of a filled scratch is
+        # no feature of the object): within 2 px of a change, smoothed in full.
+        artefact = None
+        if cleaned is not None:
+            near = cv2.dilate(cleaned, np.ones((5, 5), np.uint8)).astype(bool)
+            iu = np.clip(np.round(pts[:, 0]).astype(int), 0, w - 1)
+            iv = np.clip(np.round(pts[:, 1]).astype(int), 0, h - 1)
+            artefact = near[iv, iu]
+        pts = _smooth_keeping_features(pts, smoothing / (length / n0), artefact)
+    else:
+        pts = _gaussian_smooth_closed(pts, smoothing / (length / n0), twice=True)
     _, length = _closed_arclength(pts)
     n_out = n_points if n_points is not None else max(int(round(length / spacing_px)), 3)
     if n_out < min_points:

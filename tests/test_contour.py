@@ -2,8 +2,10 @@
 
 References are independent of the code under test: outlines known in closed form
 (ellipse, arc-and-line rounded rectangle), brute-force point-to-polyline
-distances, shoelace areas/centroids written out here, Menger curvature, and
-``camera.project`` / ``camera.back_project``.
+distances, shoelace areas/centroids written out here, Menger curvature,
+``camera.project`` / ``camera.back_project``, and for silhouettes with thin parts
+(rendered here) the binarised / gray image's own iso-outline by a numpy
+marching squares.
 """
 
 from __future__ import annotations
@@ -301,6 +303,272 @@ def test_subpixel_refinement_removes_the_inward_bias():
     fine = contour.from_image(img)
     inside = [cv2.pointPolygonTest(truth.astype(np.float32), (float(u), float(v)), True) for u, v in fine]
     assert abs(np.mean(inside)) < 0.05
+
+
+# --------------------------------------------------------------------------- detailed silhouettes (thin parts)
+#
+# Photographed silhouettes have parts only a few px wide: legs, ears, handles,
+# and narrow slots between them. The references here are the binarised image's
+# own outline, written independently of contour.py: Otsu threshold (cv2), the
+# object is the class that does not own the border, and the iso-line at level
+# 0.5 of that binary mask by marching squares (8-connected object, numpy), and
+# the same marching squares on the gray image itself, crossings interpolated
+# linearly at the threshold level (the sub-pixel iso-contour). The binary one
+# is the Hausdorff reference; its length is ~5 % long on any slanted edge (the
+# chamfered staircase: +5.4 % on the ellipse test image, see the self-check), so
+# the perimeter is compared with the gray one.
+
+SS = 8  # supersampling of the silhouette renderer
+
+
+def _fine(p):
+    """(…, 2) px → cv2.fillPoly points on the SS× canvas, 4 fractional bits (pixel centres at integers)."""
+    return np.round(((np.asarray(p, float) + 0.5) * SS - 0.5) * 16).astype(np.int32).reshape(-1, 1, 2)
+
+
+def _bar(p0, p1, width, round_end=False):
+    """Polygon of a straight strip of ``width`` px from p0 to p1 (a half-disc cap at p1 if ``round_end``)."""
+    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+    d = (p1 - p0) / np.linalg.norm(p1 - p0)
+    n = np.array([-d[1], d[0]]) * width / 2
+    if not round_end:
+        return np.array([p0 + n, p1 + n, p1 - n, p0 - n])
+    a = np.linspace(0.0, np.pi, 25)
+    cap = p1 + np.cos(a)[:, None] * n + np.sin(a)[:, None] * (d * width / 2)
+    return np.vstack([p0 + n, cap, p0 - n])
+
+
+def _ellipse(c, a, b, n=400):
+    t = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
+    return np.stack([c[0] + a * np.cos(t), c[1] + b * np.sin(t)], -1)
+
+
+def _curve_strip(points, width):
+    """A bent strip: consecutive short bars along a polyline (overlapping)."""
+    return [_bar(points[i], points[i + 1] + 0.3 * (points[i + 1] - points[i]), width) for i in range(len(points) - 1)]
+
+
+def beetle_parts():
+    """Body with six legs 3..8 px wide, antennae 3 px, a 5 px handle ring and a 3.5 px curled tail."""
+    parts = [_ellipse((0, 0), 80, 42)]
+    legs = [(-50, 3.0, -0.5, 34), (-5, 4.0, 0.1, 36), (40, 5.0, 0.6, 32), (-45, 6.0, -0.4, 30), (0, 7.0, 0.0, 33),
+            (45, 8.0, 0.5, 30)]
+    for k, (x0, w, tilt, ln) in enumerate(legs):
+        side = -1.0 if k < 3 else 1.0  # three up, three down
+        y0 = side * 42 * math.sqrt(max(1 - (x0 / 80) ** 2, 0.0)) * 0.8
+        p1 = (x0 + ln * math.sin(tilt), y0 + side * ln * math.cos(tilt))
+        parts.append(_bar((x0, y0), p1, w, round_end=k % 2 == 1))
+    parts.append(_bar((-70, -15), (-112, -52), 3.0, round_end=True))  # antennae
+    parts.append(_bar((-72, 12), (-115, 40), 3.0))
+    a = np.linspace(0.0, 1.7, 40)
+    parts += _curve_strip(np.stack([76 + 35 * np.sin(a), 20 + 35 * (1 - np.cos(a))], -1), 3.5)  # tail
+    rings = [(_ellipse((84, -28), 26, 20), _ellipse((84, -28), 21, 15))]  # handle, 5 px thick
+    return parts, rings
+
+
+def comb_parts():
+    """A comb: a back with seven teeth 3..8 px wide and 4..7 px slots between them, and a 4 px hook."""
+    parts = [np.array([(-75.0, -30.0), (75.0, -30.0), (75.0, 0.0), (-75.0, 0.0)])]
+    x = -70.0
+    for w, gap, ln in ((3, 5, 45), (4, 4, 50), (5, 6, 40), (6, 7, 48), (7, 4, 42), (8, 5, 46), (3.5, 0, 38)):
+        parts.append(_bar((x + w / 2, -1.0), (x + w / 2, ln), w, round_end=w > 4))
+        x += w + gap
+    parts.append(_bar((60, -29), (60, -55), 4.0))
+    parts.append(_bar((58, -53), (35, -53), 4.0, round_end=True))
+    return parts, []
+
+
+def cat_parts():
+    """Body, head, two blunt 4 px-tipped ears, four legs 5..8 px, a 3 px tail."""
+    parts = [_ellipse((0, 0), 60, 30), _ellipse((-62, -28), 22, 20)]
+    parts.append(np.array([(-80, -40), (-76, -66), (-72, -65), (-66, -44)]))  # ears, 4 px wide tips
+    parts.append(np.array([(-58, -46), (-50, -68), (-46, -66), (-46, -42)]))
+    for x0, w in ((-40, 6.0), (-20, 5.0), (25, 8.0), (45, 7.0)):
+        parts.append(_bar((x0, 15), (x0 + 3, 62), w, round_end=w < 7))
+    a = np.linspace(0.0, 2.2, 50)
+    parts += _curve_strip(np.stack([58 + 30 * np.sin(a), -5 - 30 * (1 - np.cos(a))], -1), 3.0)
+    return parts, []
+
+
+SILHOUETTES = {
+    # name: (parts, image H × W, centre, angle deg, object gray, background gray)
+    "beetle_dark_on_light": (beetle_parts, (333, 517), (250.3, 160.6), 0.0, 45, 205),
+    "beetle_light_on_dark": (beetle_parts, (333, 517), (262.8, 170.2), 27.0, 215, 30),
+    "comb_dark_on_light": (comb_parts, (301, 457), (230.6, 140.3), -12.0, 35, 190),
+    "cat_light_on_dark": (cat_parts, (517, 333), (171.4, 262.7), 63.0, 200, 50),
+}
+
+
+def render_silhouette(name, blur, noise, seed=5):
+    """Anti-aliased (area coverage, SS² samples per pixel) silhouette, a slight illumination
+    gradient, Gaussian blur and noise: a photographed part, rendered independently of contour.py."""
+    make, (h, w), centre, deg, obj, bg = SILHOUETTES[name]
+    parts, rings = make()
+    a = math.radians(deg)
+    R = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+    place = lambda p: np.asarray(p, float) @ R.T + centre  # noqa: E731
+    fine = np.zeros((h * SS, w * SS), np.uint8)
+    for p in parts:
+        cv2.fillPoly(fine, [_fine(place(p))], 255, cv2.LINE_8, 4)
+    for outer, inner in rings:
+        ring = np.zeros_like(fine)
+        cv2.fillPoly(ring, [_fine(place(outer))], 255, cv2.LINE_8, 4)
+        cv2.fillPoly(ring, [_fine(place(inner))], 0, cv2.LINE_8, 4)
+        fine = np.maximum(fine, ring)
+    cov = cv2.resize(fine.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA).astype(np.float64) / 255.0
+    u = np.arange(w)[None, :] / w - 0.5
+    img = bg + 6.0 * u + (obj - bg) * cov
+    img = cv2.GaussianBlur(img, (0, 0), blur, borderType=cv2.BORDER_REPLICATE)
+    img = img + np.random.default_rng(seed).normal(0.0, noise, img.shape)
+    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
+def _march(inside):
+    """Marching squares on a boolean image: closed loops (u, v) of pixel-edge midpoints, each with
+    the 'inside' on its left in (u, v) (positive shoelace area for an outer loop), and for every
+    vertex the two pixels whose edge it halves. 8-connected inside (saddles keep the diagonal)."""
+    m = np.pad(np.asarray(inside, bool), 1).astype(np.uint8)
+    code = 8 * m[:-1, :-1] + 4 * m[:-1, 1:] + 2 * m[1:, 1:] + m[1:, :-1]  # tl tr br bl, cell (r, c)
+    # cell edges: 0 top, 1 right, 2 bottom, 3 left; each case's segments as (from, to)
+    segs = {1: [(3, 2)], 2: [(2, 1)], 3: [(3, 1)], 4: [(1, 0)], 5: [(3, 0), (1, 2)], 6: [(2, 0)], 7: [(3, 0)],
+            8: [(0, 3)], 9: [(0, 2)], 10: [(0, 1), (2, 3)], 11: [(0, 1)], 12: [(1, 3)], 13: [(1, 2)], 14: [(2, 3)]}
+    edge = {0: lambda r, c: ("h", r, c), 1: lambda r, c: ("v", r, c + 1), 2: lambda r, c: ("h", r + 1, c),
+            3: lambda r, c: ("v", r, c)}
+    nxt = {}
+    for r, c in zip(*np.nonzero((code > 0) & (code < 15))):
+        for e0, e1 in segs[int(code[r, c])]:
+            nxt[edge[e0](r, c)] = edge[e1](r, c)
+    loops, seen = [], set()
+    for k0 in nxt:
+        if k0 in seen:
+            continue
+        loop, k = [], k0
+        while k not in seen:
+            seen.add(k)
+            loop.append(k)
+            k = nxt[k]
+        # padded (r, c) is pixel (u, v) = (c - 1, r - 1); edge 'h' (r, c) joins pixels (c-1, r-1), (c, r-1)
+        a = np.array([(c - 1, r - 1) for _, r, c in loop])
+        b = np.array([(c, r - 1) if t == "h" else (c - 1, r) for t, r, c in loop])
+        loops.append((0.5 * (a + b), a, b))
+    return loops
+
+
+def _otsu_object(img):
+    t, _ = cv2.threshold(img, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+    bright = img > t
+    border = np.concatenate([bright[0], bright[-1], bright[:, 0], bright[:, -1]])
+    dark = border.mean() > 0.5
+    return t, dark, (~bright if dark else bright)
+
+
+def binary_iso_outline(img):
+    """Outer iso-line at 0.5 of the Otsu-binarised object mask (the largest loop)."""
+    _, _, obj = _otsu_object(img)
+    return max((p for p, _, _ in _march(obj)), key=shoelace)
+
+
+def gray_iso_outline(img):
+    """Outer iso-line of the gray image at the Otsu level, crossings interpolated along pixel edges."""
+    t, _, obj = _otsu_object(img)
+    level = t + 0.5  # obj = pixels on the object side of t + 0.5 (integer gray levels)
+    g = img.astype(np.float64)
+    _, a, b = max(_march(obj), key=lambda lp: shoelace(lp[0]))
+    ga, gb = g[a[:, 1], a[:, 0]], g[b[:, 1], b[:, 0]]
+    f = (level - ga) / (gb - ga)
+    return a + f[:, None] * (b - a)
+
+
+def perimeter(p):
+    return np.linalg.norm(np.roll(p, -1, axis=0) - p, axis=1).sum()
+
+
+def self_intersections(q):
+    """Number of crossings between non-adjacent segments of the closed polyline ``q`` (M, 2):
+    a strict segment-segment test on the candidate pairs that share a grid cell."""
+    a, b = q, np.roll(q, -1, axis=0)
+    m = len(q)
+    cell = max(1.0, 2.0 * np.linalg.norm(b - a, axis=1).max())
+    lo = np.floor(np.minimum(a, b) / cell).astype(int)
+    hi = np.floor(np.maximum(a, b) / cell).astype(int)
+    buckets = {}
+    for i in range(m):
+        for cx in range(lo[i, 0], hi[i, 0] + 1):
+            for cy in range(lo[i, 1], hi[i, 1] + 1):
+                buckets.setdefault((cx, cy), []).append(i)
+    pairs = {(i, j) for idx in buckets.values() for i in idx for j in idx if 1 < j - i < m - 1}
+    if not pairs:
+        return 0
+    i, j = np.array(sorted(pairs)).T
+
+    def side(p, q_, r):
+        return np.sign((q_[:, 0] - p[:, 0]) * (r[:, 1] - p[:, 1]) - (q_[:, 1] - p[:, 1]) * (r[:, 0] - p[:, 0]))
+
+    hit = (side(a[i], b[i], a[j]) * side(a[i], b[i], b[j]) < 0) & (side(a[j], b[j], a[i]) * side(a[j], b[j], b[i]) < 0)
+    return int(hit.sum())
+
+
+def spline_speed_and_crossings(points, per_seg=8):
+    """The closed PH spline through ``points`` on a dense sampling (``per_seg`` per segment), from
+    its power-basis segment polynomials r_k(t) = Σ_j coef[k, j] t^j (numpy, no JAX compile):
+    (min σ / mean σ of its speed σ = |r'|, self-intersections of the dense polyline)."""
+    from ibvs_jax import ph_spline
+
+    coef = np.asarray(ph_spline.fit_closed(points).coef, dtype=np.float64)  # (N, 6, 2)
+    t = np.arange(per_seg) / per_seg
+    powers = t[None, :] ** np.arange(6)[:, None]  # (6, S)
+    q = np.einsum("kjd,js->ksd", coef, powers).reshape(-1, 2)
+    dcoef = coef[:, 1:, :] * np.arange(1, 6)[None, :, None]
+    dq = np.einsum("kjd,js->ksd", dcoef, powers[:5]).reshape(-1, 2)
+    sigma = np.linalg.norm(dq, axis=1)
+    return float(sigma.min() / sigma.mean()), self_intersections(q)
+
+
+def test_iso_outline_references_self_check():
+    """The references against a known outline (the ellipse, 0.8 px blur, mild noise)."""
+    truth = ellipse_px()
+    img = render(truth)
+    ref = binary_iso_outline(img)
+    assert shoelace(ref) > 0 and hausdorff(ref, truth) < 0.75  # pixel-edge midpoints: ≤ half a diagonal
+    assert perimeter(ref) / perimeter(truth) - 1 == pytest.approx(0.054, abs=0.01)  # staircase chamfers
+    gref = gray_iso_outline(img)
+    assert hausdorff(gref, truth) < 0.15 and perimeter(gref) == pytest.approx(perimeter(truth), rel=2e-3)
+    # a ring: an outer loop (positive area) and a hole (negative); a 2 × 2 pixel square:
+    # the octagon through its edge midpoints, 2 × 2 px² less four ⅛ px² corners
+    vv, uu = np.mgrid[:40, :40]
+    rr = np.hypot(uu - 19.6, vv - 20.2)
+    areas = sorted(shoelace(p) for p, _, _ in _march((rr < 15) & (rr > 8)))
+    assert len(areas) == 2 and areas[0] < 0 < areas[1] and areas[1] == pytest.approx(np.pi * 15**2, rel=0.02)
+    sq = np.zeros((6, 6), bool)
+    sq[2:4, 2:4] = True
+    assert [shoelace(p) for p, _, _ in _march(sq)] == [pytest.approx(3.5)]
+    # the crossing counter: a figure-eight crosses itself once, a circle never
+    t = np.linspace(0, 2 * np.pi, 400, endpoint=False)
+    assert self_intersections(np.stack([np.sin(2 * t + 0.01), np.sin(t + 0.005)], -1) * 50) == 1
+    assert self_intersections(np.stack([np.cos(t), np.sin(t)], -1) * 50) == 0
+    assert spline_speed_and_crossings(np.stack([np.cos(t[::4]), np.sin(t[::4])], -1) * 50 + 100) == (
+        pytest.approx(1.0, abs=1e-3),
+        0,
+    )
+
+
+@pytest.mark.parametrize("name", sorted(SILHOUETTES))
+@pytest.mark.parametrize("blur,noise", [(0.7, 2.0), (1.2, 4.0)])
+def test_smooth_contour_follows_thin_parts(name, blur, noise):
+    """Legs, ears, antennae, a handle 3..8 px wide and slots 4..7 px wide survive the default
+    contour: Hausdorff ≤ 1.5 px to the binarised image's iso-outline (≤ 1 px to the gray one),
+    perimeter within 2 % of the gray iso-contour's, and the PH spline through it has no loops
+    (no self-intersection) and no cusps (speed bounded away from 0)."""
+    img = render_silhouette(name, blur, noise)
+    c = contour.from_image(img)
+    ref, gref = binary_iso_outline(img), gray_iso_outline(img)
+    # measured 0.68–0.86 px and 0.33–0.48 px (before the fix: 1.03–1.39 and 0.73–1.29 px)
+    assert hausdorff(c, ref) <= 1.5
+    assert hausdorff(c, gref) <= 1.0
+    # measured 0.35–0.63 % short (before: 2.2–2.7 % short: tips and slot bottoms cut off)
+    assert perimeter(c) == pytest.approx(perimeter(gref), rel=0.02)
+    min_speed, crossings = spline_speed_and_crossings(c)
+    assert crossings == 0 and min_speed > 0.5  # measured min σ / mean σ ≥ 0.93
 
 
 # --------------------------------------------------------------------------- orientation, start, determinism
