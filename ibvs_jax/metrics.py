@@ -71,9 +71,35 @@ def _point_d1_d2(spline: PHSpline, s: jax.Array):
     return _ph._horner_vec(c0, t), _ph._horner_vec(c1, t), _ph._horner_vec(c2, t)
 
 
+def _horner(cs, t):
+    acc = cs[-1]
+    for c in cs[-2::-1]:
+        acc = acc * t + c
+    return acc
+
+
+def _xy_d1_d2(c, t):
+    """Per component: ((x, x', x''), (y, y', y'')) of a quintic with coefficients
+    ``c`` (…, 6, 2) at local ``t`` (…). Written out: XLA:CPU does not vectorise
+    reductions or Horner loops over a minor axis of length 2."""
+    out = []
+    for comp in (0, 1):
+        c0 = [c[..., j, comp] for j in range(6)]
+        c1 = [c0[j] * j for j in range(1, 6)]
+        c2 = [c1[j - 1] * j for j in range(1, 5)]
+        out.append((_horner(c0, t), _horner(c1, t), _horner(c2, t)))
+    return out
+
+
 def _nearest_knot(spline: PHSpline, f: jax.Array, s0: jax.Array, window: int | None):
     """Nearest knot (as a parameter) to ``f`` among ``floor(s0) ± window`` (all
-    knots when ``window`` is None), and whether it lies on the window's edge."""
+    knots when ``window`` is None), and whether it lies on the window's edge.
+
+    The window is scanned offset by offset with elementwise minima (no argmin
+    over a small minor axis, which XLA:CPU runs ~100× slower); the first
+    minimum wins, like ``argmin``. Under ``vmap`` over seeds ``s0`` (the
+    command's ξ) is not batched, so the knot lookups are shared by all seeds.
+    """
     n = spline.n_segments
     if window is None or 2 * window + 1 >= n:
         # Global: every knot, unwrapped to the lap of s0 so ξ-continuity is kept.
@@ -84,29 +110,37 @@ def _nearest_knot(spline: PHSpline, f: jax.Array, s0: jax.Array, window: int | N
         cands = base[..., None] + k[..., None] + jnp.asarray([-n, 0, n], s0.dtype)
         s = jnp.take_along_axis(cands, jnp.argmin(jnp.abs(cands - s0[..., None]), -1)[..., None], -1)[..., 0]
         return s, jnp.zeros(s.shape, bool)
-    offs = jnp.arange(-window, window + 1, dtype=s0.dtype)
-    cand = jnp.floor(s0)[..., None] + offs  # (…, 2W+1) integer parameters = knots
-    idx = (cand - n * jnp.floor(cand / n)).astype(jnp.int32) % n
-    d2 = jnp.sum((spline.knots[idx] - f[..., None, :]) ** 2, axis=-1)
-    i = jnp.argmin(d2, axis=-1)
-    s = jnp.take_along_axis(cand, i[..., None], axis=-1)[..., 0]
-    return s, (i == 0) | (i == 2 * window)
+    base = jnp.floor(s0)
+    fx, fy = f[..., 0], f[..., 1]
+    best = bj = None
+    for j in range(2 * window + 1):
+        c = base + (j - window)
+        kn = spline.knots[(c - n * jnp.floor(c / n)).astype(jnp.int32) % n]
+        d2 = (kn[..., 0] - fx) ** 2 + (kn[..., 1] - fy) ** 2
+        if best is None:
+            best, bj = d2, jnp.zeros(d2.shape, jnp.int32)
+        else:
+            better = d2 < best
+            best, bj = jnp.where(better, d2, best), jnp.where(better, j, bj)
+    return base + (bj - window).astype(s0.dtype), (bj == 0) | (bj == 2 * window)
 
 
-def closest_parameter(spline: PHSpline, f: jax.Array, s0: jax.Array, window: int | None = 10, newton_iters: int = 5,
+def closest_parameter(spline: PHSpline, f: jax.Array, s0: jax.Array, window: int | None = 10, newton_iters: int = 4,
                       *, return_far: bool = False):
     """Parameter of the point of ``spline`` closest to ``f``, searched within
     ``window`` segments of ``s0`` (``window=None``: over the whole curve).
 
-    The nearest knot among ``floor(s0) − window … floor(s0) + window`` picks the
-    basin (knots are ~1 px apart on the default contour, the tip lags the
+    The nearest knot m among ``floor(s0) − window … floor(s0) + window`` picks
+    the basin (knots are ~1 px apart on the default contour, the tip lags the
     command by a few segments at most); Newton on ``g(s) = (r(s) − f)·r'(s) = 0``
-    with ``g' = |r'|² + (r − f)·r''`` refines it (steps clipped to ±0.5
-    segment; 5 iterations converge to ~1e-10 px). When the nearest knot is on
-    the window's edge the true closest point may lie outside it: the result
-    is then the closest point inside the window, an upper bound of the
-    distance, and ``return_far=True`` reports it (``window=None`` is exact:
-    all N knots, O(N) per point).
+    with ``g' = |r'|² + (r − f)·r''`` refines it on the two segments that meet
+    at m, ``s ∈ [m − 1, m + 1]`` (steps clipped to ±0.5 segment; the
+    coefficients of both segments are gathered once; 4 iterations reach
+    round-off: 3e-5 px in float32, < 1e-9 px in float64 against 8 iterations).
+    When m is on the window's edge the true closest point may lie outside it:
+    the result is then the closest point inside the window, an upper bound of
+    the distance, and ``return_far=True`` reports it (``window=None`` is
+    exact: all N knots, O(N) per point).
 
     Args:
       f: (…, 2) px.  s0: (…) initial parameter (e.g. the interpolator's ξ).
@@ -116,17 +150,27 @@ def closest_parameter(spline: PHSpline, f: jax.Array, s0: jax.Array, window: int
     """
     f = jax.lax.stop_gradient(f)
     s0 = jax.lax.stop_gradient(s0)
-    s, far = _nearest_knot(spline, f, s0, window)
-
-    def newton(s, _):
-        r, d1, d2_ = _point_d1_d2(spline, s)
-        diff = r - f
-        g = jnp.sum(diff * d1, -1)
-        gp = jnp.sum(d1 * d1, -1) + jnp.sum(diff * d2_, -1)
-        gp = jnp.where(gp > 0, gp, jnp.sum(d1 * d1, -1))  # keep descending when curvature makes g' ≤ 0
-        return s - jnp.clip(g / gp, -0.5, 0.5), None
-
-    s, _ = jax.lax.scan(newton, s, None, length=newton_iters)
+    m, far = _nearest_knot(spline, f, s0, window)
+    n = spline.n_segments
+    k = (m - n * jnp.floor(m / n)).astype(jnp.int32) % n
+    ca, cb = spline.coef[(k - 1) % n], spline.coef[k]  # segments (m−1, m) and (m, m+1)
+    fx, fy = f[..., 0], f[..., 1]
+    hi = 1.0 - 1e-6 if f.dtype == jnp.float32 else 1.0 - 1e-12
+    u = jnp.zeros_like(m)  # s = m + u, u ∈ [−1, hi]
+    for _ in range(newton_iters):
+        left = u < 0
+        t = jnp.where(left, u + 1.0, u)
+        (xa, x1a, x2a), (ya, y1a, y2a) = _xy_d1_d2(ca, t)
+        (xb, x1b, x2b), (yb, y1b, y2b) = _xy_d1_d2(cb, t)
+        sel = lambda a, b: jnp.where(left, a, b)  # noqa: E731
+        ex, ey = sel(xa, xb) - fx, sel(ya, yb) - fy
+        dx, dy, ddx, ddy = sel(x1a, x1b), sel(y1a, y1b), sel(x2a, x2b), sel(y2a, y2b)
+        g = ex * dx + ey * dy
+        sp = dx * dx + dy * dy
+        gp = sp + ex * ddx + ey * ddy
+        gp = jnp.where(gp > 0, gp, sp)  # keep descending when curvature makes g' ≤ 0
+        u = jnp.clip(u - jnp.clip(g / gp, -0.5, 0.5), -1.0, hi)
+    s = m + u
     return (s, far) if return_far else s
 
 
@@ -140,8 +184,9 @@ def contour_distance(spline: PHSpline, f: jax.Array, s0: jax.Array, window: int 
     (…) bool flag "closest point possibly outside the window" (distance overstated).
     """
     s, far = closest_parameter(spline, f, s0, window, return_far=True)
-    diff = f - spline.point(s)
-    d2 = jnp.sum(diff * diff, -1)
+    p = spline.point(s)
+    dx, dy = f[..., 0] - p[..., 0], f[..., 1] - p[..., 1]
+    d2 = dx * dx + dy * dy
     safe = d2 > 0
     # NaN stays NaN (a diverged run must not score 0 px); the inner where keeps the gradient finite at 0.
     d = jnp.where(safe, jnp.sqrt(jnp.where(safe, d2, 1.0)), jnp.where(jnp.isnan(d2), d2, 0.0))

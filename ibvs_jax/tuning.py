@@ -170,7 +170,7 @@ def _aggregate(per_seed: jax.Array, risk: str, cvar_alpha: float) -> jax.Array:
 
 
 def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, risk: str, cvar_alpha: float,
-                   devices=None):
+                   devices=None, window: int | None = 10):
     """``(value_and_grad, evaluate)`` of the tuning objective.
 
     ``value_and_grad(theta, keys, ukeys) -> (loss, grad, per-seed metrics)`` and
@@ -195,7 +195,7 @@ def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, 
         sc_i = sc if unc is None else _sim.perturb_scenario(sc, unc, ukey)
         for name in names:
             sc_i = set_path(sc_i, name, jnp.exp(theta[name]).astype(get_path(sc_i, name).dtype))
-        m = _batch.rollout_metrics(sc_i, key)
+        m = _batch.rollout_metrics(sc_i, key, window)
         return _per_seed_loss(sc, m), m
 
     per_seed_vg = jax.jit(jax.vmap(jax.value_and_grad(one_seed, has_aux=True), in_axes=(None, 0, 0)))
@@ -234,7 +234,7 @@ def _unit_gains(sc: Scenario, names: Sequence[str]) -> Scenario:
 
 
 def cached_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None = None, risk: str = "mean",
-                     cvar_alpha: float = 0.25, devices=None):
+                     cvar_alpha: float = 0.25, devices=None, window: int | None = 10):
     """:func:`make_objective`, memoised (LRU, a few entries) on the scenario
     with its tuned gains normalised, the gain names, the uncertainty, the risk
     measure and the devices: calls that differ only in the starting gains
@@ -242,11 +242,11 @@ def cached_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None
     names = tuple(names)
     devs = tuple(d.id for d in (jax.devices() if devices is None else devices))
     key = (_io.fingerprint(_unit_gains(sc, names)), names, None if unc is None else _io.fingerprint(unc), risk,
-           float(cvar_alpha), devs, bool(jax.config.jax_enable_x64))
+           float(cvar_alpha), devs, bool(jax.config.jax_enable_x64), window)
     if key in _OBJECTIVES:
         _OBJECTIVES.move_to_end(key)
     else:
-        _OBJECTIVES[key] = make_objective(_unit_gains(sc, names), names, unc, risk, cvar_alpha, devices)
+        _OBJECTIVES[key] = make_objective(_unit_gains(sc, names), names, unc, risk, cvar_alpha, devices, window)
         while len(_OBJECTIVES) > _OBJECTIVE_CACHE_SIZE:
             _OBJECTIVES.popitem(last=False)
     return _OBJECTIVES[key]
@@ -553,10 +553,25 @@ def tune(
         best_theta, best_step = (theta, steps_done) if np.isfinite(v1) else (theta0, 0)
     # best_step 0: hand back the input gains exactly (not exp(log g), an ulp off).
     tuned = sc if best_step == 0 else with_log_gains(sc, best_theta)
-    _, before = ev(theta0, test_keys, u_test)
-    _, after = ev(best_theta, test_keys, u_test)
-    before = jax.tree_util.tree_map(np.asarray, before)
-    after = jax.tree_util.tree_map(np.asarray, after)
+    def heldout(theta):
+        """Test-seed metrics with exact contour errors: seeds whose windowed
+        closest-point search may have missed (tip far from the command) are
+        re-evaluated with the global search, as monte_carlo does."""
+        m = jax.tree_util.tree_map(np.asarray, ev(theta, test_keys, u_test)[1])
+        far = np.flatnonzero(m.n_contour_far > 0)
+        if far.size:
+            _, ev_global = cached_objective(sc, names, uncertainty, risk, cvar_alpha, devices, window=None)
+            idx = jnp.asarray(far)
+            mg = jax.tree_util.tree_map(np.asarray, ev_global(theta, test_keys[idx], u_test[idx])[1])
+            fields = {}
+            for name in ("contour_mean", "contour_rms", "contour_max"):
+                x = np.array(getattr(m, name))
+                x[far] = getattr(mg, name)
+                fields[name] = x
+            m = m._replace(**fields)
+        return m
+
+    before, after = heldout(theta0), heldout(best_theta)
     settings = dict(meta, checkpoint_every=checkpoint_every, devices=len(_batch.seed_mesh(devices).devices.flat),
                     uncertainty=None if uncertainty is None else _io.to_jsonable(dataclasses.asdict(uncertainty)))
     return TuneResult(
