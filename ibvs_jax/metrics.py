@@ -202,6 +202,26 @@ def _masked_stats(x, mask):
     return mean, rms, jnp.where(mask.any(), mx, 0.0)
 
 
+def _masked_stats_fused(x, mask, flag):
+    """:func:`_masked_stats` of ``x`` plus the count of ``mask & flag``, as ONE
+    variadic reduction: XLA fuses an expensive producer of ``x`` (the
+    closest-point search) into every reduction that reads it, so four separate
+    reductions computed it four times (measured 2× slower for the whole
+    metrics step at B = 256). Same values as :func:`_masked_stats`."""
+    z = jnp.zeros((), x.dtype)
+    ninf = jnp.asarray(-jnp.inf, x.dtype)
+    ops = (jnp.where(mask, x, z), jnp.where(mask, x * x, z), jnp.where(mask, x, ninf), (mask & flag).astype(x.dtype))
+
+    def comb(a, b):
+        return (a[0] + b[0], a[1] + b[1], jnp.maximum(a[2], b[2]), a[3] + b[3])
+
+    s1, s2, mx, nf = jax.lax.reduce(ops, (z, z, ninf, z), comb, (x.ndim - 1,))
+    n = jnp.maximum(mask.sum(-1), 1)
+    mean, ms = s1 / n, s2 / n
+    rms = jnp.where(ms > 0, jnp.sqrt(jnp.where(ms > 0, ms, 1.0)), jnp.where(jnp.isnan(ms), ms, 0.0))
+    return mean, rms, jnp.where(mask.any(-1), mx, 0.0), nf
+
+
 def lap_mask(sc, roll, lap: int = 2) -> jax.Array:
     """Visual steps on lap ``lap`` (1-based), by the feed-rate profile's distance:
     ``(lap−1) L ≤ D(t) < lap L`` and ``t ≤ duration`` (L = ``sc.path.length``).
@@ -231,7 +251,7 @@ def _evaluate(sc, roll, window: int | None = 10) -> Metrics:
     # The contour is data: no gradient into the spline.
     cont, far = contour_distance(jax.lax.stop_gradient(sc.path), roll.f, roll.xi, window, return_far=True)
     t_mean, t_rms, t_max = _masked_stats(track, mask)
-    c_mean, c_rms, c_max = _masked_stats(cont, mask)
+    c_mean, c_rms, c_max, n_far = _masked_stats_fused(cont, mask, far)
     derr = jnp.abs(roll.z_hat - roll.z_true) / roll.z_true
     d_mean, _, d_max = _masked_stats(derr, mask)
     last = jnp.max(jnp.where(mask, jnp.arange(mask.shape[-1]), 0))
@@ -245,7 +265,7 @@ def _evaluate(sc, roll, window: int | None = 10) -> Metrics:
         n_dropped=roll.dropped.sum(), n_outliers=roll.outlier.sum(), n_out_of_view=roll.out_of_view.sum(),
         n_near_singular=roll.near_singular.sum(), n_saturated=roll.saturated.sum(),
         all_finite=jnp.all(roll.finite) & jnp.isfinite(c_rms) & jnp.isfinite(t_rms),
-        lap2_steps=n_lap, n_contour_far=jnp.sum(mask & far),
+        lap2_steps=n_lap, n_contour_far=n_far.astype(n_lap.dtype),
     )
 
 

@@ -1,12 +1,114 @@
 """Test configuration: float64 everywhere (checks against references need it).
 
 float32 behaviour is tested explicitly in subprocesses / with explicit dtypes.
+
+Helpers for the tests (``from conftest import require, count_compiles``):
+
+* :func:`require` imports an external *oracle* (roboticstoolbox, ruckig, ...):
+  a missing oracle skips the test on a developer's machine but FAILS it when
+  ``CI=true`` (``.ci/run`` sets it), so a reference check can never silently
+  stop running in CI.
+* :func:`count_compiles` counts XLA compilations through the public
+  ``jax.monitoring`` events (no private ``_cache_size()``).
 """
 
+from __future__ import annotations
+
+import contextlib
+import importlib
 import os
+import threading
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+
+
+# --------------------------------------------------------------------------- oracles
+
+
+def in_ci() -> bool:
+    """``CI=true`` (or ``1`` / ``yes``) in the environment."""
+    return os.environ.get("CI", "").strip().lower() in ("true", "1", "yes")
+
+
+def require(module: str):
+    """Import and return the oracle ``module``.
+
+    If it cannot be imported the calling test is skipped — unless ``CI=true``,
+    where it fails: in CI every reference must actually run. Works inside a test
+    and at module level (then the whole module is skipped / errors).
+    """
+    try:
+        return importlib.import_module(module)
+    except ImportError as exc:
+        msg = f"oracle {module!r} is not importable ({type(exc).__name__}: {exc})"
+        if in_ci():
+            pytest.fail(f"{msg}; CI=true: oracles must run, install the test extra (pip install -e '.[test]')",
+                        pytrace=False)
+        pytest.skip(f"{msg}; install the test extra to run this check", allow_module_level=True)
+
+
+# --------------------------------------------------------------------------- compilations
+
+#: Emitted by jax (``jax._src.dispatch.BACKEND_COMPILE_EVENT``, jax 0.4.31 .. 0.10) once per
+#: XLA executable built — around ``compile_or_get_cached``, so a persistent-cache hit
+#: counts too — with the kwarg ``fun_name`` (e.g. ``"jit(f)"``). Checked by experiment
+#: on jax 0.10.2: a first call of a new jit emits it once for the function (plus once per
+#: small eager op compiled on the way), a second call with the same shapes none.
+BACKEND_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
+
+
+class CompileLog:
+    """Compilations seen inside :func:`count_compiles`: ``names`` (``fun_name`` of each,
+    in order), ``count`` (all of them) and ``of(substring)`` (those whose name contains it)."""
+
+    def __init__(self):
+        self.names: list[str] = []
+        self._lock = threading.Lock()
+
+    def _add(self, name: str) -> None:
+        with self._lock:
+            self.names.append(name)
+
+    @property
+    def count(self) -> int:
+        return len(self.names)
+
+    def of(self, substring: str) -> int:
+        return sum(substring in n for n in self.names)
+
+    def __repr__(self) -> str:
+        return f"CompileLog(count={self.count}, names={self.names!r})"
+
+
+@contextlib.contextmanager
+def count_compiles():
+    """Context manager counting XLA compilations (public ``jax.monitoring`` API)::
+
+        with count_compiles() as log:
+            f(x)
+        assert log.of("jit(f)") == 0, log
+
+    Only compilations by *this* process while the block runs are counted; jit's
+    in-memory cache hits are not compilations and do not count.
+    """
+    log = CompileLog()
+    active = [True]
+
+    def listener(event, duration_secs, **kwargs):
+        if active[0] and event == BACKEND_COMPILE_EVENT:
+            log._add(str(kwargs.get("fun_name", "")))
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        yield log
+    finally:
+        active[0] = False
+        unregister = getattr(jax.monitoring, "unregister_event_duration_listener", None)
+        if unregister is not None:
+            with contextlib.suppress(Exception):
+                unregister(listener)

@@ -2,9 +2,19 @@
 
 References: central finite differences and ``jax.jacfwd`` of the projection,
 the textbook point interaction matrix (Hutchinson, Hager & Corke 1996) written
-out here in normalized coordinates, golden values from machinevision-toolbox
-``CentralCamera.visjac_p`` (and the live toolbox when it is installed), and
-binomial / Gaussian statistics for the noise model.
+out here in normalized coordinates, and binomial / Gaussian statistics for the
+noise model.
+
+machinevision-toolbox (``CentralCamera.visjac_p``) is not an oracle here: its
+package (2.4.1) pulls in ``opencv-python`` and ``opencv-contrib-python`` beside
+the ``opencv-python-headless`` this package depends on (two cv2 builds in one
+environment), so it is not in the test extra. The former "golden values" said to
+be printed by it were never produced by the toolbox and were removed, with the
+test that imported it only when installed. The interaction matrices are checked
+instead against central finite differences, float64: J_I of the planar tip by
+``test_interaction_matrix_equals_finite_differences_and_jacfwd`` and the 2×6
+point matrix L_s of a moving camera by
+``test_point_interaction_matrix_equals_fd_of_camera_motion``.
 """
 
 from __future__ import annotations
@@ -46,6 +56,7 @@ def test_interaction_matrix_equals_finite_differences_and_jacfwd(name):
     for p in PTS:
         p = jnp.asarray(p)
         J = cm.interaction_matrix(cam, cm.project(cam, p), cm.depth(cam, p))
+        assert J.dtype == jnp.float64 and J.shape == (2, 2)
         fd = np.stack(
             [(cm.project(cam, p + h * e) - cm.project(cam, p - h * e)) / (2 * h) for e in jnp.eye(2)], axis=-1
         )
@@ -57,21 +68,6 @@ def test_interaction_matrix_equals_finite_differences_and_jacfwd(name):
     np.testing.assert_allclose(Jb[2], cm.interaction_matrix(cam, cm.project(cam, PTS[2]), cm.depth(cam, PTS[2])))
 
 
-def test_point_interaction_matrix_golden_values():
-    # Golden values printed by machinevision-toolbox 2.4.1:
-    #   CentralCamera(f=0.016, rho=9.6e-6, imagesize=(640, 512)).visjac_p((400, 300), 1.0)
-    # (pp = (320, 256), so (ū, v̄) = (80, 44)); they match the textbook form by hand:
-    # ūv̄/μ = 3520/1666.67 = 2.112, μ + ū²/μ = 1670.5067, μ + v̄²/μ = 1667.8283.
-    golden = np.array(
-        [
-            [-1666.66666667, 0.0, 80.0, 2.112, -1670.50666667, 44.0],
-            [0.0, -1666.66666667, 44.0, 1667.82826667, -2.112, -80.0],
-        ]
-    )
-    L = cm.point_interaction_matrix(cm.DEFAULT_MU, jnp.array([80.0, 44.0]), 1.0)
-    np.testing.assert_allclose(L, golden, rtol=1e-10, atol=1e-8)
-
-
 @pytest.mark.parametrize(
     "f_bar, Z", [((80.0, 44.0), 1.0), ((-150.0, 200.0), 0.7), ((0.0, 0.0), 2.0), ((310.0, -250.0), 1.3)]
 )
@@ -79,17 +75,6 @@ def test_point_interaction_matrix_textbook_form(f_bar, Z):
     mu = cm.DEFAULT_MU
     L = cm.point_interaction_matrix(mu, jnp.asarray(f_bar), jnp.asarray(Z))
     np.testing.assert_allclose(L, textbook_L(mu, f_bar, Z), rtol=1e-12, atol=1e-10)
-
-
-def test_point_interaction_matrix_matches_mvtb():
-    mvtb = pytest.importorskip("machinevisiontoolbox")
-    cam = CAMS["tilted15"]
-    rho = 9.6e-6
-    mc = mvtb.CentralCamera(f=float(cam.mu) * rho, rho=rho, pp=(float(cam.u0), float(cam.v0)), imagesize=(640, 512))
-    for f, Z in [((400.0, 300.0), 1.0), ((20.0, 480.0), 0.8), ((600.0, 10.0), 1.6)]:
-        ref = mc.visjac_p(f, Z)  # pixel units, (v, ω) of the camera in its own frame: same convention
-        L = cm.point_interaction_matrix(cam.mu, centred(cam, jnp.asarray(f)), jnp.asarray(Z))
-        np.testing.assert_allclose(L, ref, rtol=1e-10, atol=1e-8)
 
 
 @pytest.mark.parametrize("name", list(CAMS))

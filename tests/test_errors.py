@@ -21,7 +21,7 @@ import pytest
 
 import ibvs_jax as ij
 from ibvs_jax import checks, cli, contour, feedrate, ph_spline, sim
-from ibvs_jax import tune as tune_mod
+from ibvs_jax import tuning as tune_mod
 from ibvs_jax._pytree import as_float
 
 NAN, INF = math.nan, math.inf
@@ -318,8 +318,9 @@ def test_key_checks(cid, call, exc, match):
 
 
 def test_key_checks_accept_valid():
-    assert checks.check_key(jax.random.key(0)) is not None
-    assert checks.check_key(jax.random.PRNGKey(0)) is not None
+    # A valid key is handed back unchanged (the very object: no copy, no conversion).
+    for key in (jax.random.key(0), jax.random.PRNGKey(0), jax.random.split(jax.random.key(1), 3)[2]):
+        assert checks.check_key(key) is key
     assert checks.check_keys(ij.seed_keys(0, 5)) == 5
     assert checks.check_keys(jax.random.split(jax.random.PRNGKey(0), 4)) == 4
 

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from ibvs_jax import feedrate
 from ibvs_jax import interpolator as ip
 from ibvs_jax._pytree import pytree_dataclass
 from ibvs_jax.ph_spline import fit_closed
@@ -109,7 +110,6 @@ def test_fluctuation_ordering_smooth_feed(ellipse):
 
 
 def test_fluctuation_ordering_trapezoid(ellipse):
-    feedrate = pytest.importorskip("ibvs_jax.feedrate")
     _, sp = ellipse
     prof = feedrate.trapezoid(2 * float(sp.length), 60.0, 100.0)  # two laps, rest to rest
     n = int(np.ceil(float(prof.duration) / DT)) + 5

@@ -2,8 +2,9 @@
 
 import pathlib
 import re
+import sys
 
-import pytest
+from conftest import require
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -32,7 +33,7 @@ def test_readme_images_exist():
 
 
 def test_every_dependency_has_a_lower_bound():
-    tomllib = pytest.importorskip("tomllib")
+    tomllib = require("tomllib" if sys.version_info >= (3, 11) else "tomli")  # tomli: the test extra on 3.10
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     deps = list(project["dependencies"])
     for extra in project["optional-dependencies"].values():

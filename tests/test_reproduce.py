@@ -67,6 +67,54 @@ def test_verdict_rules():
     assert cv({"a": "tie", "b": "worse"}) == "does not hold"
 
 
+def _verdict_from_numbers(d: dict) -> str:
+    """The report's rule, restated independently of ``R.verdict``: a paired a − b is
+    'better' when its whole 95 % CI is below 0, 'worse' when above, else 'tie'."""
+    if d.get("diff") is None:
+        return "n/a"
+    ci = math.nan if d.get("ci95") is None else float(d["ci95"])
+    if d["diff"] + ci < 0:
+        return "better"
+    if d["diff"] - ci > 0:
+        return "worse"
+    return "tie"
+
+
+def _claim_from_verdicts(vs) -> str:
+    """Restated independently of ``R.claim_verdict``: holds = better everywhere; partly =
+    better somewhere, never worse; mixed = better somewhere, worse elsewhere."""
+    vs = list(vs)
+    if vs and all(v == "better" for v in vs):
+        return "holds"
+    if "better" in vs:
+        return "mixed" if "worse" in vs else "partly"
+    return "does not hold"
+
+
+def _check_claim_verdicts(claims: list) -> None:
+    """Each claim's per-category verdicts and overall verdict are the ones its own
+    numbers imply (recomputed here from the paired differences it carries)."""
+    assert claims
+    for c in claims:
+        if c["id"] == "smc_better_at_corners":
+            # one verdict per corner and per corner peak, in that order; without corners the pooled one
+            per = [_verdict_from_numbers(pc[k]) for pc in c["per_corner"] for k in ("a_minus_b", "peak_a_minus_b")]
+            assert list(c["per_category"].values()) == per, c
+            pooled = _verdict_from_numbers(c["numbers"]["contour_corner"])
+            expected = _claim_from_verdicts(per) if per else {"better": "holds", "n/a": "n/a"}.get(pooled,
+                                                                                                  "does not hold")
+        else:
+            assert set(c["numbers"]) == set(R.CATEGORIES), c["id"]
+            per = {k: _verdict_from_numbers(c["numbers"][k]) for k in R.CATEGORIES}
+            assert c["per_category"] == per, (c["id"], c["per_category"], per)
+            expected = _claim_from_verdicts(per.values())
+        assert c["verdict"] == expected, (c["id"], c["verdict"], expected)
+    by_id = {c["id"]: c for c in claims}
+    if "observer_beats_fixed" in by_id and "observer_beats_fixed_noise_free" in by_id:
+        assert (by_id["observer_beats_fixed"]["noise_free_per_category"]
+                == by_id["observer_beats_fixed_noise_free"]["per_category"])
+
+
 def test_claims_from_constructed_results():
     better = {"diff": -0.05, "ci95": 0.01, "rel_pct": -10.0, "rel_ci95_pct": 2.0, "p": 1e-6, "frac_a_lower": 0.9}
     worse = {"diff": 0.05, "ci95": 0.01, "rel_pct": 5.0, "rel_ci95_pct": 1.0, "p": 1e-6, "frac_a_lower": 0.1}
@@ -88,6 +136,18 @@ def test_claims_from_constructed_results():
     assert c["observer_beats_fixed"]["mean_improvement_pct"]["tracking"] == pytest.approx(2.5)
     assert c["observer_beats_fixed"]["mainly_tracking"] is False
     assert "smc_beats_pi_fair" not in c  # no tuning study, no fair verdict
+    _check_claim_verdicts(list(c.values()))
+    # per corner: corner 1 better, its error peak a tie -> "partly"; corner 2 worse too -> "mixed"
+    tie = dict(better, diff=-0.005)
+    pc = [{"corner": 1, "radius_px": 23.0, "a_minus_b": better, "peak_a_minus_b": tie}]
+    studies["pi_vs_smc"]["corners"]["per_corner_smc_minus_pi"] = pc
+    c = {x["id"]: x for x in R.claims(studies)}
+    assert c["smc_better_at_corners"]["verdict"] == "partly"
+    _check_claim_verdicts(list(c.values()))
+    pc.append({"corner": 2, "radius_px": 11.0, "a_minus_b": worse, "peak_a_minus_b": better})
+    c = {x["id"]: x for x in R.claims(studies)}
+    assert c["smc_better_at_corners"]["verdict"] == "mixed"
+    _check_claim_verdicts(list(c.values()))
 
 
 # --------------------------------------------------------------------------- corner mask
@@ -199,8 +259,7 @@ def test_quick_run_writes_report_results_and_figures(tmp_path):
     ids = {c["id"]: c for c in doc["claims"]}
     assert {"smc_beats_pi", "smc_better_at_corners", "smc_beats_pi_fair", "smc_beats_pi_fair_multistart",
             "observer_beats_fixed", "observer_beats_fixed_equal_gain", "observer_beats_fixed_noise_free"} <= set(ids)
-    for c in doc["claims"]:
-        assert c["verdict"] in {"holds", "partly", "mixed", "does not hold", "does not hold (reversed)"}, c
+    _check_claim_verdicts(doc["claims"])  # every verdict is the one its numbers imply
     expected = {"fig6", "fig7", "fig8", "along_path", "fig9", "fig10", "fig11", "depth", "fig12", "gif", "rates",
                 "rates_grid", "robustness", "tuning_loss", "tuned_vs_hand", "along_path_tuned"}
     assert expected <= set(doc["figures"])

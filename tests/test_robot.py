@@ -12,6 +12,8 @@ import pytest
 
 from ibvs_jax import robot as R
 
+from conftest import require
+
 DT = 1e-3
 RNG = np.random.default_rng(20240611)
 HOME_X = np.array([0.35, 0.0])  # default camera target, m
@@ -32,7 +34,7 @@ def _random_robot(rng):
 
 
 def _rtb_robot(p):
-    rtb = pytest.importorskip("roboticstoolbox")
+    rtb = require("roboticstoolbox")  # skips locally if missing, fails under CI=true
     a = {k: np.asarray(getattr(p, k), dtype=np.float64) for k in ("l", "m", "lc", "I", "Jm", "G", "B", "Tc")}
     links = [
         rtb.RevoluteDH(a=a["l"][i], m=a["m"][i], r=[a["lc"][i] - a["l"][i], 0, 0], I=[0, 0, a["I"][i], 0, 0, 0],

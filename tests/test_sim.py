@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import ibvs_jax as ij
+from conftest import count_compiles
 from ibvs_jax import batch, metrics, sim
 
 
@@ -161,10 +162,14 @@ def test_no_retrace_on_second_call():
     sc = _short()
     key = jax.random.key(0)
     jax.block_until_ready(ij.simulate(sc, key))
-    n = sim._simulate_jit._cache_size()
     sc2 = sc.replace(smc=ij.make_smc_gains(k=3.0), fixed_depth=sc.fixed_depth * 1.1)
-    jax.block_until_ready(ij.simulate(sc2, jax.random.key(1)))
-    assert sim._simulate_jit._cache_size() == n
+    with count_compiles() as log:
+        jax.block_until_ready(ij.simulate(sc2, jax.random.key(1)))
+    assert log.of("jit(_simulate)") == 0, log
+    # The counter has teeth: a static change (horizon) does compile.
+    with count_compiles() as log:
+        jax.block_until_ready(ij.simulate(_short(n_steps=81), key))
+    assert log.of("jit(_simulate)") == 1, log
 
 
 def test_default_integrator_within_one_percent_of_rk4_at_tenth_step():

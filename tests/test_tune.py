@@ -1,8 +1,8 @@
-"""Gradient-based gain tuning (issue 5): ``ibvs_jax.tune``.
+"""Gradient-based gain tuning (issue 5): ``ibvs_jax.tuning`` (``ij.tune``).
 
 One short scenario for everything (240 px/s, one lap, fixed depth: ~6 s of
 closed loop), so the objective is compiled once for the whole module —
-``tune.cached_objective`` is keyed on the scenario with its tuned gains
+``tuning.cached_objective`` is keyed on the scenario with its tuned gains
 normalised, so runs from different starting gains and the in-process CLI run
 share the compilation. "Poor" gains are the default SMC gains divided by 10
 (14.7 px lap RMS contour error here, against 1.8 px for the defaults).
@@ -24,7 +24,9 @@ import pytest
 
 import ibvs_jax as ij
 from ibvs_jax import cli
-from ibvs_jax import tune as T
+from ibvs_jax import tuning as T
+
+from conftest import count_compiles
 
 SEEDS = 4  # training = validation = test set size everywhere: one compiled shape
 LR = 0.1
@@ -84,10 +86,65 @@ def test_tuned_gains_positive_finite_and_in_the_scenario(poor, tuned):
     assert jax.tree_util.tree_structure(tuned.scenario) == jax.tree_util.tree_structure(poor)
 
 
-def test_best_by_validation_is_returned(tuned):
-    h = tuned.history
+def _adam_then_reverse(k, scale=-5.0):
+    """Adam(LR) for k steps, then 5× its step backwards: validation improves up to
+    step k and gets worse after it, so the best gains are in the middle of the run."""
+    inner = optax.adam(LR)
+
+    def init(params):
+        return inner.init(params), jnp.zeros([], jnp.int32)
+
+    def update(g, state, params=None):
+        s, n = state
+        u, s = inner.update(g, s, params)
+        f = jnp.where(n < k, 1.0, scale)
+        return jax.tree_util.tree_map(lambda x: f * x, u), (s, n + 1)
+
+    return optax.GradientTransformation(init, update)
+
+
+def _assert_best_by_validation_returned(start, res, seed):
+    """best_step is the argmin of the validation history, and the returned scenario's
+    gains re-evaluated on the validation seeds score exactly that best validation loss."""
+    h = res.history
     i = int(np.argmin(h["val_loss"]))
-    assert tuned.best_step == h["val_step"][i]
+    assert res.best_step == h["val_step"][i]
+    names = tuple(res.gains_after)
+    _, ev = T.cached_objective(start, names)  # the compiled objective tune used
+    val_keys, u_val = T.heldout_seeds(seed, SEEDS)["val"]
+    theta = {n: jnp.log(T.get_path(res.scenario, n)) for n in names}
+    for n in names:
+        np.testing.assert_array_equal(res.gains_after[n], np.asarray(T.get_path(res.scenario, n)))
+    v = float(ev(theta, val_keys, u_val)[0])
+    # measured: equal to the last bit; the other validations differ by >= 5 %
+    np.testing.assert_allclose(v, h["val_loss"][i], rtol=1e-6)
+    others = np.delete(np.asarray(h["val_loss"]), i)
+    assert np.min(np.abs(others / v - 1)) > 1e-3, (v, h["val_loss"])  # the check above tells the steps apart
+
+
+def test_best_by_validation_is_returned(poor, tuned):
+    _assert_best_by_validation_returned(poor, tuned, seed=0)
+
+
+def test_best_by_validation_in_mid_run_is_returned(poor):
+    # The best validation is at step 3 of 6: returning the last (or any other) gains fails.
+    res = _run(poor, steps=6, val_every=1, optimizer=_adam_then_reverse(3))
+    v = np.asarray(res.history["val_loss"])
+    assert res.best_step == 3 and v[-1] > v[3] * 1.2, v  # measured: 12.1 px at step 3, 21.2 px at step 6
+    _assert_best_by_validation_returned(poor, res, seed=1)
+
+
+def test_other_starting_gains_share_the_compiled_objective(poor):
+    # cached_objective is keyed on the scenario with its tuned gains normalised:
+    # a run from other starting gains must compile nothing (counted through
+    # jax.monitoring, see conftest.count_compiles).
+    _run(poor, steps=1, val_every=1)  # the objective for this scenario, compiled (or already in the cache)
+    with count_compiles() as log:
+        res = _run(_div_smc(poor, 2.0), steps=1, val_every=1)
+        jax.jit(lambda x: x + 1.0)(1.0)  # positive control: a fresh jit is seen
+    assert log.of("jit(<lambda>)") == 1, log
+    assert log.of("one_seed") == 0, log  # the objective's programs are jit(one_seed)
+    assert res.steps_done == 1
 
 
 def test_heldout_metrics_match_independent_monte_carlo(poor, tuned):
