@@ -202,23 +202,52 @@ def _masked_stats(x, mask):
     return mean, rms, jnp.where(mask.any(), mx, 0.0)
 
 
-def _masked_stats_fused(x, mask, flag):
-    """:func:`_masked_stats` of ``x`` plus the count of ``mask & flag``, as ONE
-    variadic reduction: XLA fuses an expensive producer of ``x`` (the
-    closest-point search) into every reduction that reads it, so four separate
-    reductions computed it four times (measured 2× slower for the whole
-    metrics step at B = 256). Same values as :func:`_masked_stats`."""
+def _reduce3(x, mask):
+    """(Σ mask·x, Σ mask·x², max over mask of x) as ONE variadic reduction."""
     z = jnp.zeros((), x.dtype)
     ninf = jnp.asarray(-jnp.inf, x.dtype)
-    ops = (jnp.where(mask, x, z), jnp.where(mask, x * x, z), jnp.where(mask, x, ninf), (mask & flag).astype(x.dtype))
+    ops = (jnp.where(mask, x, z), jnp.where(mask, x * x, z), jnp.where(mask, x, ninf))
 
     def comb(a, b):
-        return (a[0] + b[0], a[1] + b[1], jnp.maximum(a[2], b[2]), a[3] + b[3])
+        return (a[0] + b[0], a[1] + b[1], jnp.maximum(a[2], b[2]))
 
-    s1, s2, mx, nf = jax.lax.reduce(ops, (z, z, ninf, z), comb, (x.ndim - 1,))
+    return jax.lax.reduce(ops, (z, z, ninf), comb, (x.ndim - 1,))
+
+
+@jax.custom_jvp
+def _sums3(x, mask):
+    return _reduce3(x, mask)
+
+
+@_sums3.defjvp
+def _sums3_jvp(primals, tangents):
+    # lax.reduce with several operands has no JVP rule: differentiate by hand
+    # (linear in dx, so reverse mode transposes it). The max's derivative is
+    # dx at the first maximiser, as for jnp.max.
+    x, mask = primals
+    dx, _ = tangents
+    s1, s2, mx = _reduce3(x, mask)
+    dx = jnp.where(mask, dx, 0.0)
+    hit = mask & (x == mx[..., None])
+    first = hit & (jnp.cumsum(hit, axis=-1) == 1)
+    ds1 = jnp.sum(dx, -1)
+    ds2 = jnp.sum(2.0 * x * dx, -1)
+    dmx = jnp.sum(jnp.where(first, dx, 0.0), -1)
+    return (s1, s2, mx), (ds1, ds2, dmx)
+
+
+def _masked_stats_fused(x, mask, flag):
+    """:func:`_masked_stats` of ``x`` plus the count of ``mask & flag``, the
+    three statistics from ONE variadic reduction: XLA fuses an expensive
+    producer of ``x`` (the closest-point search) into every reduction that
+    reads it, so separate mean/RMS/max reductions computed it three times
+    (measured 2× slower for the whole metrics step at B = 256). Same values
+    as :func:`_masked_stats`; differentiable (custom JVP)."""
+    s1, s2, mx = _sums3(x, mask)
     n = jnp.maximum(mask.sum(-1), 1)
     mean, ms = s1 / n, s2 / n
     rms = jnp.where(ms > 0, jnp.sqrt(jnp.where(ms > 0, ms, 1.0)), jnp.where(jnp.isnan(ms), ms, 0.0))
+    nf = jnp.sum(mask & flag, -1)
     return mean, rms, jnp.where(mask.any(-1), mx, 0.0), nf
 
 

@@ -766,8 +766,17 @@ def joint_hold(p: RobotParams, state: JointState, tau_prev: jax.Array, qd_cmd: j
 
     Args / returns: as :func:`joint_hold_reference` (state fields (2,)).
     """
-    dtype = state.q.dtype
-    res = joint_resolution(p).astype(jnp.result_type(state.q, p.G))
+    return _joint_hold_new(p, state, tau_prev, qd_cmd, dt, n, quantize_encoders)
+
+
+def joint_hold_flat(p: RobotParams, flat: tuple, c1: jax.Array, c2: jax.Array, dt: float, n: int,
+                    quantize_encoders: bool = True) -> tuple:
+    """:func:`joint_hold` on a flat tuple of per-joint scalars (what the lean
+    closed loop carries): ``flat = (q1, q2, q̇1, q̇2, q_m,prev 1, 2, q̇_est 1, 2,
+    e_int 1, 2, τ_prev 1, 2)`` and the held command ``(c1, c2)``; returns those
+    12 updated, then ``(Στ1, Στ2, peak1, peak2, dtau, n_saturated)``."""
+    dtype = flat[0].dtype
+    res = joint_resolution(p).astype(jnp.result_type(flat[0], p.G))
     alpha = dt / (p.vel_filter_tau + dt)
     kp, ki, tmax = p.Kp, p.Ki, p.tau_max
     has_i = ki > 0
@@ -783,7 +792,6 @@ def joint_hold(p: RobotParams, state: JointState, tau_prev: jax.Array, qd_cmd: j
     fc = G * p.Tc
     eps = p.coulomb_eps
     tsat = tmax * (1.0 - 1e-6)
-    c1, c2 = qd_cmd[0], qd_cmd[1]
 
     def enc(q, r):
         if not quantize_encoders:
@@ -820,11 +828,16 @@ def joint_hold(p: RobotParams, state: JointState, tau_prev: jax.Array, qd_cmd: j
                 dtau + (jnp.abs(t1 - tp1) + jnp.abs(t2 - tp2)), nsat + sat), None
 
     z = jnp.zeros((), dtype)
+    c, _ = lax.scan(body, tuple(flat) + (z, z, z, z, z, z), None, length=n)
+    return c
+
+
+def _joint_hold_new(p, state, tau_prev, qd_cmd, dt, n, quantize_encoders):
     s = state
-    init = (s.q[0], s.q[1], s.qd[0], s.qd[1], s.q_meas_prev[0], s.q_meas_prev[1], s.qd_est[0], s.qd_est[1],
-            s.e_int[0], s.e_int[1], tau_prev[0], tau_prev[1], z, z, z, z, z, z)
-    c, _ = lax.scan(body, init, None, length=n)
-    q1, q2, qd1, qd2, qp1, qp2, qe1, qe2, ei1, ei2, tp1, tp2, ts1, ts2, pk1, pk2, dtau, nsat = c
+    flat = (s.q[0], s.q[1], s.qd[0], s.qd[1], s.q_meas_prev[0], s.q_meas_prev[1], s.qd_est[0], s.qd_est[1],
+            s.e_int[0], s.e_int[1], tau_prev[0], tau_prev[1])
+    out = joint_hold_flat(p, flat, qd_cmd[0], qd_cmd[1], dt, n, quantize_encoders)
+    q1, q2, qd1, qd2, qp1, qp2, qe1, qe2, ei1, ei2, tp1, tp2, ts1, ts2, pk1, pk2, dtau, nsat = out
     st = jnp.stack
     new = JointState(q=st([q1, q2]), qd=st([qd1, qd2]), q_meas_prev=st([qp1, qp2]), qd_est=st([qe1, qe2]),
                      e_int=st([ei1, ei2]))

@@ -27,6 +27,7 @@ from . import camera as _camera
 from . import contour as _contour
 from . import controllers as _ctrl
 from . import feedrate as _feedrate
+from . import _lean
 from . import interpolator as _interp
 from . import observer as _observer
 from . import ph_spline as _ph
@@ -63,6 +64,9 @@ CHECKPOINT_INNER = False
 #: Use :func:`robot.joint_hold` (fused) for the default integrator; False runs
 #: :func:`robot.joint_hold_reference` (for benchmarks and the equality test).
 FUSED_JOINT_LOOP = True
+#: Run the visual step of :mod:`ibvs_jax._lean` (per-component scalars) instead
+#: of the readable composition of the component functions below (the reference).
+LEAN_STEP = True
 
 
 @pytree_dataclass
@@ -661,9 +665,16 @@ def _simulate(sc: Scenario, key: jax.Array) -> Rollout:
         return new, _pack(out, dtype)
 
     xs = (cmd.f_star, cmd.f_star_dot, f_ref_all, draws)
-    if CHECKPOINT_OUTER:
-        outer = jax.checkpoint(outer)
-    _, packed = jax.lax.scan(outer, carry0, xs)
+    if LEAN_STEP and sc.integrator == "euler" and sc.joint_substeps == 1 and FUSED_JOINT_LOOP:
+        # The same step on per-component scalars (ibvs_jax._lean; equal to round-off).
+        step = _lean.make_step(sc, cam_m, rob_m, n_sub, d, measured_obs)
+        if CHECKPOINT_OUTER:
+            step = jax.checkpoint(step)
+        _, packed = jax.lax.scan(step, _lean.flatten_carry(carry0, d, measured_obs), xs)
+    else:
+        if CHECKPOINT_OUTER:
+            outer = jax.checkpoint(outer)
+        _, packed = jax.lax.scan(outer, carry0, xs)
     sig = _unpack(packed, _SIGNAL_SIZES)
     return Rollout(
         t=jnp.arange(T, dtype=dtype) * sc.Tv, f_star=cmd.f_star, f_star_dot=cmd.f_star_dot, f_ref=f_ref_all,

@@ -56,3 +56,34 @@ def test_closed_loop_metrics_equal_with_the_fused_hold(monkeypatch):
         np.testing.assert_allclose(np.asarray(getattr(m_fused, name)), np.asarray(getattr(m_ref, name)),
                                    rtol=1e-10, err_msg=name)
     assert np.array_equal(np.asarray(m_fused.n_saturated), np.asarray(m_ref.n_saturated))
+
+
+LEAN_CASES = {
+    "smc_tanh-observer": dict(),
+    "pi-fixed": dict(controller="pi", depth_mode="fixed"),
+    "p-true": dict(controller="p", depth_mode="true"),
+    "smc_sign-fixed": dict(controller="smc_sign", depth_mode="fixed"),
+    "measured-delay2": dict(observer_input="measured", noise=ij.make_noise(sigma_px=0.5, delay_steps=2)),
+    "measured-delay0": dict(observer_input="measured", noise=ij.make_noise(sigma_px=0.5, delay_steps=0)),
+    "faults": dict(noise=ij.make_noise(sigma_px=0.5, drop_prob=0.1, outlier_prob=0.05, outlier_px=20.0),
+                   calib=sim.make_calibration(mu_scale=1.05, cam_rot=(0.01, -0.02, 0.005), l_scale=(1.01, 0.99)),
+                   e_int_limit=0.5, observer_substeps=2),
+}
+
+
+@pytest.mark.parametrize("case", list(LEAN_CASES))
+def test_lean_visual_step_equals_the_readable_step(case, monkeypatch):
+    """sim.LEAN_STEP (ibvs_jax._lean) vs the composition of the component
+    functions: every Rollout field, float64, quantisation off, to 1e-10."""
+    sc = ij.make_scenario(feed_rate=240.0, laps=1, n_steps=90, quantize_encoders=False, **LEAN_CASES[case])
+    key = jax.random.key(4)
+    monkeypatch.setattr(sim, "LEAN_STEP", True)
+    lean = jax.jit(sim._simulate)(sc, key)
+    monkeypatch.setattr(sim, "LEAN_STEP", False)
+    ref = jax.jit(sim._simulate)(sc, key)
+    for name in sim.Rollout._fields:
+        a, b = np.asarray(getattr(lean, name)), np.asarray(getattr(ref, name))
+        if a.dtype.kind in "biu":
+            np.testing.assert_array_equal(a, b, err_msg=name)
+        else:
+            np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12, err_msg=name)

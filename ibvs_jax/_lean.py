@@ -1,0 +1,196 @@
+"""The visual step of the closed loop, written for XLA:CPU (issue 12).
+
+Same model, same equations and the same order of operations as the readable
+step in :func:`ibvs_jax.sim._simulate` (which composes ``camera.project``,
+``camera.measure``, ``controllers.visual_control``,
+``controllers.feature_to_tip_velocity``, ``robot.jacobian``,
+``controllers.dls_solve``, ``observer.observer_step`` and
+``robot.joint_hold``), but on per-component scalars carried as one flat
+tuple. Under ``vmap`` every carried quantity is then one contiguous (B,)
+vector and the step has no length-2/3 reductions, stacks, slices or
+concatenates inside the loop — the ops XLA:CPU cannot fuse or vectorise
+(each became its own kernel, often with a layout copy). The one stack left
+packs the per-step outputs into a single vector (one store per step).
+
+Equality with the readable step: ``tests/test_fused.py`` (float64, encoder
+quantisation off: every Rollout field to 1e-10 relative, for every
+controller, depth mode, observer input and delays 0–2).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from . import controllers as _ctrl
+from . import observer as _observer
+from . import robot as _robot
+from ._trig import sincos
+
+#: Order of the 12 joint scalars in the flat carry (robot.joint_hold_flat's order).
+JOINT = ("q1", "q2", "qd1", "qd2", "qp1", "qp2", "qe1", "qe2", "ei1", "ei2", "tp1", "tp2")
+
+
+def flatten_carry(c, d: int, measured_obs: bool) -> tuple:
+    """The readable loop's carry (``sim._Carry``) as the flat scalar tuple."""
+    js = c.joint
+    flat = [js.q[0], js.q[1], js.qd[0], js.qd[1], js.q_meas_prev[0], js.q_meas_prev[1], js.qd_est[0], js.qd_est[1],
+            js.e_int[0], js.e_int[1], c.tau_prev[0], c.tau_prev[1],
+            c.e_int[0], c.e_int[1], c.x_hat[0], c.x_hat[1], c.x_hat[2], c.f_last[0], c.f_last[1]]
+    for i in range(max(d, 1)):
+        flat += [c.meas_buf[i, 0], c.meas_buf[i, 1]]
+    if measured_obs:
+        for i in range(d):
+            flat += [c.vc_buf[i, 0], c.vc_buf[i, 1], c.vc_buf[i, 2]]
+    return tuple(flat)
+
+
+def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool):
+    """``step(flat, xs) -> (flat, packed outputs)`` for ``lax.scan``; ``xs`` =
+    ``(f_star, f_star_dot, f_ref, draws)`` of one visual step, as in the
+    readable loop. Packed outputs follow ``sim._SIGNAL_SIZES``."""
+    dtype = sc.fixed_depth.dtype
+    cam, rob, noise = sc.camera, sc.robot, sc.noise
+    Tv = sc.Tv
+    # True camera: world → camera, R_cw = R_wcᵀ; model camera likewise.
+    R, t = cam.R_wc, cam.t_wc
+    Rm, tm = cam_m.R_wc, cam_m.t_wc
+    mu, u0, v0 = cam.mu, cam.u0, cam.v0
+    mu_m, u0m, v0m = cam_m.mu, cam_m.u0, cam_m.v0
+    l1, l2 = rob.l[0], rob.l[1]
+    lm1, lm2 = rob_m.l[0], rob_m.l[1]
+    res = _robot.joint_resolution(rob).astype(jnp.result_type(sc.fixed_depth, rob.G))
+    lim = sc.e_int_limit
+    og = sc.observer
+    kind = sc.controller
+    n_meas = max(d, 1)
+
+    def enc(q, r):
+        if not sc.quantize_encoders:
+            return q
+        x = q / r
+        return r * (x + jax.lax.stop_gradient(jnp.floor(x + 0.5) - x))
+
+    def control(e, ei, fsd, j):
+        if kind == "p":
+            v = -sc.p_gain * e
+            return v + fsd if sc.p_feedforward else v
+        if kind == "pi":
+            return fsd - sc.pi.Kp[j] * e - sc.pi.Ki[j] * ei
+        S = e + sc.smc.k * ei  # eq. 17
+        if kind == "smc_sign":
+            return fsd - sc.smc.k * e - sc.smc.Ks[j] * jnp.sign(S)  # eq. 25
+        return fsd - sc.smc.k * e - sc.smc.Ks[j] * jnp.tanh(sc.smc.Kb[j] * S)  # eq. 27
+
+    def step(c, xs):
+        f_star, f_star_dot, f_ref, draw = xs
+        joint = c[:12]
+        q1, q2, qd1, qd2 = joint[0], joint[1], joint[2], joint[3]
+        qe1, qe2 = joint[6], joint[7]
+        vi1, vi2, xh1, xh2, xh3, fl1, fl2 = c[12:19]
+        buf = c[19:19 + 2 * n_meas]
+        vcb = c[19 + 2 * n_meas:]
+        # Encoders and true tip (SPEC §2.7, §2.4).
+        qm1, qm2 = enc(q1, res[0]), enc(q2, res[1])
+        s1, c1 = sincos(q1)
+        s12, c12 = sincos(q1 + q2)
+        px, py = l1 * c1 + l2 * c12, l1 * s1 + l2 * s12
+        dx, dy, dz = px - t[0], py - t[1], 0.0 - t[2]
+        X = dx * R[0, 0] + dy * R[1, 0] + dz * R[2, 0]
+        Y = dx * R[0, 1] + dy * R[1, 1] + dz * R[2, 1]
+        Z = dx * R[0, 2] + dy * R[1, 2] + dz * R[2, 2]
+        iz = 1.0 / Z
+        fu, fv = mu * X * iz + u0, mu * Y * iz + v0
+        # Measurement (camera.measure): noise, outlier, drop / out of view → hold the last one.
+        outlier = draw.outlier_u < noise.outlier_prob
+        mu_, mv_ = fu + noise.sigma_px * draw.gauss[0], fv + noise.sigma_px * draw.gauss[1]
+        mu_ = jnp.where(outlier, mu_ + noise.outlier_px * draw.outlier_dir[0], mu_)
+        mv_ = jnp.where(outlier, mv_ + noise.outlier_px * draw.outlier_dir[1], mv_)
+        visible = (fu >= 0.0) & (fu <= cam.width - 1) & (fv >= 0.0) & (fv <= cam.height - 1)
+        dropped = draw.drop_u < noise.drop_prob
+        hold = dropped | ~visible
+        mu_, mv_ = jnp.where(hold, fl1, mu_), jnp.where(hold, fl2, mv_)
+        if d > 0:
+            uu, uv = buf[0], buf[1]
+            buf = tuple(buf[2:]) + (mu_, mv_)
+        else:
+            uu, uv = mu_, mv_
+        # Visual controller (eq. 17–27).
+        e1, e2 = uu - f_ref[0], uv - f_ref[1]
+        vi1 = jnp.clip(vi1 + e1 * Tv, -lim, lim)
+        vi2 = jnp.clip(vi2 + e2 * Tv, -lim, lim)
+        vc1, vc2 = control(e1, vi1, f_star_dot[0], 0), control(e2, vi2, f_star_dot[1], 1)
+        if sc.depth_mode == "observer":
+            ok = xh3 > _observer.INV_DEPTH_MIN
+            z_hat = jnp.where(ok, 1.0 / jnp.where(ok, xh3, 1.0), 1.0 / _observer.INV_DEPTH_MIN)
+        elif sc.depth_mode == "true":
+            z_hat = Z
+        else:
+            z_hat = sc.fixed_depth
+        # ṙ = J_I⁻¹ v_c (eq. 28), J_I = L(ū, v̄, Ẑ) R_cw[:, :2] on the model camera.
+        ub, vb = uu - u0m, uv - v0m
+        izh = 1.0 / z_hat
+        L00, L02, L12 = mu_m * izh, -ub * izh, -vb * izh
+        a11 = L00 * Rm[0, 0] + L02 * Rm[0, 2]
+        a12 = L00 * Rm[1, 0] + L02 * Rm[1, 2]
+        a21 = L00 * Rm[0, 1] + L12 * Rm[0, 2]
+        a22 = L00 * Rm[1, 1] + L12 * Rm[1, 2]
+        det = a11 * a22 - a12 * a21
+        rx, ry = (a22 * vc1 - a12 * vc2) / det, (a11 * vc2 - a21 * vc1) / det
+        # q̇_cmd = J_R(q_m)⁻¹ ṙ by damped least squares (controllers.dls_solve).
+        sm1, cm1 = sincos(qm1)
+        sm12, cm12 = sincos(qm1 + qm2)
+        ja, jb = -lm1 * sm1 - lm2 * sm12, -lm2 * sm12
+        jc, jd = lm1 * cm1 + lm2 * cm12, lm2 * cm12
+        w = jnp.abs(ja * jd - jb * jc)
+        lam2 = (sc.dls_lambda * jnp.clip(1.0 - w / sc.dls_w0, 0.0, 1.0)) ** 2
+        A11, A12, A22 = ja * ja + jb * jb + lam2, ja * jc + jb * jd, jc * jc + jd * jd + lam2
+        dA = A11 * A22 - A12 * A12
+        y1, y2 = (A22 * rx - A12 * ry) / dA, (A11 * ry - A12 * rx) / dA
+        qc1, qc2 = ja * y1 + jc * y2, jb * y1 + jd * y2
+        near_sing = w < sc.dls_w0
+        # Model tip velocity from the encoders, J q̇_est; the observer (eq. 13–15).
+        pd1, pd2 = ja * qe1 + jb * qe2, jc * qe1 + jd * qe2
+        if sc.depth_mode == "observer":
+            Vx = -(pd1 * Rm[0, 0] + pd2 * Rm[1, 0])
+            Vy = -(pd1 * Rm[0, 1] + pd2 * Rm[1, 1])
+            Vz = -(pd1 * Rm[0, 2] + pd2 * Rm[1, 2])
+            if measured_obs:
+                ox, oy, oz = vcb[0], vcb[1], vcb[2]
+                vcb = tuple(vcb[3:]) + (Vx, Vy, Vz)
+            else:
+                ox, oy, oz = Vx, Vy, Vz
+            if sc.observer_input == "command":
+                yy1, yy2 = f_star[0] - u0m, f_star[1] - v0m
+            else:
+                yy1, yy2 = uu - u0m, uv - v0m
+            h = jnp.asarray(Tv, dtype) / sc.observer_substeps
+            k1, k2, k3 = og.k1, og.k2, og.k3
+            for _ in range(sc.observer_substeps):
+                oe1, oe2 = yy1 - xh1, yy2 - xh2
+                aa1 = -mu_m * ox + yy1 * oz
+                aa2 = -mu_m * oy + yy2 * oz
+                n1 = xh1 + h * (aa1 * xh3 + k1 * oe1)
+                n2 = xh2 + h * (aa2 * xh3 + k2 * oe2)
+                n3 = xh3 + h * (xh3 * xh3 * oz + k3 * (aa1 * oe1 + aa2 * oe2))
+                lo, hi = _observer.INV_DEPTH_MIN, _observer.INV_DEPTH_MAX
+                n3 = jnp.where(n3 < lo, jnp.asarray(lo, n3.dtype), jnp.where(n3 > hi, jnp.asarray(hi, n3.dtype), n3))
+                xh1, xh2, xh3 = n1, n2, n3
+        # The 20 joint steps with q̇_cmd held.
+        out = _robot.joint_hold_flat(rob, joint, qc1, qc2, sc.Tj, n_sub, quantize_encoders=sc.quantize_encoders)
+        nj = out[:12]
+        ts1, ts2, pk1, pk2, dtau, nsat = out[12:]
+        fin = jnp.isfinite(nj[0]) & jnp.isfinite(nj[1]) & jnp.isfinite(nj[2]) & jnp.isfinite(nj[3])
+        fin = fin & jnp.isfinite(xh1) & jnp.isfinite(xh2) & jnp.isfinite(xh3)
+        f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+        packed = jnp.stack([
+            f(fu), f(fv), f(uu), f(uv), f(vc1), f(vc2), f(q1), f(q2), f(qd1), f(qd2), f(qc1), f(qc2), f(pd1), f(pd2),
+            f(ts1 / n_sub), f(ts2 / n_sub), f(pk1), f(pk2), f(dtau), f(z_hat), f(Z),
+            f(dropped), f(outlier & ~hold), f(~visible), f(near_sing), f(nsat), f(fin)])
+        new = tuple(nj) + (vi1, vi2, xh1, xh2, xh3, mu_, mv_) + tuple(buf) + tuple(vcb)
+        return new, packed
+
+    return step
+
+
+__all__ = ["flatten_carry", "make_step", "JOINT", "_ctrl"]
