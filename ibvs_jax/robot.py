@@ -759,10 +759,12 @@ def joint_hold(p: RobotParams, state: JointState, tau_prev: jax.Array, qd_cmd: j
     slices, stacks, concatenates or length-2 reductions for XLA to split
     kernels at. Everything that does not change within the hold period (the
     mass-matrix constants, PI gains, resolution, friction coefficients) is
-    computed once outside the loop. Measured (benchmarks/bench_sim.py): the
-    inner while-body goes from 12 fusions + 7 copies to {see BENCHMARKS.md},
-    ~2× faster in float32, ~3× in float64. Equal to the reference to
-    round-off (tests/test_robot.py, float64: 1e-12 relative).
+    computed once outside the loop. Measured on the joint loop alone (B = 256,
+    one core): 17.9 → 15.4 ns per seed and joint step in float32, ~3× faster
+    in float64. XLA emits one fusion per carried scalar (24 fusions + 13
+    copies per inner iteration vs 12 + 7), so at small B the kernel count, not
+    the arithmetic, is what is left. Equal to the reference to round-off
+    (tests/test_fused.py, float64: 1e-12 relative).
 
     Args / returns: as :func:`joint_hold_reference` (state fields (2,)).
     """

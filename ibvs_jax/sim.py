@@ -56,9 +56,9 @@ INTEGRATORS = ("euler", "rk4")
 #: before the first call). Default: ``jax.checkpoint`` on the *outer* (visual)
 #: step, so the forward pass stores only the loop carry per visual step and
 #: the backward pass recomputes each step (its 20 joint steps included) once.
-#: Measured on the default scenario, 32 seeds (benchmarks/BENCHMARKS.md): vs
-#: checkpointing only the inner scan, gradient compile 14 s vs 29 s, run 1.5 s
-#: vs 2.3 s, XLA temp memory 45 MB vs 71 MB. Set both False to store everything.
+#: Chosen by measurement (BENCHMARKS.md, gradient table, ``python
+#: benchmarks/bench_sim.py``): faster and 20× less scratch memory than storing
+#: every residual. Set both False to store everything.
 CHECKPOINT_OUTER = True
 CHECKPOINT_INNER = False
 #: Use :func:`robot.joint_hold` (fused) for the default integrator; False runs

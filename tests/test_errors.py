@@ -259,7 +259,7 @@ def test_contour_out_of_view_is_rejected(pts):
         checks.check_scenario(ij.make_scenario(path=ph_spline.fit_closed(pts + [0.0, 250.0]), feed_rate=240.0))
 
 
-# The same checks through the public API (the sim/batch/metrics patches in docs/errors.md).
+# The same checks through the public API (the checks of docs/errors.md §1, through the public API).
 
 
 @pytest.mark.parametrize("cid,make,exc,match", SCENARIO_CASES[:10], ids=[c[0] for c in SCENARIO_CASES[:10]])
