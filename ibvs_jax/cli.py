@@ -126,12 +126,41 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--val-seeds", type=_int_at_least("--val-seeds", 1), default=32, help="held-out seeds")
     t.add_argument("--laps", type=_int_at_least("--laps", 1, 20), default=None, help="laps per training rollout")
     t.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
+    t.add_argument("--grad-mode", choices=("auto", "reverse", "forward"), default="auto",
+                   help="gradient by reverse mode, forward mode (one jvp per scalar gain) or auto (default: forward "
+                        "for <= 8 scalar gains)")
     r = sub.add_parser("reproduce", help="regenerate every experiment, figure and the report")
     r.add_argument("--out", default="results", metavar="DIR", help="output directory (default results/)")
     r.add_argument("--quick", action="store_true", help="fewer seeds and shorter studies (~2 min)")
     r.add_argument("--devices", type=_int_at_least("--devices", 1, 1024), default=None, metavar="N")
     r.add_argument("--json", action="store_true", help="print the report's numbers as JSON on stdout")
     return p
+
+
+def _enable_compile_cache() -> str | None:
+    """JAX's persistent compilation cache, on by default for every subcommand (a
+    second run loads the compiled programs instead of compiling them): under
+    ``$IBVS_JAX_CACHE_DIR`` (``""`` turns it off), default
+    ``~/.cache/ibvs_jax/xla``; a cache the user configured
+    (``JAX_COMPILATION_CACHE_DIR``) is left alone. Library users: see README
+    ("Speed")."""
+    import jax
+
+    if jax.config.jax_compilation_cache_dir:
+        return jax.config.jax_compilation_cache_dir
+    d = os.environ.get("IBVS_JAX_CACHE_DIR")
+    if d == "":
+        return None
+    if d is None:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        d = os.path.join(base, "ibvs_jax", "xla")
+    try:
+        os.makedirs(d, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", d)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    except OSError:
+        return None
+    return d
 
 
 def _setup_devices(n: int | None) -> None:
@@ -350,6 +379,7 @@ def main(argv=None) -> int:
 
             jax.config.update("jax_enable_x64", True)
         _setup_devices(args.devices)
+        _enable_compile_cache()
         return {"simulate": cmd_simulate, "montecarlo": cmd_montecarlo, "tune": cmd_tune,
                 "reproduce": cmd_reproduce}[args.cmd](args)
     except KeyboardInterrupt:

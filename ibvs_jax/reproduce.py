@@ -1934,24 +1934,10 @@ class StudyError(RuntimeError):
 
 
 def _enable_compile_cache() -> str | None:
-    """Persistent XLA compilation cache (reruns skip the ~10 s compiles): under
-    ``$IBVS_JAX_CACHE_DIR`` (``""`` disables), default ``~/.cache/ibvs_jax/xla``;
-    left alone when the user configured one."""
-    if jax.config.jax_compilation_cache_dir:
-        return jax.config.jax_compilation_cache_dir
-    d = os.environ.get("IBVS_JAX_CACHE_DIR")
-    if d == "":
-        return None
-    if d is None:
-        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-        d = os.path.join(base, "ibvs_jax", "xla")
-    try:
-        os.makedirs(d, exist_ok=True)
-        jax.config.update("jax_compilation_cache_dir", d)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
-    except OSError:
-        return None
-    return d
+    """The CLI's persistent compilation cache (:func:`ibvs_jax.cli._enable_compile_cache`)."""
+    from .cli import _enable_compile_cache as enable
+
+    return enable()
 
 
 def _summary_line(doc: dict) -> str:

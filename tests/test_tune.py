@@ -435,3 +435,24 @@ def test_cli_tune_end_to_end(tmp_path, capsys, monkeypatch, short):
     res = T.tune(short, steps=2, n_seeds=SEEDS, val_seeds=SEEDS, lr=0.05, progress=False)
     np.testing.assert_allclose(d["before"]["contour_rms"]["mean"], np.mean(res.before.contour_rms), rtol=1e-9)
     np.testing.assert_allclose(d["after"]["contour_rms"]["mean"], np.mean(res.after.contour_rms), rtol=1e-9)
+
+
+def test_forward_mode_gradient_equals_reverse_mode():
+    """grad_mode="forward" (one jvp per scalar gain) = reverse mode to 1e-8 (float64),
+    per seed, for all 8 default scalars of SMC-tanh + observer; auto picks forward."""
+    sc = ij.make_scenario(feed_rate=240.0, laps=1, n_steps=80, quantize_encoders=False)
+    names = T.default_gains(sc)
+    assert T.n_scalar_params(sc, names) == 8 and T.resolve_grad_mode("auto", 8) == "forward"
+    assert T.resolve_grad_mode("auto", 9) == "reverse"
+    theta = {n: jnp.log(T.get_path(sc, n)) for n in names}
+    keys, ukeys = T.training_seeds(0, 0, 2)
+    vf, _ = T.make_objective(sc, names, None, "mean", 0.25, grad_mode="forward")
+    vr, _ = T.make_objective(sc, names, None, "mean", 0.25, grad_mode="reverse")
+    (lf, _), gf = vf.per_seed(theta, keys, ukeys)
+    (lr, _), gr = vr.per_seed(theta, keys, ukeys)
+    np.testing.assert_allclose(np.asarray(lf), np.asarray(lr), rtol=1e-12)
+    for n in names:
+        assert np.all(np.abs(np.asarray(gr[n])) > 0), n
+        np.testing.assert_allclose(np.asarray(gf[n]), np.asarray(gr[n]), rtol=1e-8, err_msg=n)
+    with pytest.raises(ValueError, match="grad_mode"):
+        ij.tune(sc, steps=1, n_seeds=1, grad_mode="sideways", progress=False)
