@@ -112,3 +112,17 @@ def count_compiles():
         if unregister is not None:
             with contextlib.suppress(Exception):
                 unregister(listener)
+
+
+# --------------------------------------------------------------------------- scheduling
+
+#: Files that hold the longest tests start first, so that with ``pytest -n auto
+#: --dist loadfile`` (the README test command) the long ones do not run alone on
+#: one core at the end while the other core idles. Order only; nothing skipped.
+_SLOW_FIRST = ("test_reproduce.py", "test_sharding.py", "test_sim.py", "test_tune.py", "test_readme.py",
+               "test_resume.py", "test_review_fixes.py", "test_faults.py", "test_fused.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(_SLOW_FIRST)}
+    items.sort(key=lambda it: rank.get(it.path.name, len(rank)))
