@@ -128,7 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
     t.add_argument("--grad-mode", choices=("auto", "reverse", "forward"), default="auto",
                    help="gradient by reverse mode, forward mode (one jvp per scalar gain) or auto (default: forward "
-                        "for <= 8 scalar gains)")
+                        "when scalar gains x seeds <= 512)")
     r = sub.add_parser("reproduce", help="regenerate every experiment, figure and the report")
     r.add_argument("--out", default="results", metavar="DIR", help="output directory (default results/)")
     r.add_argument("--quick", action="store_true", help="fewer seeds and shorter studies (~2 min)")

@@ -227,10 +227,13 @@ def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, 
 
 #: Gradient modes of :func:`tune` (``grad_mode``).
 GRAD_MODES = ("auto", "reverse", "forward")
-#: ``grad_mode="auto"`` uses forward mode up to this many scalar parameters.
-#: Measured (one core, float32, default scenario, B = 16, 8 scalars: SMC k, K_s (2),
-#: K_b (2), k1, k2, k3): forward 184 ms / compile 9.0 s vs reverse 331 ms / 10.7 s.
-FORWARD_MAX_PARAMS = 8
+#: ``grad_mode="auto"`` uses forward mode when (scalar parameters) × (training
+#: seeds) is at most this. Forward mode runs one tangent per parameter and seed,
+#: reverse mode one backward pass per seed. Measured (benchmarks/bench_compare.py,
+#: float32, default scenario, 8 scalars, one device, same run): B = 16 seeds forward
+#: 204 ms vs reverse 548 ms (4.1× vs 10.9× the forward pass); B = 256 forward 2.62 s
+#: vs reverse 1.56 s (7.9× vs 5.0×).
+FORWARD_MAX_WORK = 512
 
 
 def n_scalar_params(sc: Scenario, names: Sequence[str]) -> int:
@@ -238,12 +241,13 @@ def n_scalar_params(sc: Scenario, names: Sequence[str]) -> int:
     return int(sum(np.size(get_path(sc, n)) for n in names))
 
 
-def resolve_grad_mode(grad_mode: str, n_params: int) -> str:
-    """``"auto"`` → ``"forward"`` for ≤ :data:`FORWARD_MAX_PARAMS` scalars, else ``"reverse"``."""
+def resolve_grad_mode(grad_mode: str, n_params: int, n_seeds: int = 16) -> str:
+    """``"auto"`` → ``"forward"`` when ``n_params × n_seeds ≤`` :data:`FORWARD_MAX_WORK`
+    (e.g. 8 gains × 16 seeds, the tuner's default), else ``"reverse"``."""
     if grad_mode not in GRAD_MODES:
         raise ValueError(f"grad_mode must be one of {GRAD_MODES}; got {grad_mode!r}.")
     if grad_mode == "auto":
-        return "forward" if n_params <= FORWARD_MAX_PARAMS else "reverse"
+        return "forward" if n_params * n_seeds <= FORWARD_MAX_WORK else "reverse"
     return grad_mode
 
 
@@ -430,7 +434,7 @@ def tune(
       stop_after: stop (as if interrupted) after this many steps — for tests.
       grad_mode: "reverse" (``jax.value_and_grad``, checkpointed), "forward" (one
         ``jax.jvp`` per scalar parameter: no residuals, memory constant in the
-        horizon) or "auto" (forward for ≤ :data:`FORWARD_MAX_PARAMS` scalars).
+        horizon) or "auto" (forward when scalars × ``n_seeds`` ≤ :data:`FORWARD_MAX_WORK`).
         Same gradient to round-off.
     Returns:
       :class:`TuneResult`.
@@ -498,7 +502,7 @@ def tune(
     t_start = time.perf_counter()
     opt = optax.chain(optax.clip_by_global_norm(clip_norm), optimizer or optax.adam(lr))
     theta0 = {n: jnp.log(get_path(sc, n)) for n in names}
-    mode = resolve_grad_mode(grad_mode, n_scalar_params(sc, names))
+    mode = resolve_grad_mode(grad_mode, n_scalar_params(sc, names), n_seeds)
     vg, ev = cached_objective(sc, names, uncertainty, risk, cvar_alpha, devices, grad_mode=mode)
 
     held = heldout_seeds(seed, val_seeds, test_seeds, devices)
