@@ -1,0 +1,106 @@
+"""Where the closed loop's time goes: A/B of its parts in one process (issue 12).
+
+Usage::
+
+    python benchmarks/bench_parts.py [--B 256] [--cores 0]
+
+Prints, for float32 on one XLA device (``--cores 0`` pins the process to one
+core with ``os.sched_setaffinity`` so the other core's load does not leak in):
+
+* the joint loop alone (1774 hold periods × 20 joint steps, held commands):
+  ``robot.joint_hold`` (fused) vs ``robot.joint_hold_reference`` — ns per seed
+  and joint step;
+* the closed loop with 2 joint steps per visual step (``Tj = 10 ms``, so the
+  visual step dominates): ``sim.LEAN_STEP`` on/off — ns per seed and visual step;
+* per-seed cost against the batch size (B = 64 … 4096): flat means the loop is
+  bound by per-element work, not by kernel launches;
+* the metrics step (``metrics._evaluate`` on stored rollouts) and its contour
+  search alone — ms per batch.
+
+Timings are minima of 3–5 runs after a warm-up; nothing here is asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--B", type=int, default=256)
+    ap.add_argument("--cores", type=int, nargs="*", default=None, help="pin to these cores (default: no pinning)")
+    a = ap.parse_args(argv)
+    if a.cores:
+        os.sched_setaffinity(0, set(a.cores))
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import ibvs_jax as ij
+    from ibvs_jax import metrics, robot, sim
+
+    B = a.B
+    keys = ij.seed_keys(0, B)
+
+    def best(c, *args, n=5):
+        jax.block_until_ready(c(*args))
+        ts = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            jax.block_until_ready(c(*args))
+            ts.append(time.perf_counter() - t0)
+        return min(ts)
+
+    sc = ij.make_scenario()
+    p, dtype = sc.robot, sc.fixed_depth.dtype
+    n_vis = sc.n_steps
+
+    def joint_only(hold):
+        def one(key):
+            js = robot.init_joint_state(p, jnp.array([0.3, 1.2], dtype) + 0.01 * jax.random.normal(key, (2,), dtype))
+
+            def outer(c, k):
+                js, tp = c
+                cmd = 0.3 * jnp.stack([jnp.sin(k * 0.05), jnp.cos(k * 0.03)]).astype(dtype)
+                js, st = hold(p, js, tp, cmd, sc.Tj, 20)
+                return (js, st.tau_last), st.tau_mean
+            return jax.lax.scan(outer, (js, jnp.zeros(2, dtype)), jnp.arange(n_vis, dtype=dtype))[1]
+        return jax.jit(jax.vmap(one)).lower(keys).compile()
+
+    print(f"float32, B = {B}, {len(jax.devices())} device(s), affinity {sorted(os.sched_getaffinity(0))}\n")
+    for name, hold in (("joint_hold (fused)", robot.joint_hold), ("joint_hold_reference", robot.joint_hold_reference)):
+        t = best(joint_only(hold), keys, n=3)
+        print(f"joint loop alone, {name:22s}: {t / (B * n_vis * 20) * 1e9:6.1f} ns per seed·joint-step")
+
+    sc2 = ij.make_scenario(Tj=0.01, n_steps=400)
+    for lean in (True, False):
+        sim.LEAN_STEP = lean
+        c = jax.jit(jax.vmap(sim._simulate, in_axes=(None, 0))).lower(sc2, keys).compile()
+        t = best(c, sc2, keys, n=3)
+        print(f"visual step (2 joint steps), LEAN_STEP={lean!s:5s}: {t / (B * sc2.n_steps) * 1e9:6.0f} ns per seed·visual-step")
+    sim.LEAN_STEP = True
+
+    for b in (64, 256, 1024, 4096):
+        kb = ij.seed_keys(0, b)
+        c = jax.jit(jax.vmap(sim._simulate, in_axes=(None, 0))).lower(sc2, kb).compile()
+        t = best(c, sc2, kb, n=3)
+        print(f"B = {b:5d}: {t / (b * sc2.n_steps) * 1e9:6.0f} ns per seed·visual-step (2 joint steps)")
+
+    rolls = jax.jit(jax.vmap(sim._simulate, in_axes=(None, 0)))(sc, keys)
+    shared = ("t", "xi", "f_star", "f_star_dot", "f_ref")  # not seed-dependent: unbatched, as inside monte_carlo
+    axes = sim.Rollout(**{k: (None if k in shared else 0) for k in sim.Rollout._fields})
+    r1 = rolls._replace(**{k: getattr(rolls, k)[0] for k in shared})
+    ev = jax.jit(jax.vmap(lambda r: metrics._evaluate(sc, r), in_axes=(axes,))).lower(r1).compile()
+    cd = jax.jit(jax.vmap(lambda r: metrics.contour_distance(sc.path, r.f, r.xi), in_axes=(axes,))).lower(r1).compile()
+    fw = jax.jit(jax.vmap(sim._simulate, in_axes=(None, 0))).lower(sc, keys).compile()
+    print(f"\nsimulate, default scenario: {best(fw, sc, keys) * 1e3:7.1f} ms per batch")
+    print(f"evaluate (lap-2 metrics):   {best(ev, r1) * 1e3:7.1f} ms per batch")
+    print(f"  of which contour distance: {best(cd, r1) * 1e3:6.1f} ms")
+    del np
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
