@@ -142,9 +142,10 @@ def test_contour_error_with_the_tip_far_behind_the_command():
 
 
 def test_monte_carlo_falls_back_to_the_global_search():
-    """Poor gains (k = 0.3 /s, switching term tiny): the tip lags ~200 px behind the
-    command; monte_carlo's contour errors equal brute force on the same seed."""
-    sc = ij.make_scenario(feed_rate=120.0, laps=1, n_steps=200, quantize_encoders=False, depth_mode="fixed",
+    """Poor gains (k = 0.3 /s, switching term tiny): the tip lags far behind the
+    command; monte_carlo's contour errors equal brute force on the same seed. (The
+    static settings are the previous test's: its compiled simulate is reused.)"""
+    sc = ij.make_scenario(feed_rate=240.0, laps=1, n_steps=120, quantize_encoders=False, sigma_px=0.0,
                           smc=ij.make_smc_gains(k=0.3, Ks=0.1, Kb=0.1))
     key = ij.seed_keys(5, 2)
     mb = ij.monte_carlo(sc, keys=key)
