@@ -48,12 +48,12 @@ from pathlib import Path
 DEFAULT_OUT = Path(__file__).resolve().parent.parent / "results" / "bench_sim.json"
 _RESULT = "@@RESULT "
 
-#: Targets of issue 4 (printed, not asserted).
+#: Targets of issue 12 (printed, not asserted).
 TARGET_FWD_RATE = 60e6  # seed·joint-steps/s, float32, B = 256, all cores
-TARGET_GRAD_RATIO = 4.0  # gradient time / forward time, B = 256, full horizon
-TARGET_GRAD_RSS_MB = 400.0
+TARGET_GRAD_RATIO = 3.0  # gradient time / forward time, B = 256, full horizon
+TARGET_GRAD_RSS_MB = 600.0
 TARGET_COMPILE_FWD_S = 3.0
-TARGET_COMPILE_GRAD_S = 6.0
+TARGET_COMPILE_GRAD_S = 8.0
 
 #: Gradient configurations: value_and_grad on 1 device / sharded_value_and_grad on
 #: --devices, each with and without jax.checkpoint on the inner scan.
