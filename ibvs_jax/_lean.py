@@ -22,14 +22,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from . import controllers as _ctrl
 from . import observer as _observer
 from . import robot as _robot
 from ._trig import sincos
-
-#: Order of the 12 joint scalars in the flat carry (robot.joint_hold_flat's order).
-JOINT = ("q1", "q2", "qd1", "qd2", "qp1", "qp2", "qe1", "qe2", "ei1", "ei2", "tp1", "tp2")
-
 
 def flatten_carry(c, d: int, measured_obs: bool) -> tuple:
     """The readable loop's carry (``sim._Carry``) as the flat scalar tuple."""
@@ -54,7 +49,7 @@ def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool):
     Tv = sc.Tv
     # True camera: world → camera, R_cw = R_wcᵀ; model camera likewise.
     R, t = cam.R_wc, cam.t_wc
-    Rm, tm = cam_m.R_wc, cam_m.t_wc
+    Rm = cam_m.R_wc  # J_I and V_c need the model camera's rotation only
     mu, u0, v0 = cam.mu, cam.u0, cam.v0
     mu_m, u0m, v0m = cam_m.mu, cam_m.u0, cam_m.v0
     l1, l2 = rob.l[0], rob.l[1]
@@ -193,4 +188,4 @@ def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool):
     return step
 
 
-__all__ = ["flatten_carry", "make_step", "JOINT", "_ctrl"]
+__all__ = ["flatten_carry", "make_step"]

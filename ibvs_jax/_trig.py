@@ -1,7 +1,8 @@
 """Fast ``sin``/``cos`` for the 1 kHz inner loop.
 
-XLA:CPU's float32 ``sin``/``cos`` are expensive: with them the visual step cost
-524 ns per seed, with these 278 ns (B = 256, one core; ``ibvs_jax._lean``). Joint angles are moderate (|q| ≲ 10³
+XLA:CPU's float32 ``sin``/``cos`` are expensive; the lean visual step
+(``ibvs_jax._lean``) uses these in its kinematics too (282 vs 330 ns per seed
+and visual step for the readable step with XLA's, ``benchmarks/bench_parts.py``). Joint angles are moderate (|q| ≲ 10³
 rad), so a Cody–Waite reduction to r ∈ [−π/4, π/4] and Taylor polynomials
 suffice: |error| ≤ 2 ulp-ish in float64 (terms to r¹⁷/r¹⁸) and in float32
 (terms to r⁹/r¹⁰). Gradients flow through the polynomials (d/dx sin ≈ cos to

@@ -69,12 +69,8 @@ def _global_contour_fallback(sc: Scenario, keys: jax.Array, mb: Metrics, devices
     if far.size == 0:
         return mb
     mg = map_seeds(_batched_global, sc, keys[jnp.asarray(far)], devices=devices)
-    fields = {}
-    for name in ("contour_mean", "contour_rms", "contour_max"):
-        x = np.array(getattr(mb, name))
-        x[far] = np.asarray(getattr(mg, name))
-        fields[name] = jnp.asarray(x)
-    return mb._replace(**fields)
+    m = _metrics._with_global_contour(mb, mg, far)
+    return m._replace(**{f: jnp.asarray(getattr(m, f)) for f in _metrics.CONTOUR_FIELDS})
 
 
 def seed_mesh(devices=None) -> Mesh:

@@ -21,8 +21,8 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from . import ph_spline as _ph
 from .ph_spline import PHSpline
 
 
@@ -60,15 +60,6 @@ class Metrics(NamedTuple):
     all_finite: jax.Array
     lap2_steps: jax.Array
     n_contour_far: jax.Array
-
-
-def _point_d1_d2(spline: PHSpline, s: jax.Array):
-    """r, r', r'' at ``s`` from one coefficient gather (vs three separate calls)."""
-    k, t, _ = spline._locate(s)
-    c0 = spline.coef[k]  # (…, 6, 2)
-    c1 = _ph._deriv_coef(c0, axis=-2)
-    c2 = _ph._deriv_coef(c1, axis=-2)
-    return _ph._horner_vec(c0, t), _ph._horner_vec(c1, t), _ph._horner_vec(c2, t)
 
 
 def _horner(cs, t):
@@ -135,8 +126,8 @@ def closest_parameter(spline: PHSpline, f: jax.Array, s0: jax.Array, window: int
     command by a few segments at most); Newton on ``g(s) = (r(s) − f)·r'(s) = 0``
     with ``g' = |r'|² + (r − f)·r''`` refines it on the two segments that meet
     at m, ``s ∈ [m − 1, m + 1]`` (steps clipped to ±0.5 segment; the
-    coefficients of both segments are gathered once; 4 iterations reach
-    round-off: 3e-5 px in float32, < 1e-9 px in float64 against 8 iterations).
+    coefficients of both segments are gathered once; 4 iterations; the
+    brute-force tests in tests/test_metrics.py bound the error).
     When m is on the window's edge the true closest point may lie outside it:
     the result is then the closest point inside the window, an upper bound of
     the distance, and ``return_far=True`` reports it (``window=None`` is
@@ -298,10 +289,21 @@ def _evaluate(sc, roll, window: int | None = 10) -> Metrics:
     )
 
 
-def _with_global_contour(m: Metrics, m_global: Metrics) -> Metrics:
-    """``m`` with the contour errors of the global search (``n_contour_far`` kept)."""
-    return m._replace(contour_mean=m_global.contour_mean, contour_rms=m_global.contour_rms,
-                      contour_max=m_global.contour_max)
+CONTOUR_FIELDS = ("contour_mean", "contour_rms", "contour_max")
+
+
+def _with_global_contour(m: Metrics, m_global: Metrics, idx=None) -> Metrics:
+    """``m`` with the contour errors of the global search (``n_contour_far`` kept):
+    all of them, or (``idx`` given, per-seed Metrics) those of seeds ``idx``,
+    ``m_global`` holding just those seeds."""
+    if idx is None:
+        return m._replace(**{f: getattr(m_global, f) for f in CONTOUR_FIELDS})
+    fields = {}
+    for f in CONTOUR_FIELDS:
+        x = np.array(getattr(m, f))
+        x[idx] = np.asarray(getattr(m_global, f))
+        fields[f] = x
+    return m._replace(**fields)
 
 
 evaluate_jit = jax.jit(_evaluate, static_argnames="window")

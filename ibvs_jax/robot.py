@@ -759,16 +759,26 @@ def joint_hold(p: RobotParams, state: JointState, tau_prev: jax.Array, qd_cmd: j
     slices, stacks, concatenates or length-2 reductions for XLA to split
     kernels at. Everything that does not change within the hold period (the
     mass-matrix constants, PI gains, resolution, friction coefficients) is
-    computed once outside the loop. Measured on the joint loop alone (B = 256,
-    one core): 17.9 → 15.4 ns per seed and joint step in float32, ~3× faster
-    in float64. XLA emits one fusion per carried scalar (24 fusions + 13
-    copies per inner iteration vs 12 + 7), so at small B the kernel count, not
-    the arithmetic, is what is left. Equal to the reference to round-off
+    computed once outside the loop. Measured on the joint loop alone
+    (``python benchmarks/bench_parts.py --cores 0``, float32, B = 256, one
+    core): 10.8 vs 13.1 ns per seed and joint step. XLA emits one fusion per
+    carried scalar (24 fusions + 13 copies per inner iteration vs 12 + 7), so
+    at small B (≤ 16), where kernel launches dominate, it is slower than the
+    reference (BENCHMARKS.md). Equal to the reference to round-off
     (tests/test_fused.py, float64: 1e-12 relative).
 
     Args / returns: as :func:`joint_hold_reference` (state fields (2,)).
     """
-    return _joint_hold_new(p, state, tau_prev, qd_cmd, dt, n, quantize_encoders)
+    s = state
+    flat = (s.q[0], s.q[1], s.qd[0], s.qd[1], s.q_meas_prev[0], s.q_meas_prev[1], s.qd_est[0], s.qd_est[1],
+            s.e_int[0], s.e_int[1], tau_prev[0], tau_prev[1])
+    out = joint_hold_flat(p, flat, qd_cmd[0], qd_cmd[1], dt, n, quantize_encoders)
+    q1, q2, qd1, qd2, qp1, qp2, qe1, qe2, ei1, ei2, tp1, tp2, ts1, ts2, pk1, pk2, dtau, nsat = out
+    st = jnp.stack
+    new = JointState(q=st([q1, q2]), qd=st([qd1, qd2]), q_meas_prev=st([qp1, qp2]), qd_est=st([qe1, qe2]),
+                     e_int=st([ei1, ei2]))
+    return new, HoldStats(tau_last=st([tp1, tp2]), tau_mean=st([ts1, ts2]) / n, tau_peak=st([pk1, pk2]),
+                          dtau=dtau, n_saturated=nsat)
 
 
 def joint_hold_flat(p: RobotParams, flat: tuple, c1: jax.Array, c2: jax.Array, dt: float, n: int,
@@ -832,16 +842,3 @@ def joint_hold_flat(p: RobotParams, flat: tuple, c1: jax.Array, c2: jax.Array, d
     z = jnp.zeros((), dtype)
     c, _ = lax.scan(body, tuple(flat) + (z, z, z, z, z, z), None, length=n)
     return c
-
-
-def _joint_hold_new(p, state, tau_prev, qd_cmd, dt, n, quantize_encoders):
-    s = state
-    flat = (s.q[0], s.q[1], s.qd[0], s.qd[1], s.q_meas_prev[0], s.q_meas_prev[1], s.qd_est[0], s.qd_est[1],
-            s.e_int[0], s.e_int[1], tau_prev[0], tau_prev[1])
-    out = joint_hold_flat(p, flat, qd_cmd[0], qd_cmd[1], dt, n, quantize_encoders)
-    q1, q2, qd1, qd2, qp1, qp2, qe1, qe2, ei1, ei2, tp1, tp2, ts1, ts2, pk1, pk2, dtau, nsat = out
-    st = jnp.stack
-    new = JointState(q=st([q1, q2]), qd=st([qd1, qd2]), q_meas_prev=st([qp1, qp2]), qd_est=st([qe1, qe2]),
-                     e_int=st([ei1, ei2]))
-    return new, HoldStats(tau_last=st([tp1, tp2]), tau_mean=st([ts1, ts2]) / n, tau_peak=st([pk1, pk2]),
-                          dtau=dtau, n_saturated=nsat)

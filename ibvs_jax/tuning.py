@@ -50,6 +50,7 @@ from jax.flatten_util import ravel_pytree
 
 from . import _io
 from . import batch as _batch
+from . import metrics as _metrics
 from . import sim as _sim
 from ._pytree import is_tracer
 from .metrics import Metrics
@@ -616,13 +617,7 @@ def tune(
         if far.size:
             _, ev_global = cached_objective(sc, names, uncertainty, risk, cvar_alpha, devices, window=None)
             idx = jnp.asarray(far)
-            mg = jax.tree_util.tree_map(np.asarray, ev_global(theta, test_keys[idx], u_test[idx])[1])
-            fields = {}
-            for name in ("contour_mean", "contour_rms", "contour_max"):
-                x = np.array(getattr(m, name))
-                x[far] = getattr(mg, name)
-                fields[name] = x
-            m = m._replace(**fields)
+            m = _metrics._with_global_contour(m, ev_global(theta, test_keys[idx], u_test[idx])[1], far)
         return m
 
     before, after = heldout(theta0), heldout(best_theta)
