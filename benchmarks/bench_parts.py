@@ -15,7 +15,10 @@ core with ``os.sched_setaffinity`` so the other core's load does not leak in):
 * per-seed cost against the batch size (B = 64 … 4096): flat means the loop is
   bound by per-element work, not by kernel launches;
 * the metrics step (``metrics._evaluate`` on stored rollouts) and its contour
-  search alone — ms per batch.
+  search alone — ms per batch;
+* ``--hlo``: instead, the kernels (fusions) and copies per iteration of each
+  while-loop body in the optimised HLO of the B-seed forward, for the lean and
+  the readable step (``sim.LEAN_STEP``, ``sim.FUSED_JOINT_LOOP``).
 
 Timings are minima of 3–5 runs after a warm-up; nothing here is asserted.
 """
@@ -27,10 +30,31 @@ import os
 import time
 
 
+def _loop_bodies(hlo: str) -> list:
+    """'fusions + copies' per while-loop body of an optimised HLO module, largest first."""
+    import re
+
+    comps, cur = {}, None
+    for line in hlo.splitlines():
+        if not line.startswith(" ") and line.rstrip().endswith("{"):
+            cur = re.match(r"^(ENTRY )?%?([\w.\-]+) ", line).group(2)
+            comps[cur] = []
+        elif cur and line.startswith("  "):
+            comps[cur].append(line)
+    bodies = {m.group(1) for ls in comps.values() for x in ls if " while(" in x
+              for m in [re.search(r"body=%?([\w.\-]+)", x)] if m}
+    out = []
+    for b in bodies:
+        ops = [m.group(1) for x in comps[b] for m in [re.match(r"\s*(?:ROOT )?%[\w.\-]+ = \S+ ([\w\-]+)\(", x)] if m]
+        out.append((ops.count("fusion"), ops.count("copy")))
+    return [f"{f} fusions + {c} copies" for f, c in sorted(set(out), reverse=True)]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--B", type=int, default=256)
     ap.add_argument("--cores", type=int, nargs="*", default=None, help="pin to these cores (default: no pinning)")
+    ap.add_argument("--hlo", action="store_true", help="count kernels per loop iteration instead of timing")
     a = ap.parse_args(argv)
     if a.cores:
         os.sched_setaffinity(0, set(a.cores))
@@ -54,6 +78,12 @@ def main(argv=None) -> int:
         return min(ts)
 
     sc = ij.make_scenario()
+    if a.hlo:
+        for lean in (False, True):
+            sim.LEAN_STEP = sim.FUSED_JOINT_LOOP = lean
+            txt = jax.jit(jax.vmap(sim._simulate, in_axes=(None, 0))).lower(sc, keys).compile().as_text()
+            print(f"LEAN_STEP = FUSED_JOINT_LOOP = {lean}: " + "; ".join(_loop_bodies(txt)))
+        return 0
     p, dtype = sc.robot, sc.fixed_depth.dtype
     n_vis = sc.n_steps
 
