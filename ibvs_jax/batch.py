@@ -46,10 +46,41 @@ def _check_count(name: str, n) -> int:
     return int(n)
 
 
+#: Accumulate the metrics inside the loop's scan (default) instead of storing
+#: the rollout and evaluating it afterwards (``metrics.evaluate``, the
+#: reference; also what ``window=None`` runs). Read when traced.
+ONLINE_METRICS = True
+
+
 def rollout_metrics(sc: Scenario, key: jax.Array, window: int | None = 10) -> Metrics:
     """Simulate and evaluate one seed (pure, not jitted: compose freely).
-    ``window``: contour-search window (knots around ξ; None: global)."""
-    return _metrics._evaluate(sc, _sim._simulate(sc, key), window)
+    ``window``: contour-search window (knots around ξ; None: global).
+
+    Same numbers as ``metrics.evaluate(sc, sim.simulate(sc, key))`` with that
+    window (up to the order of summation), but the lap-2 statistics are
+    accumulated inside the closed loop's scan: nothing of length T is stored,
+    which makes the batched forward ~1.3× faster on CPU (BENCHMARKS.md).
+    """
+    if window is None or not ONLINE_METRICS:
+        return _metrics._evaluate(sc, _sim._simulate(sc, key), window)
+    loop = _sim._loop(sc, key)
+    dtype = sc.fixed_depth.dtype
+    T = sc.n_steps
+    t = jnp.arange(T, dtype=dtype) * sc.Tv
+    lap = _metrics.lap_mask_at(sc, t, min(2, sc.feed.laps))
+
+    def step(c, xs):
+        lc, acc = c
+        xs_loop, f_star, in_lap, first = xs
+        lc, packed = loop.step(lc, xs_loop)
+        sig = _sim._unpack(packed, _sim._SIGNAL_SIZES)
+        return (lc, _metrics._online_step(acc, sig, f_star, in_lap, first)), sig["f"]
+
+    if _sim.CHECKPOINT_OUTER:
+        step = jax.checkpoint(step)
+    xs = (loop.xs, loop.cmd.f_star, lap, jnp.arange(T) == 0)
+    (_, acc), f = jax.lax.scan(step, (loop.carry0, _metrics._online_init(dtype)), xs)
+    return _metrics._online_finalize(sc, acc, f, loop.cmd.xi, lap, window)
 
 
 _batched = jax.jit(jax.vmap(rollout_metrics, in_axes=(None, 0)))

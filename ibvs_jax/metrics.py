@@ -77,7 +77,7 @@ def _xy_d1_d2(c, t):
     for comp in (0, 1):
         c0 = [c[..., j, comp] for j in range(6)]
         c1 = [c0[j] * j for j in range(1, 6)]
-        c2 = [c1[j - 1] * j for j in range(1, 5)]
+        c2 = [c1[j] * j for j in range(1, 5)]
         out.append((_horner(c0, t), _horner(c1, t), _horner(c2, t)))
     return out
 
@@ -242,6 +242,16 @@ def _masked_stats_fused(x, mask, flag):
     return mean, rms, jnp.where(mask.any(-1), mx, 0.0), nf
 
 
+def lap_mask_at(sc, t: jax.Array, lap: int = 2) -> jax.Array:
+    """:func:`lap_mask` on a time grid ``t`` (s)."""
+    from .sim import profile as _profile  # late import: sim imports this module's users
+
+    prof = _profile(sc)
+    L = sc.path.length
+    D = prof.distance(t)
+    return (D >= (lap - 1) * L) & (D < lap * L) & (t <= prof.duration)
+
+
 def lap_mask(sc, roll, lap: int = 2) -> jax.Array:
     """Visual steps on lap ``lap`` (1-based), by the feed-rate profile's distance:
     ``(lap−1) L ≤ D(t) < lap L`` and ``t ≤ duration`` (L = ``sc.path.length``).
@@ -249,13 +259,7 @@ def lap_mask(sc, roll, lap: int = 2) -> jax.Array:
     Independent of the interpolator method and of float rounding of ξ; the
     settle-phase samples at rest (``t > duration``) never count.
     """
-    from .sim import profile as _profile  # late import: sim imports this module's users
-
-    prof = _profile(sc)
-    L = sc.path.length
-    t = roll.t
-    D = prof.distance(t)
-    return (D >= (lap - 1) * L) & (D < lap * L) & (t <= prof.duration)
+    return lap_mask_at(sc, roll.t, lap)
 
 
 def _norm(v):
@@ -286,6 +290,85 @@ def _evaluate(sc, roll, window: int | None = 10) -> Metrics:
         n_near_singular=roll.near_singular.sum(), n_saturated=roll.saturated.sum(),
         all_finite=jnp.all(roll.finite) & jnp.isfinite(c_rms) & jnp.isfinite(t_rms),
         lap2_steps=n_lap, n_contour_far=n_far.astype(n_lap.dtype),
+    )
+
+
+# --------------------------------------------------------------------------- online (inside the loop)
+# The same metrics accumulated step by step inside the closed loop's scan
+# (batch.rollout_metrics): no (T, …) signals are stored, transposed and read
+# back, which cost as much as the visual step itself (issue 12). Equal to
+# _evaluate up to the order of summation (tests/test_online_metrics.py).
+
+
+class _Acc(NamedTuple):
+    t_s1: jax.Array
+    t_s2: jax.Array
+    t_mx: jax.Array
+    d_s1: jax.Array
+    d_mx: jax.Array
+    d_last: jax.Array
+    chat: jax.Array
+    tau_pk: jax.Array
+    n_drop: jax.Array
+    n_outl: jax.Array
+    n_oov: jax.Array
+    n_sing: jax.Array
+    n_sat: jax.Array
+    fin: jax.Array
+    n_lap: jax.Array
+
+
+def _online_init(dtype) -> _Acc:
+    z, ninf = jnp.zeros((), dtype), jnp.asarray(-jnp.inf, dtype)
+    zi = jnp.zeros((), jax.dtypes.canonicalize_dtype(np.int64))  # what a sum of bools gives
+    return _Acc(z, z, ninf, z, ninf, z, z, ninf, zi, zi, zi, zi, zi, jnp.ones((), bool), zi)
+
+
+def _online_step(acc: _Acc, sig: dict, f_star, lap, first) -> _Acc:
+    """Add one visual step (``sig``: one step of the packed signals, unpacked;
+    ``lap``: in the measured lap; ``first``: step 0) to the accumulators; the
+    contour statistics are left to :func:`_online_finalize` (vectorised over
+    the stored tip positions: inside the loop the closest-point search costs
+    more kernels per step than it saves)."""
+    f = sig["f"]
+    tr = _norm(f - f_star)
+    derr = jnp.abs(sig["z_hat"] - sig["z_true"]) / sig["z_true"]
+    z = jnp.zeros((), tr.dtype)
+    w = lambda x: jnp.where(lap, x, z)  # noqa: E731
+    mx = lambda m, x: jnp.where(lap, jnp.maximum(m, x), m)  # noqa: E731
+    cnt = lambda n, b: n + b.astype(n.dtype)  # noqa: E731
+    return _Acc(
+        t_s1=acc.t_s1 + w(tr), t_s2=acc.t_s2 + w(tr * tr), t_mx=mx(acc.t_mx, tr),
+        d_s1=acc.d_s1 + w(derr), d_mx=mx(acc.d_mx, derr), d_last=jnp.where(lap | first, derr, acc.d_last),
+        chat=acc.chat + w(sig["dtau"]), tau_pk=jnp.maximum(acc.tau_pk, jnp.max(sig["tau_peak"])),
+        n_drop=cnt(acc.n_drop, sig["dropped"]), n_outl=cnt(acc.n_outl, sig["outlier"]),
+        n_oov=cnt(acc.n_oov, sig["out_of_view"]), n_sing=cnt(acc.n_sing, sig["near_singular"]),
+        n_sat=acc.n_sat + sig["saturated"].astype(acc.n_sat.dtype), fin=acc.fin & sig["finite"],
+        n_lap=cnt(acc.n_lap, lap),
+    )
+
+
+def _online_finalize(sc, a: _Acc, f, xi, lap, window: int) -> Metrics:
+    """Metrics from the accumulators and the stored tip positions ``f`` (T, 2)
+    (contour statistics as in :func:`_evaluate`)."""
+    cont, far = contour_distance(jax.lax.stop_gradient(sc.path), f, xi, window, return_far=True)
+    c_mean, c_rms, c_max, n_far = _masked_stats_fused(cont, lap, far)
+    n = jnp.maximum(a.n_lap, 1)
+    any_ = a.n_lap > 0
+
+    def rms(s2):
+        ms = s2 / n
+        return jnp.where(ms > 0, jnp.sqrt(jnp.where(ms > 0, ms, 1.0)), jnp.where(jnp.isnan(ms), ms, 0.0))
+
+    t_rms = rms(a.t_s2)
+    return Metrics(
+        tracking_mean=a.t_s1 / n, tracking_rms=t_rms, tracking_max=jnp.where(any_, a.t_mx, 0.0),
+        contour_mean=c_mean, contour_rms=c_rms, contour_max=c_max,
+        depth_err_mean=a.d_s1 / n, depth_err_max=jnp.where(any_, a.d_mx, 0.0), depth_err_final=a.d_last,
+        tau_peak=a.tau_pk, chatter=a.chat / jnp.maximum(a.n_lap * sc.joint_steps_per_visual, 1),
+        n_dropped=a.n_drop, n_outliers=a.n_outl, n_out_of_view=a.n_oov, n_near_singular=a.n_sing,
+        n_saturated=a.n_sat, all_finite=a.fin & jnp.isfinite(c_rms) & jnp.isfinite(t_rms),
+        lap2_steps=a.n_lap, n_contour_far=n_far.astype(a.n_lap.dtype),
     )
 
 

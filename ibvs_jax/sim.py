@@ -552,7 +552,18 @@ def initial_joint_angles(sc: Scenario) -> jax.Array:
     return _robot.inverse_kinematics(sc.robot, _camera.back_project(sc.camera, start_px), elbow=sc.elbow)
 
 
-def _simulate(sc: Scenario, key: jax.Array) -> Rollout:
+class _Loop(NamedTuple):
+    """The closed loop, ready to scan: ``step(carry, xs) -> (carry, packed)``
+    (one visual step, *not* checkpointed; ``packed`` follows ``_SIGNAL_SIZES``)."""
+
+    step: object
+    carry0: object
+    xs: tuple
+    cmd: _interp.InterpolatedPath
+    f_ref: jax.Array
+
+
+def _loop(sc: Scenario, key: jax.Array) -> _Loop:
     # The desired contour is data (extracted from the image), not a parameter:
     # no gradient flows into its ~10⁴ spline coefficients (that would be a
     # scatter-add per spline evaluation in the reverse pass).
@@ -668,14 +679,16 @@ def _simulate(sc: Scenario, key: jax.Array) -> Rollout:
     if LEAN_STEP and sc.integrator == "euler" and sc.joint_substeps == 1 and FUSED_JOINT_LOOP:
         # The same step on per-component scalars (ibvs_jax._lean; equal to round-off).
         step = _lean.make_step(sc, cam_m, rob_m, n_sub, d, measured_obs)
-        if CHECKPOINT_OUTER:
-            step = jax.checkpoint(step)
-        _, packed = jax.lax.scan(step, _lean.flatten_carry(carry0, d, measured_obs), xs)
-    else:
-        if CHECKPOINT_OUTER:
-            outer = jax.checkpoint(outer)
-        _, packed = jax.lax.scan(outer, carry0, xs)
+        return _Loop(step, _lean.flatten_carry(carry0, d, measured_obs), xs, cmd, f_ref_all)
+    return _Loop(outer, carry0, xs, cmd, f_ref_all)
+
+
+def _simulate(sc: Scenario, key: jax.Array) -> Rollout:
+    loop = _loop(sc, key)
+    step = jax.checkpoint(loop.step) if CHECKPOINT_OUTER else loop.step
+    _, packed = jax.lax.scan(step, loop.carry0, loop.xs)
     sig = _unpack(packed, _SIGNAL_SIZES)
+    cmd, f_ref_all, T, dtype = loop.cmd, loop.f_ref, sc.n_steps, sc.fixed_depth.dtype
     return Rollout(
         t=jnp.arange(T, dtype=dtype) * sc.Tv, f_star=cmd.f_star, f_star_dot=cmd.f_star_dot, f_ref=f_ref_all,
         e=sig["f_meas"] - f_ref_all, xi=cmd.xi, **sig,
@@ -695,7 +708,7 @@ def _pack(out: dict, dtype) -> jax.Array:
 def _unpack(packed: jax.Array, sizes: dict) -> dict:
     res, i = {}, 0
     for k, n in sizes.items():
-        x = packed[:, i:i + n] if n > 1 else packed[:, i]
+        x = packed[..., i:i + n] if n > 1 else packed[..., i]
         if k in _BOOL_SIGNALS:
             x = x > 0.5
         elif k in _INT_SIGNALS:

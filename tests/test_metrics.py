@@ -87,3 +87,18 @@ def test_evaluate_counts_faults_and_tracking_by_hand():
     assert int(m.n_outliers) == int(np.asarray(roll.outlier).sum()) > 0
     assert int(m.lap2_steps) == int(mask.sum())
     assert float(m.contour_mean) <= float(m.tracking_mean)  # the closest point is never farther than f*
+
+
+def test_segment_derivatives_equal_autodiff():
+    """metrics._xy_d1_d2 (the Newton step's r, r', r'') against jax.grad of the value:
+    a wrong r'' slows Newton down without moving its fixed point, so only this catches it."""
+    from ibvs_jax import metrics as M
+
+    c = ij.default_scenario().path.coef[5]
+    for comp in (0, 1):
+        f = lambda t: M._xy_d1_d2(c, t)[comp][0]  # noqa: E731
+        for t in (0.0, 0.37, 0.99):
+            t = jnp.asarray(t)
+            x, x1, x2 = M._xy_d1_d2(c, t)[comp]
+            np.testing.assert_allclose(float(x1), float(jax.grad(f)(t)), rtol=1e-12)
+            np.testing.assert_allclose(float(x2), float(jax.grad(jax.grad(f))(t)), rtol=1e-12)

@@ -1,0 +1,66 @@
+"""The metrics accumulated inside the loop (``batch.rollout_metrics``, issue 12)
+equal the reference: ``metrics._evaluate`` of the stored rollout.
+
+Same values to round-off in float64 (the order of summation differs), same
+dtypes, integer counts exactly — for a measured lap, an empty one, the
+far-from-command flag and faults. The gradient through the online path is
+checked against central differences in tests/test_sim.py (which runs
+``batch.rollout_metrics``).
+"""
+
+from types import SimpleNamespace
+
+import jax
+import numpy as np
+import pytest
+
+import ibvs_jax as ij
+from ibvs_jax import batch, metrics
+
+CASES = {
+    # laps=1 at 4× the feed rate: the measured lap fits in 130 steps. Drops, outliers
+    # and a bad start exercise the counters and the far-from-command flag.
+    "smc_tanh-observer-faults": dict(laps=1, feed_rate=240.0, n_steps=130, init_offset_px=(12.0, -9.0),
+                                     noise=ij.make_noise(sigma_px=0.5, drop_prob=0.1, outlier_prob=0.05,
+                                                         outlier_px=20.0)),
+    # Two laps cut short: lap 2 is empty (the n = 0 branches); the delayed measured-input path.
+    "pi-fixed-delay2-empty-lap": dict(n_steps=60, controller="pi", depth_mode="fixed", observer_input="measured",
+                                      noise=ij.make_noise(sigma_px=0.5, delay_steps=2)),
+}
+
+
+def _both(sc, keys, monkeypatch):
+    out = []
+    for online in (True, False):  # fresh jits: the switch is read at trace time
+        monkeypatch.setattr(batch, "ONLINE_METRICS", online)
+        out.append(jax.jit(jax.vmap(batch.rollout_metrics, in_axes=(None, 0)))(sc, keys))
+    return out
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_online_metrics_equal_evaluate(case, monkeypatch):
+    sc = ij.make_scenario(**CASES[case])
+    on, ref = _both(sc, ij.seed_keys(3, 3), monkeypatch)
+    for name in metrics.Metrics._fields:
+        a, b = np.asarray(getattr(on, name)), np.asarray(getattr(ref, name))
+        assert a.dtype == b.dtype, (name, a.dtype, b.dtype)
+        if a.dtype.kind in "biu":
+            np.testing.assert_array_equal(a, b, err_msg=name)
+        else:
+            np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-13, err_msg=name)
+    if case.endswith("faults"):
+        assert int(np.sum(on.n_dropped)) > 0 and int(np.sum(on.n_outliers)) > 0
+        assert int(np.sum(on.n_contour_far)) > 0  # the window's edge was hit
+    if case.endswith("empty-lap"):
+        assert int(np.sum(on.lap2_steps)) == 0
+    else:
+        assert np.all(np.asarray(on.lap2_steps) > 50)
+
+
+def test_lap_mask_at_matches_lap_mask():
+    sc = ij.make_scenario(laps=1, feed_rate=240.0, n_steps=130)
+    t = np.arange(sc.n_steps) * float(sc.Tv)
+    roll = SimpleNamespace(t=t)  # lap_mask reads the time grid only
+    for lap in (1, 2):
+        np.testing.assert_array_equal(np.asarray(metrics.lap_mask_at(sc, t, lap)),
+                                      np.asarray(metrics.lap_mask(sc, roll, lap)))
