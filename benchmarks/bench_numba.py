@@ -159,7 +159,7 @@ def make_forward(np_dtype, fastmath=False):
     try:
         import numba
     except ImportError:
-        raise SystemExit('bench_numba: numba is not installed (pip install "numba>=0.60"); it is not a project '
+        raise SystemExit('bench_numba: numba is not installed (pip install -e ".[bench]"); it is not a core '
                          "dependency.") from None
     from numba import njit, prange
 
