@@ -9,8 +9,9 @@ step in :func:`ibvs_jax.sim._simulate` (which composes ``camera.project``,
 tuple. Under ``vmap`` every carried quantity is then one contiguous (B,)
 vector and the step has no length-2/3 reductions, stacks, slices or
 concatenates inside the loop — the ops XLA:CPU cannot fuse or vectorise
-(each became its own kernel, often with a layout copy). The one stack left
-packs the per-step outputs into a single vector (one store per step).
+(each became its own kernel, often with a layout copy). The per-step signals
+are returned unpacked (``sim._simulate`` packs them into one vector per step;
+the in-loop metrics of ``batch.rollout_metrics`` read them directly).
 
 Equality with the readable step: ``tests/test_fused.py`` (float64, encoder
 quantisation off: every Rollout field to 1e-10 relative, for every
@@ -41,9 +42,10 @@ def flatten_carry(c, d: int, measured_obs: bool) -> tuple:
 
 
 def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool):
-    """``step(flat, xs) -> (flat, packed outputs)`` for ``lax.scan``; ``xs`` =
+    """``step(flat, xs) -> (flat, signals)`` for ``lax.scan``; ``xs`` =
     ``(f_star, f_star_dot, f_ref, draws)`` of one visual step, as in the
-    readable loop. Packed outputs follow ``sim._SIGNAL_SIZES``."""
+    readable loop; ``signals``: the dict of ``sim._SIGNAL_SIZES`` (two-component
+    signals as pairs of scalars; ``sim._pack`` packs them)."""
     dtype = sc.fixed_depth.dtype
     cam, rob, noise = sc.camera, sc.robot, sc.noise
     Tv = sc.Tv
@@ -178,12 +180,16 @@ def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool):
         fin = jnp.isfinite(nj[0]) & jnp.isfinite(nj[1]) & jnp.isfinite(nj[2]) & jnp.isfinite(nj[3])
         fin = fin & jnp.isfinite(xh1) & jnp.isfinite(xh2) & jnp.isfinite(xh3)
         f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
-        packed = jnp.stack([
-            f(fu), f(fv), f(uu), f(uv), f(vc1), f(vc2), f(q1), f(q2), f(qd1), f(qd2), f(qc1), f(qc2), f(pd1), f(pd2),
-            f(ts1 / n_sub), f(ts2 / n_sub), f(pk1), f(pk2), f(dtau), f(z_hat), f(Z),
-            f(dropped), f(outlier & ~hold), f(~visible), f(near_sing), f(nsat), f(fin)])
+        # Two-component signals stay pairs of scalars: a stack would be a
+        # concatenate fusion, which XLA:CPU does not vectorise and which
+        # recomputes each operand's whole cone (sim._pack stacks them once, at the end).
+        sig = dict(
+            f=(fu, fv), f_meas=(uu, uv), v_c=(vc1, vc2), q=(q1, q2), qd=(qd1, qd2), qd_cmd=(qc1, qc2), p_dot=(pd1, pd2),
+            tau=(ts1 / n_sub, ts2 / n_sub), tau_peak=(pk1, pk2), dtau=dtau, z_hat=f(z_hat), z_true=Z,
+            dropped=dropped, outlier=outlier & ~hold, out_of_view=~visible, near_singular=near_sing, saturated=nsat,
+            finite=fin)
         new = tuple(nj) + (vi1, vi2, xh1, xh2, xh3, mu_, mv_) + tuple(buf) + tuple(vcb)
-        return new, packed
+        return new, sig
 
     return step
 

@@ -72,15 +72,15 @@ def rollout_metrics(sc: Scenario, key: jax.Array, window: int | None = 10) -> Me
     def step(c, xs):
         lc, acc = c
         xs_loop, f_star, in_lap, first = xs
-        lc, packed = loop.step(lc, xs_loop)
-        sig = _sim._unpack(packed, _sim._SIGNAL_SIZES)
-        return (lc, _metrics._online_step(acc, sig, f_star, in_lap, first)), sig["f"]
+        lc, sig = loop.step(lc, xs_loop)
+        # The tip position leaves the scan as two (B,) rows (no stack: see _lean).
+        return (lc, _metrics._online_step(acc, sig, f_star, in_lap, first)), (sig["f"][0], sig["f"][1])
 
     if _sim.CHECKPOINT_OUTER:
         step = jax.checkpoint(step)
     xs = (loop.xs, loop.cmd.f_star, lap, jnp.arange(T) == 0)
-    (_, acc), f = jax.lax.scan(step, (loop.carry0, _metrics._online_init(dtype)), xs)
-    return _metrics._online_finalize(sc, acc, f, loop.cmd.xi, lap, window)
+    (_, acc), (fx, fy) = jax.lax.scan(step, (loop.carry0, _metrics._online_init(dtype)), xs)
+    return _metrics._online_finalize(sc, acc, jnp.stack([fx, fy], -1), loop.cmd.xi, lap, window)
 
 
 _batched = jax.jit(jax.vmap(rollout_metrics, in_axes=(None, 0)))

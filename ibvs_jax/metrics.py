@@ -325,25 +325,29 @@ def _online_init(dtype) -> _Acc:
 
 
 def _online_step(acc: _Acc, sig: dict, f_star, lap, first) -> _Acc:
-    """Add one visual step (``sig``: one step of the packed signals, unpacked;
+    """Add one visual step (``sig``: the loop step's signals, ``sim._Loop``;
     ``lap``: in the measured lap; ``first``: step 0) to the accumulators; the
     contour statistics are left to :func:`_online_finalize` (vectorised over
     the stored tip positions: inside the loop the closest-point search costs
     more kernels per step than it saves)."""
-    f = sig["f"]
-    tr = _norm(f - f_star)
-    derr = jnp.abs(sig["z_hat"] - sig["z_true"]) / sig["z_true"]
-    z = jnp.zeros((), tr.dtype)
+    dtype = f_star.dtype
+    ex, ey = sig["f"][0] - f_star[0], sig["f"][1] - f_star[1]
+    tr2 = ex * ex + ey * ey
+    tr = jnp.where(tr2 > 0, jnp.sqrt(jnp.where(tr2 > 0, tr2, 1.0)), jnp.where(jnp.isnan(tr2), tr2, 0.0))  # as _norm
+    z_hat, z_true = jnp.asarray(sig["z_hat"], dtype), jnp.asarray(sig["z_true"], dtype)
+    derr = jnp.abs(z_hat - z_true) / z_true
+    z = jnp.zeros((), dtype)
     w = lambda x: jnp.where(lap, x, z)  # noqa: E731
     mx = lambda m, x: jnp.where(lap, jnp.maximum(m, x), m)  # noqa: E731
     cnt = lambda n, b: n + b.astype(n.dtype)  # noqa: E731
     return _Acc(
         t_s1=acc.t_s1 + w(tr), t_s2=acc.t_s2 + w(tr * tr), t_mx=mx(acc.t_mx, tr),
         d_s1=acc.d_s1 + w(derr), d_mx=mx(acc.d_mx, derr), d_last=jnp.where(lap | first, derr, acc.d_last),
-        chat=acc.chat + w(sig["dtau"]), tau_pk=jnp.maximum(acc.tau_pk, jnp.max(sig["tau_peak"])),
+        chat=acc.chat + w(jnp.asarray(sig["dtau"], dtype)),
+        tau_pk=jnp.maximum(acc.tau_pk, jnp.maximum(sig["tau_peak"][0], sig["tau_peak"][1]).astype(dtype)),
         n_drop=cnt(acc.n_drop, sig["dropped"]), n_outl=cnt(acc.n_outl, sig["outlier"]),
         n_oov=cnt(acc.n_oov, sig["out_of_view"]), n_sing=cnt(acc.n_sing, sig["near_singular"]),
-        n_sat=acc.n_sat + sig["saturated"].astype(acc.n_sat.dtype), fin=acc.fin & sig["finite"],
+        n_sat=acc.n_sat + jnp.round(sig["saturated"]).astype(acc.n_sat.dtype), fin=acc.fin & sig["finite"],
         n_lap=cnt(acc.n_lap, lap),
     )
 

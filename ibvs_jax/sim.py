@@ -553,8 +553,10 @@ def initial_joint_angles(sc: Scenario) -> jax.Array:
 
 
 class _Loop(NamedTuple):
-    """The closed loop, ready to scan: ``step(carry, xs) -> (carry, packed)``
-    (one visual step, *not* checkpointed; ``packed`` follows ``_SIGNAL_SIZES``)."""
+    """The closed loop, ready to scan: ``step(carry, xs) -> (carry, signals)``
+    (one visual step, *not* checkpointed; ``signals``: dict with the keys of
+    ``_SIGNAL_SIZES``, a two-component signal as a (2,) array or a pair of
+    scalars — :func:`_pack` takes either)."""
 
     step: object
     carry0: object
@@ -664,8 +666,8 @@ def _loop(sc: Scenario, key: jax.Array) -> _Loop:
             x_hat = c.x_hat
         js_new, tau_last, tau_mean, tau_peak, dtau, nsat = inner(js, c.tau_prev, qd_cmd)
         finite = jnp.all(jnp.isfinite(js_new.q)) & jnp.all(jnp.isfinite(js_new.qd)) & jnp.all(jnp.isfinite(x_hat))
-        # Only state-dependent signals leave the scan, packed into one vector per
-        # step: one dynamic-update-slice instead of ~20 (measurably cheaper on CPU).
+        # Only state-dependent signals leave the step (``_simulate`` packs them into one
+        # vector per step: one dynamic-update-slice instead of ~20, measurably cheaper on CPU).
         out = dict(
             f=f_true, f_meas=f_used, v_c=v_c, q=js.q, qd=js.qd, qd_cmd=qd_cmd, p_dot=p_dot, tau=tau_mean, tau_peak=tau_peak,
             dtau=dtau, z_hat=z_hat, z_true=z_true, dropped=m.dropped, outlier=m.outlier, out_of_view=m.out_of_view,
@@ -673,7 +675,7 @@ def _loop(sc: Scenario, key: jax.Array) -> _Loop:
         )
         new = _Carry(joint=js_new, tau_prev=tau_last, e_int=e_int, x_hat=x_hat, f_last=m.f_meas, meas_buf=meas_buf,
                      vc_buf=vc_buf)
-        return new, _pack(out, dtype)
+        return new, out
 
     xs = (cmd.f_star, cmd.f_star_dot, f_ref_all, draws)
     if LEAN_STEP and sc.integrator == "euler" and sc.joint_substeps == 1 and FUSED_JOINT_LOOP:
@@ -685,10 +687,17 @@ def _loop(sc: Scenario, key: jax.Array) -> _Loop:
 
 def _simulate(sc: Scenario, key: jax.Array) -> Rollout:
     loop = _loop(sc, key)
-    step = jax.checkpoint(loop.step) if CHECKPOINT_OUTER else loop.step
+    dtype = sc.fixed_depth.dtype
+
+    def step(c, xs):
+        c, sig = loop.step(c, xs)
+        return c, _pack(sig, dtype)
+
+    if CHECKPOINT_OUTER:
+        step = jax.checkpoint(step)
     _, packed = jax.lax.scan(step, loop.carry0, loop.xs)
     sig = _unpack(packed, _SIGNAL_SIZES)
-    cmd, f_ref_all, T, dtype = loop.cmd, loop.f_ref, sc.n_steps, sc.fixed_depth.dtype
+    cmd, f_ref_all, T = loop.cmd, loop.f_ref, sc.n_steps
     return Rollout(
         t=jnp.arange(T, dtype=dtype) * sc.Tv, f_star=cmd.f_star, f_star_dot=cmd.f_star_dot, f_ref=f_ref_all,
         e=sig["f_meas"] - f_ref_all, xi=cmd.xi, **sig,
@@ -702,7 +711,11 @@ _SIGNAL_SIZES = dict(f=2, f_meas=2, v_c=2, q=2, qd=2, qd_cmd=2, p_dot=2, tau=2, 
 
 
 def _pack(out: dict, dtype) -> jax.Array:
-    return jnp.concatenate([jnp.reshape(out[k], (-1,)).astype(dtype) for k in _SIGNAL_SIZES])
+    parts = []
+    for k in _SIGNAL_SIZES:
+        v = out[k]
+        parts += list(v) if isinstance(v, tuple) else [v]
+    return jnp.concatenate([jnp.reshape(jnp.asarray(v).astype(dtype), (-1,)) for v in parts])
 
 
 def _unpack(packed: jax.Array, sizes: dict) -> dict:
