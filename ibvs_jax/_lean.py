@@ -25,7 +25,12 @@ import jax.numpy as jnp
 
 from . import observer as _observer
 from . import robot as _robot
+from ._fusion import stage as _stage
 from ._trig import sincos
+
+#: Materialise the values the parts of the step share (:func:`ibvs_jax._fusion.stage`).
+STAGES = True
+
 
 def flatten_carry(c, d: int, measured_obs: bool) -> tuple:
     """The readable loop's carry (``sim._Carry``) as the flat scalar tuple."""
@@ -79,6 +84,9 @@ def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool):
             return fsd - sc.smc.k * e - sc.smc.Ks[j] * jnp.sign(S)  # eq. 25
         return fsd - sc.smc.k * e - sc.smc.Ks[j] * jnp.tanh(sc.smc.Kb[j] * S)  # eq. 27
 
+    # A 1.0 that XLA cannot fold (a parameter of the program): see _stage.
+    one = jax.lax.stop_gradient(sc.fixed_depth / sc.fixed_depth) if STAGES else None
+
     def step(c, xs):
         f_star, f_star_dot, f_ref, draw = xs
         joint = c[:12]
@@ -91,6 +99,8 @@ def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool):
         qm1, qm2 = enc(q1, res[0]), enc(q2, res[1])
         s1, c1 = sincos(q1)
         s12, c12 = sincos(q1 + q2)
+        if STAGES:  # each of sin, cos needs both polynomials (by quadrant): compute them once
+            s1, c1, s12, c12 = _stage((s1, c1, s12, c12), one)
         px, py = l1 * c1 + l2 * c12, l1 * s1 + l2 * s12
         dx, dy, dz = px - t[0], py - t[1], 0.0 - t[2]
         X = dx * R[0, 0] + dy * R[1, 0] + dz * R[2, 0]
@@ -98,6 +108,8 @@ def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool):
         Z = dx * R[0, 2] + dy * R[1, 2] + dz * R[2, 2]
         iz = 1.0 / Z
         fu, fv = mu * X * iz + u0, mu * Y * iz + v0
+        if STAGES:
+            fu, fv, Z, qm1, qm2 = _stage((fu, fv, Z, qm1, qm2), one)
         # Measurement (camera.measure): noise, outlier, drop / out of view → hold the last one.
         outlier = draw.outlier_u < noise.outlier_prob
         mu_, mv_ = fu + noise.sigma_px * draw.gauss[0], fv + noise.sigma_px * draw.gauss[1]
@@ -117,6 +129,8 @@ def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool):
         vi1 = jnp.clip(vi1 + e1 * Tv, -lim, lim)
         vi2 = jnp.clip(vi2 + e2 * Tv, -lim, lim)
         vc1, vc2 = control(e1, vi1, f_star_dot[0], 0), control(e2, vi2, f_star_dot[1], 1)
+        if STAGES:
+            uu, uv, mu_, mv_, vi1, vi2, vc1, vc2 = _stage((uu, uv, mu_, mv_, vi1, vi2, vc1, vc2), one)
         if sc.depth_mode == "observer":
             ok = xh3 > _observer.INV_DEPTH_MIN
             z_hat = jnp.where(ok, 1.0 / jnp.where(ok, xh3, 1.0), 1.0 / _observer.INV_DEPTH_MIN)
@@ -137,6 +151,8 @@ def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool):
         # q̇_cmd = J_R(q_m)⁻¹ ṙ by damped least squares (controllers.dls_solve).
         sm1, cm1 = sincos(qm1)
         sm12, cm12 = sincos(qm1 + qm2)
+        if STAGES:
+            sm1, cm1, sm12, cm12 = _stage((sm1, cm1, sm12, cm12), one)
         ja, jb = -lm1 * sm1 - lm2 * sm12, -lm2 * sm12
         jc, jd = lm1 * cm1 + lm2 * cm12, lm2 * cm12
         w = jnp.abs(ja * jd - jb * jc)
@@ -146,6 +162,8 @@ def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool):
         y1, y2 = (A22 * rx - A12 * ry) / dA, (A11 * ry - A12 * rx) / dA
         qc1, qc2 = ja * y1 + jc * y2, jb * y1 + jd * y2
         near_sing = w < sc.dls_w0
+        if STAGES:
+            qc1, qc2, ja, jb, jc, jd, z_hat = _stage((qc1, qc2, ja, jb, jc, jd, z_hat), one)
         # Model tip velocity from the encoders, J q̇_est; the observer (eq. 13–15).
         pd1, pd2 = ja * qe1 + jb * qe2, jc * qe1 + jd * qe2
         if sc.depth_mode == "observer":

@@ -42,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from ._fusion import stage as _stage
 from ._trig import sincos
 from ._pytree import (
     as_float,
@@ -781,6 +782,10 @@ def joint_hold(p: RobotParams, state: JointState, tau_prev: jax.Array, qd_cmd: j
                           dtau=dtau, n_saturated=nsat)
 
 
+#: Materialise the torques, sincos and joint-space forces once per joint step (``_lean._stage``).
+HOLD_STAGES = True
+
+
 def joint_hold_flat(p: RobotParams, flat: tuple, c1: jax.Array, c2: jax.Array, dt: float, n: int,
                     quantize_encoders: bool = True) -> tuple:
     """:func:`joint_hold` on a flat tuple of per-joint scalars (what the lean
@@ -811,6 +816,8 @@ def joint_hold_flat(p: RobotParams, flat: tuple, c1: jax.Array, c2: jax.Array, d
         x = q / r
         return r * (x + lax.stop_gradient(jnp.floor(x + 0.5) - x))
 
+    one = lax.stop_gradient(p.tau_max[0] / p.tau_max[0]) if HOLD_STAGES else None  # a run-time 1.0 for _stage
+
     def pi(cmd, qe, ei, j):
         e = cmd - qe
         eb = ei + dt * e
@@ -826,12 +833,16 @@ def joint_hold_flat(p: RobotParams, flat: tuple, c1: jax.Array, c2: jax.Array, d
         t1, ei1 = pi(c1, qe1, ei1, 0)
         t2, ei2 = pi(c2, qe2, ei2, 1)
         s2, cq2 = sincos(q2)
+        if HOLD_STAGES:
+            t1, t2, s2, cq2 = _stage((t1, t2, s2, cq2), one)
         m11 = base1 + 2.0 * kk * cq2
         m12 = m12c + kk * cq2
         h = kk * s2
         r1 = (t1 - (-h * (2.0 * qd1 * qd2 + qd2 * qd2))) - (fv[0] * qd1 + fc[0] * jnp.tanh(qd1 / eps))
         r2 = (t2 - h * qd1 * qd1) - (fv[1] * qd2 + fc[1] * jnp.tanh(qd2 / eps))
         inv_det = 1.0 / (m11 * m22 - m12 * m12)
+        if HOLD_STAGES:
+            r1, r2 = _stage((r1, r2), one)
         qd1 = qd1 + dt * ((m22 * r1 - m12 * r2) * inv_det)
         qd2 = qd2 + dt * ((m11 * r2 - m12 * r1) * inv_det)
         sat = ((jnp.abs(t1) >= tsat[0]) | (jnp.abs(t2) >= tsat[1])).astype(dtype)
