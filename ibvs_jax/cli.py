@@ -25,6 +25,10 @@ import os
 import sys
 import time
 
+# Shared with the studies (ibvs_jax.reproduce), which must not import the command line.
+from .runtime import enable_compile_cache as _enable_compile_cache
+from .runtime import setup_devices as _setup_devices
+
 
 def _one_line(msg: str) -> str:
     return " ".join(str(msg).split())
@@ -135,45 +139,6 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--devices", type=_int_at_least("--devices", 1, 1024), default=None, metavar="N")
     r.add_argument("--json", action="store_true", help="print the report's numbers as JSON on stdout")
     return p
-
-
-def _enable_compile_cache() -> str | None:
-    """JAX's persistent compilation cache, on by default for every subcommand (a
-    second run loads the compiled programs instead of compiling them): under
-    ``$IBVS_JAX_CACHE_DIR`` (``""`` turns it off), default
-    ``~/.cache/ibvs_jax/xla``; a cache the user configured
-    (``JAX_COMPILATION_CACHE_DIR``) is left alone. Library users: see README
-    ("Speed")."""
-    import jax
-
-    if jax.config.jax_compilation_cache_dir:
-        return jax.config.jax_compilation_cache_dir
-    d = os.environ.get("IBVS_JAX_CACHE_DIR")
-    if d == "":
-        return None
-    if d is None:
-        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-        d = os.path.join(base, "ibvs_jax", "xla")
-    try:
-        os.makedirs(d, exist_ok=True)
-        jax.config.update("jax_compilation_cache_dir", d)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-    except OSError:
-        return None
-    return d
-
-
-def _setup_devices(n: int | None) -> None:
-    n = n or os.cpu_count() or 1
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in flags:
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
-    import jax
-
-    try:
-        jax.config.update("jax_num_cpu_devices", n)
-    except Exception:  # older JAX: the XLA flag above does it
-        pass
 
 
 def _scenario(args, **extra):

@@ -71,6 +71,7 @@ from . import camera as _camera
 from . import controllers as _ctrl
 from . import metrics as _metrics
 from . import robot as _robot
+from . import runtime as _runtime
 from . import sim as _sim
 from . import tuning as _tune
 from .metrics import Metrics
@@ -1933,13 +1934,6 @@ class StudyError(RuntimeError):
                          f"{os.fspath(Path(out) / 'results.json')}")
 
 
-def _enable_compile_cache() -> str | None:
-    """The CLI's persistent compilation cache (:func:`ibvs_jax.cli._enable_compile_cache`)."""
-    from .cli import _enable_compile_cache as enable
-
-    return enable()
-
-
 def _summary_line(doc: dict) -> str:
     parts = [f"{c['id']}: {c['verdict']}" for c in doc["claims"]]
     return "; ".join(parts)
@@ -1948,7 +1942,7 @@ def _summary_line(doc: dict) -> str:
 def cli(args) -> int:
     """``ibvs-jax reproduce`` (devices already set up by :func:`ibvs_jax.cli.main`)."""
     level = getattr(args, "level", None) or ("quick" if args.quick else "full")
-    _enable_compile_cache()
+    _runtime.enable_compile_cache()
     try:
         doc = run(args.out, level=level, progress=not args.json, studies=getattr(args, "studies", None))
     except StudyError as exc:
@@ -1984,9 +1978,7 @@ def main(argv=None, study: str | None = None, name: str | None = None) -> int:
         args.studies = [study]
     if args.devices is not None and args.devices < 1:
         p.error(f"--devices must be >= 1; got {args.devices}")
-    from .cli import _setup_devices
-
-    _setup_devices(args.devices)
+    _runtime.setup_devices(args.devices)
     try:
         return cli(args)
     except (ValueError, TypeError, OSError) as exc:
