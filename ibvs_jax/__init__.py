@@ -20,6 +20,7 @@ __version__ = "0.1.0"
 
 from . import camera, contour, controllers, feedrate, interpolator, metrics, observer, ph_spline, robot  # noqa: F401
 from . import checks, tuning  # noqa: F401
+from .batch import evaluate_checked, monte_carlo_checked, simulate_checked  # noqa: F401
 from .batch import loss, monte_carlo, seed_keys, sharded_value_and_grad  # noqa: F401
 from .camera import CameraParams, NoiseParams, make_camera, make_noise  # noqa: F401
 from .checks import (  # noqa: F401
@@ -27,9 +28,6 @@ from .checks import (  # noqa: F401
     check_metrics,
     check_rollout,
     check_scenario,
-    evaluate_checked,
-    monte_carlo_checked,
-    simulate_checked,
 )
 from .controllers import CONTROLLERS, PIGains, SMCGains, make_pi_gains, make_smc_gains  # noqa: F401
 from .metrics import Metrics, evaluate  # noqa: F401
@@ -47,3 +45,9 @@ from .sim import (  # noqa: F401
     simulate,
 )
 from .tuning import TuneResult, tune  # noqa: F401  (ij.tune is the function; the module is ibvs_jax.tuning)
+
+# The checked runners live with the batch runner: checks, which the loop itself calls, imports no
+# runner (tests/test_imports.py). They keep their documented names in checks (docs/errors.md §3).
+checks.simulate_checked = simulate_checked
+checks.evaluate_checked = evaluate_checked
+checks.monte_carlo_checked = monte_carlo_checked

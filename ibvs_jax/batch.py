@@ -195,6 +195,46 @@ def monte_carlo(
     return _global_contour_fallback(sc, keys, mb, devices)
 
 
+# --------------------------------------------------------------------------- checked mode
+
+
+def simulate_checked(sc: Scenario, key: jax.Array, *, names=None):
+    """:func:`ibvs_jax.simulate` with every check: :func:`~ibvs_jax.checks.check_scenario`,
+    :func:`~ibvs_jax.checks.check_key`, then :func:`~ibvs_jax.checks.check_rollout` on the result."""
+    _checks.check_scenario(sc)
+    _checks.check_key(key)
+    roll = _sim.simulate(sc, key)
+    _checks.check_rollout(roll, names=names)
+    return roll
+
+
+def evaluate_checked(sc: Scenario, roll):
+    """:func:`ibvs_jax.evaluate` with :func:`~ibvs_jax.checks.check_rollout_matches`,
+    :func:`~ibvs_jax.checks.check_rollout` (names the first non-finite signal and time) and
+    :func:`~ibvs_jax.checks.check_metrics`."""
+    _checks.check_scenario(sc, workspace=False)
+    _checks.check_rollout_matches(sc, roll)
+    _checks.check_rollout(roll)
+    m = _metrics.evaluate(sc, roll)
+    _checks.check_metrics(m)
+    return m
+
+
+def monte_carlo_checked(sc: Scenario, n_seeds: int = 256, seed: int = 0, **kwargs) -> Metrics:
+    """:func:`monte_carlo` with :func:`~ibvs_jax.checks.check_scenario` before and
+    :func:`~ibvs_jax.checks.check_metrics` after (the error names the first bad seed index ``i``;
+    ``simulate_checked(sc, keys[i])`` then gives the signal and time)."""
+    _checks.check_scenario(sc)
+    if kwargs.get("keys") is not None:
+        _checks.check_keys(kwargs["keys"])
+    m = monte_carlo(sc, n_seeds=n_seeds, seed=seed, **kwargs)
+    _checks.check_metrics(m)
+    return m
+
+
+# --------------------------------------------------------------------------- training loss
+
+
 def loss_from_metrics(sc: Scenario, m: Metrics) -> jax.Array:
     """Scalar loss from per-seed metrics: mean lap-2 RMS contour error (px)
     + ``sc.loss_w_tracking`` × mean RMS tracking error (px)

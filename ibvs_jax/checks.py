@@ -21,8 +21,15 @@ Three layers, all in Python, outside the jitted loop (no callbacks):
   and the time and step where it first appears, e.g.
   ``non-finite value in rollout.qd at t = 3.420 s (step 171)``;
   :func:`check_metrics` does the same for metrics (naming the seed).
-  :func:`simulate_checked`, :func:`evaluate_checked` and
-  :func:`monte_carlo_checked` are the checked versions of the public calls.
+  The checked versions of the public calls, ``simulate_checked``,
+  ``evaluate_checked`` and ``monte_carlo_checked``, run the loop, so they live
+  with the batch runner (:mod:`ibvs_jax.batch`); the package also exposes them
+  here (``checks.simulate_checked``), as documented in docs/errors.md.
+
+Layering: the simulator (``sim``, ``metrics``, ``batch``) calls these checks,
+so this module imports none of them (tests/test_imports.py). It knows the
+simulator's types by name (:func:`_is_a`) and restates the four static-choice
+tuples that sim.py defines (tests/test_errors.py checks that they agree).
 
 A post-check costs one pass over the outputs on the host (a few ms for a
 rollout) and nothing inside the loop, so the jitted code, its speed and its
@@ -42,6 +49,13 @@ from ._pytree import check_choice, is_tracer
 #: Upper bound on the simulated horizon, visual steps (10,000 s at 50 Hz).
 #: Guards against absurd feed rates (``feed_rate=1e-6`` would allocate ~1e12 steps).
 MAX_VISUAL_STEPS = 500_000
+
+#: ``sim.DEPTH_MODES``, ``sim.OBSERVER_INPUTS``, ``sim.INTEGRATORS``, ``sim.PROFILES``, restated:
+#: sim imports this module, so this one cannot import sim (tests/test_errors.py: the same tuples).
+DEPTH_MODES = ("fixed", "observer", "true")
+OBSERVER_INPUTS = ("command", "measured")
+INTEGRATORS = ("euler", "rk4")
+PROFILES = ("scurve", "trapezoid")
 
 
 class NonFiniteError(FloatingPointError, ValueError):
@@ -64,6 +78,12 @@ class NonFiniteError(FloatingPointError, ValueError):
 
 
 _is_tracer = is_tracer
+
+
+def _is_a(x: Any, name: str, module: str = "ibvs_jax.sim") -> bool:
+    """``isinstance(x, module.name)`` without importing ``module`` (subclasses count):
+    an object of that class exists only once its module is loaded."""
+    return any(c.__name__ == name and c.__module__ == module for c in type(x).__mro__)
 
 
 def _fmt(arr: np.ndarray) -> str:
@@ -180,16 +200,15 @@ def _check_int(name: str, val: Any, lo: int, hi: int | None = None, unit: str = 
 
 def _check_static(sc) -> None:
     from . import interpolator as _interp
-    from . import sim as _sim
     from .controllers import CONTROLLERS
 
     check_choice("scenario.controller", sc.controller, CONTROLLERS)
-    check_choice("scenario.depth_mode", sc.depth_mode, _sim.DEPTH_MODES)
-    check_choice("scenario.observer_input", sc.observer_input, _sim.OBSERVER_INPUTS)
+    check_choice("scenario.depth_mode", sc.depth_mode, DEPTH_MODES)
+    check_choice("scenario.observer_input", sc.observer_input, OBSERVER_INPUTS)
     check_choice("scenario.interp_method", sc.interp_method, _interp.METHODS)
-    check_choice("scenario.integrator", sc.integrator, _sim.INTEGRATORS)
+    check_choice("scenario.integrator", sc.integrator, INTEGRATORS)
     check_choice("scenario.elbow", sc.elbow, ("up", "down"))
-    check_choice("scenario.feed.profile", sc.feed.profile, _sim.PROFILES)
+    check_choice("scenario.feed.profile", sc.feed.profile, PROFILES)
     for name in ("quantize_encoders", "compare_delayed", "p_feedforward", "truncated"):
         if not hasattr(sc, name):
             continue
@@ -322,9 +341,7 @@ def check_scenario(sc, *, workspace: bool = True, batch_ndim: int = 0):
       TypeError: not a Scenario; wrong types/dtypes.
       ValueError: naming the field, the value and what is allowed.
     """
-    from . import sim as _sim
-
-    if not isinstance(sc, _sim.Scenario):
+    if not _is_a(sc, "Scenario"):
         raise TypeError(f"expected an ibvs_jax Scenario (ibvs_jax.default_scenario / make_scenario); "
                         f"got {type(sc).__name__}.")
     _check_static(sc)
@@ -389,23 +406,16 @@ def check_scenario(sc, *, workspace: bool = True, batch_ndim: int = 0):
 # --------------------------------------------------------------------------- rollouts and metrics
 
 
-def _rollout_type():
-    from .sim import Rollout
-
-    return Rollout
-
-
 def check_rollout_matches(sc, roll) -> None:
     """``roll`` is a :class:`~ibvs_jax.sim.Rollout` of ``sc``: T = ``sc.n_steps`` on every signal."""
-    Rollout = _rollout_type()
-    if not isinstance(roll, Rollout):
+    if not _is_a(roll, "Rollout"):
         raise TypeError(f"roll must be an ibvs_jax Rollout (from ibvs_jax.simulate); got {type(roll).__name__}.")
     T = np.shape(roll.t)[-1] if np.ndim(roll.t) else None
     if T != sc.n_steps:
         raise ValueError(f"the rollout has T = {T} visual steps but the scenario simulates n_steps = "
                          f"{sc.n_steps}: evaluate a rollout with the scenario that produced it.")
     lead = np.shape(roll.t)
-    for name in Rollout._fields:
+    for name in type(roll)._fields:
         shp = np.shape(getattr(roll, name))
         if shp[:len(lead)] != lead:
             raise ValueError(f"rollout.{name} has shape {shp}; its leading axes must be {lead} (seeds…, T).")
@@ -501,46 +511,3 @@ def check_metrics(m, *, require_all_finite: bool = True) -> None:
                 f"the rollout{where} had a non-finite state (Metrics.all_finite is False); locate it with "
                 "ibvs_jax.checks.simulate_checked(sc, key).",
                 signal="Metrics.all_finite", seed=seed)
-
-
-# --------------------------------------------------------------------------- checked mode
-
-
-def simulate_checked(sc, key, *, names: Iterable[str] | None = None):
-    """:func:`ibvs_jax.simulate` with every check: :func:`check_scenario`,
-    :func:`check_key`, then :func:`check_rollout` on the result."""
-    from . import sim as _sim
-
-    check_scenario(sc)
-    check_key(key)
-    roll = _sim.simulate(sc, key)
-    check_rollout(roll, names=names)
-    return roll
-
-
-def evaluate_checked(sc, roll):
-    """:func:`ibvs_jax.evaluate` with :func:`check_rollout_matches`,
-    :func:`check_rollout` (names the first non-finite signal and time) and
-    :func:`check_metrics`."""
-    from . import metrics as _metrics
-
-    check_scenario(sc, workspace=False)
-    check_rollout_matches(sc, roll)
-    check_rollout(roll)
-    m = _metrics.evaluate(sc, roll)
-    check_metrics(m)
-    return m
-
-
-def monte_carlo_checked(sc, n_seeds: int = 256, seed: int = 0, **kwargs):
-    """:func:`ibvs_jax.monte_carlo` with :func:`check_scenario` before and
-    :func:`check_metrics` after (the error names the first bad seed index ``i``;
-    ``simulate_checked(sc, keys[i])`` then gives the signal and time)."""
-    from . import batch as _batch
-
-    check_scenario(sc)
-    if kwargs.get("keys") is not None:
-        check_keys(kwargs["keys"])
-    m = _batch.monte_carlo(sc, n_seeds=n_seeds, seed=seed, **kwargs)
-    check_metrics(m)
-    return m

@@ -251,8 +251,8 @@ def cmd_simulate(args) -> int:
     t0 = time.perf_counter()
     key = ij.seed_keys(args.seed, max(args.seeds, 1))
     if args.check:
-        roll = checks.simulate_checked(sc, key[0])
-        m = checks.evaluate_checked(sc, roll)
+        roll = ij.simulate_checked(sc, key[0])
+        m = ij.evaluate_checked(sc, roll)
     else:
         roll = ij.simulate(sc, key[0])
         m = ij.evaluate(sc, roll)

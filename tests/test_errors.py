@@ -251,6 +251,17 @@ def test_check_scenario_accepts_valid(sc):
     checks.check_scenario(b, batch_ndim=1)
 
 
+def test_checks_restates_the_simulators_choices():
+    # checks cannot import sim (sim calls it): its copies of sim's static choices must agree
+    for name in ("DEPTH_MODES", "OBSERVER_INPUTS", "INTEGRATORS", "PROFILES"):
+        assert getattr(checks, name) == getattr(sim, name), name
+    # the checked runners live in batch; the documented names in checks are the same functions
+    from ibvs_jax import batch
+
+    for name in ("simulate_checked", "evaluate_checked", "monte_carlo_checked"):
+        assert getattr(checks, name) is getattr(batch, name) is getattr(ij, name), name
+
+
 def test_contour_out_of_view_is_rejected(pts):
     # Shifted 250 px down: the start point is still in view and reachable, so
     # make_scenario accepts it today; the contour's lower part is below the image.
