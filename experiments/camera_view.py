@@ -1,6 +1,6 @@
 """The simulated camera view during contour following: the paper's Fig. 12.
 
-Study ``camera_view`` of ``ibvs-jax reproduce`` (ibvs_jax/reproduce.py), run alone. Writes
+Study ``camera_view`` of ``ibvs-jax reproduce`` (ibvs_jax/studies/camera_view.py), run alone. Writes
 fig12_camera_view_montage.png (snapshots every 0.62 s of lap 2) and camera_view_lap2.gif
 under DIR/figures/, and DIR/results.json and DIR/report.md for this study.
 

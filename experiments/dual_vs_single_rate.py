@@ -1,7 +1,7 @@
 """Beyond the paper: dual-rate (50 Hz visual / 1 kHz joint) vs single-rate loops
 (both at 50 Hz, with re-tuned joint and visual gains; both at 1 kHz, a 1 kHz camera).
 
-Study ``rates`` of ``ibvs-jax reproduce`` (ibvs_jax/reproduce.py), run alone. Writes
+Study ``rates`` of ``ibvs-jax reproduce`` (ibvs_jax/studies/rates.py), run alone. Writes
 rates_dual_vs_single.png and rates_single50_grid.png
 under DIR/figures/, and DIR/results.json and DIR/report.md for this study.
 

@@ -1,6 +1,6 @@
 """Fixed depth vs depth observer with SMC-tanh: the paper's Fig. 9, 10 and 11.
 
-Study ``observer`` of ``ibvs-jax reproduce`` (ibvs_jax/reproduce.py), run alone. Writes
+Study ``observer`` of ``ibvs-jax reproduce`` (ibvs_jax/studies/observer.py), run alone. Writes
 fig9_tracking_error_time.png, fig10_contour_error_time.png (errors against time),
 fig11_observer_vs_fixed.png (averages with 95 % CIs) and depth_estimate.png (Ẑ against Z)
 under DIR/figures/, and DIR/results.json and DIR/report.md for this study.

@@ -2,7 +2,7 @@
 focal-length error (±10 %) and outliers, for PI, SMC-tanh and their tuned gains
 (runs the tuning study first for the tuned gains).
 
-Study ``robustness`` of ``ibvs-jax reproduce`` (ibvs_jax/reproduce.py), run alone. Writes
+Study ``robustness`` of ``ibvs-jax reproduce`` (ibvs_jax/studies/robustness.py), run alone. Writes
 robustness.png
 under DIR/figures/, and DIR/results.json and DIR/report.md for this study.
 

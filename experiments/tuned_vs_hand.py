@@ -2,7 +2,7 @@
 (both tuned by the same tuner on the same loss and seeds); the CMA-ES comparison of
 experiments/tune_vs_cmaes.py at the full level.
 
-Study ``tuning`` of ``ibvs-jax reproduce`` (ibvs_jax/reproduce.py), run alone. Writes
+Study ``tuning`` of ``ibvs-jax reproduce`` (ibvs_jax/studies/tuning.py), run alone. Writes
 tuning_loss.png, tuned_vs_hand.png, contour_error_along_path_tuned.png (and cmaes/)
 under DIR/figures/, and DIR/results.json and DIR/report.md for this study.
 
