@@ -138,6 +138,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quick", action="store_true", help="fewer seeds and shorter studies (~2 min)")
     r.add_argument("--devices", type=_int_at_least("--devices", 1, 1024), default=None, metavar="N")
     r.add_argument("--json", action="store_true", help="print the report's numbers as JSON on stdout")
+    from .studies import parse_names
+
+    r.add_argument("--only", dest="studies", type=parse_names, default=None, metavar="STUDY,...",
+                   help="run only these studies, e.g. tuning,rates (default: all)")
     return p
 
 

@@ -1,4 +1,4 @@
-"""`ibvs-jax reproduce` (ibvs_jax/reproduce.py, ibvs_jax/camera_view.py).
+"""`ibvs-jax reproduce` (ibvs_jax/reproduce.py, ibvs_jax/studies/, ibvs_jax/camera_view.py).
 
 * the statistics and verdict rules against independent references (scipy,
   hand-built cases);
@@ -6,7 +6,18 @@
 * the camera view's projection of the arm against robot + camera;
 * the CI smoke test: ``ibvs-jax reproduce --quick`` in a subprocess
   (float32, 2 host devices, through the CLI's ``main``), checking that the
-  report, results.json (with the claim verdicts) and every figure are written.
+  report, results.json (with the claim verdicts) and every figure are written;
+  the same run's results.json against a golden file (below);
+* ``--only``: names checked before anything runs, only those studies run.
+
+Golden file. ``tests/data/reproduce_quick_golden.json`` is the results.json of
+that run (float32, 2 host devices) made by the code before the studies were
+split into modules (commit 4b0a376, from cae465f), with the keys of
+:data:`GOLDEN_EXCLUDE` (timings, versions, file sizes) dropped. Every other key
+and value must match: strings, ints and bools exactly, floats to
+rtol 1e-6 / atol 1e-9. A change that is *meant* to move the numbers (the
+simulator, a study) regenerates it: ``IBVS_JAX_WRITE_GOLDEN=1 pytest
+tests/test_reproduce.py -k golden`` (then review the diff of the JSON).
 """
 
 from __future__ import annotations
@@ -16,6 +27,8 @@ import math
 import os
 import subprocess
 import sys
+from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -25,6 +38,10 @@ from ibvs_jax import reproduce as R
 
 PNG = b"\x89PNG\r\n\x1a\n"
 GIF = b"GIF89a"
+GOLDEN = Path(__file__).parent / "data" / "reproduce_quick_golden.json"
+#: Keys (at any depth) not compared with the golden file: wall times, versions and the
+#: GIF's size in bytes (its encoder's version), none of them a result.
+GOLDEN_EXCLUDE = frozenset({"runtime_s", "timings", "versions", "wall_s", "gif_bytes"})
 
 
 # --------------------------------------------------------------------------- statistics
@@ -241,16 +258,24 @@ def test_cli_reproduce_options():
         R.run("unused", studies=["nope"], progress=False)
 
 
-@pytest.mark.slow
-def test_quick_run_writes_report_results_and_figures(tmp_path):
-    # The CI smoke test of the issue: `ibvs-jax reproduce --quick` as a user runs it
-    # (the CLI's main, 2 host devices, a cold compile cache), then every artefact.
-    out = tmp_path / "rep"
-    env = dict(os.environ, IBVS_JAX_CACHE_DIR=str(tmp_path / "xla"), MPLBACKEND="Agg")
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    """`ibvs-jax reproduce --quick` as a user runs it (the CLI's main, 2 host devices, a
+    cold compile cache), once for the tests below."""
+    tmp = tmp_path_factory.mktemp("reproduce")
+    out = tmp / "rep"
+    env = dict(os.environ, IBVS_JAX_CACHE_DIR=str(tmp / "xla"), MPLBACKEND="Agg")
     env.pop("XLA_FLAGS", None)
     cli = "import sys; from ibvs_jax.cli import main; sys.exit(main())"
     proc = subprocess.run([sys.executable, "-c", cli, "reproduce", "--quick", "--out", str(out), "--devices", "2",
                            "--json"], capture_output=True, text=True, env=env, timeout=900)
+    return SimpleNamespace(proc=proc, out=out)
+
+
+@pytest.mark.slow
+def test_quick_run_writes_report_results_and_figures(quick_run):
+    # The CI smoke test of the issue: every artefact of the quick run.
+    proc, out = quick_run.proc, quick_run.out
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
     doc = json.loads((out / "results.json").read_text())
@@ -296,3 +321,113 @@ def test_quick_run_writes_report_results_and_figures(tmp_path):
     np.testing.assert_allclose(ms["pi_linearised"]["gains"]["pi.Ki"], k * Ks * Kb, rtol=1e-4)
     assert "A second tuning start" in report
     assert doc["meta"]["runtime_s"] > 0 and doc["meta"]["versions"]["jax"]
+
+
+def _golden_view(x):
+    """``x`` without the :data:`GOLDEN_EXCLUDE` keys."""
+    if isinstance(x, dict):
+        return {k: _golden_view(v) for k, v in x.items() if k not in GOLDEN_EXCLUDE}
+    if isinstance(x, list):
+        return [_golden_view(v) for v in x]
+    return x
+
+
+def _differences(got, want, path="", out=None, rtol=1e-6, atol=1e-9) -> list:
+    """Every place where ``got`` differs from ``want``: keys, lengths and types;
+    strings, ints, bools and None exactly; floats to ``atol + rtol |want|`` (NaN = NaN)."""
+    out = [] if out is None else out
+    if isinstance(want, dict) and isinstance(got, dict):
+        for k in sorted(set(want) | set(got), key=str):
+            if k not in got:
+                out.append(f"{path}.{k}: missing")
+            elif k not in want:
+                out.append(f"{path}.{k}: not in the golden file")
+            else:
+                _differences(got[k], want[k], f"{path}.{k}", out, rtol, atol)
+    elif isinstance(want, list) and isinstance(got, list):
+        if len(got) != len(want):
+            out.append(f"{path}: length {len(got)}, golden {len(want)}")
+        for i, (g, w) in enumerate(zip(got, want)):
+            _differences(g, w, f"{path}[{i}]", out, rtol, atol)
+    elif isinstance(want, float) and isinstance(got, float):
+        if not (got == want or (math.isnan(got) and math.isnan(want)) or abs(got - want) <= atol + rtol * abs(want)):
+            out.append(f"{path}: {got!r}, golden {want!r}")
+    elif type(got) is not type(want) or got != want:
+        out.append(f"{path}: {got!r}, golden {want!r}")
+    return out
+
+
+def test_golden_comparison_finds_differences():
+    # the comparison can fail: a float beyond the tolerance, an int, a string, a key, a length, a type
+    want = {"a": 1.0, "b": [1, 2], "c": "x", "d": {"e": None}, "f": float("nan"), "timings": {"t": 1.0}}
+    assert _differences(_golden_view(want), _golden_view(dict(want, timings={"t": 9.0}))) == []
+    assert _differences({**want, "a": 1.0 + 1e-7}, want) == []
+    assert _differences({**want, "a": 1.0 + 1e-5}, want) == [".a: 1.00001, golden 1.0"]
+    assert _differences({**want, "b": [1, 3]}, want) == [".b[1]: 3, golden 2"]
+    assert _differences({**want, "b": [1]}, want) == [".b: length 1, golden 2"]
+    assert _differences({**want, "c": "y"}, want) == [".c: 'y', golden 'x'"]
+    assert _differences({**want, "b": [1, 2.0]}, want) == [".b[1]: 2.0, golden 2"]
+    assert _differences({**want, "d": {}}, want) == [".d.e: missing"]
+    assert _differences({**want, "g": 0}, want) == [".g: not in the golden file"]
+
+
+@pytest.mark.slow
+def test_quick_run_matches_the_golden_results(quick_run):
+    # No behaviour change: results.json of the quick run (same seeds, levels and compiled
+    # programs) equals the one made before the studies were split into modules.
+    assert quick_run.proc.returncode == 0, quick_run.proc.stderr[-3000:]
+    got = _golden_view(json.loads((quick_run.out / "results.json").read_text()))
+    if os.environ.get("IBVS_JAX_WRITE_GOLDEN"):
+        GOLDEN.write_text(json.dumps(got, indent=1, ensure_ascii=False) + "\n")
+        pytest.skip(f"wrote {GOLDEN}")
+    diff = _differences(got, json.loads(GOLDEN.read_text()))
+    assert not diff, f"{len(diff)} differences from {GOLDEN.name}, e.g.:\n" + "\n".join(diff[:30])
+
+
+# --------------------------------------------------------------------------- --only
+
+
+def test_only_checks_names_before_anything_runs(capsys):
+    from ibvs_jax import cli
+
+    args = cli.build_parser().parse_args(["reproduce", "--only", "tuning, rates,tuning"])
+    assert args.studies == ["tuning", "rates"]
+    assert cli.build_parser().parse_args(["reproduce"]).studies is None
+    for bad, what in (("tuning,nope", "unknown study 'nope'"), ("tuning,", "an empty study name")):
+        with pytest.raises(SystemExit) as ei:
+            cli.main(["reproduce", "--only", bad, "--out", "unused"])
+        assert ei.value.code == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and what in err[0] and "allowed: " + ", ".join(R.STUDIES) in err[0], err
+        assert "Traceback" not in err[0]
+    with pytest.raises(SystemExit):
+        R.main(["--only", "nope"])
+    assert "unknown study 'nope'" in capsys.readouterr().err
+
+
+def test_only_runs_the_selected_studies(tmp_path, monkeypatch):
+    from ibvs_jax import cli
+
+    ran = []
+
+    def fake(name):
+        def run(ctx):
+            ran.append(name)
+            return R.StudyResult({"value": len(ran)}, {f"{name}_fig": ctx.figure(str(ctx.out / "x.png"), name)})
+
+        return run
+
+    monkeypatch.setattr(R, "_STUDY_FNS", {n: fake(n) for n in R.STUDIES})
+    for n in R.STUDIES:  # the real sections need the real numbers
+        monkeypatch.setattr(R.MODULES[n], "section", lambda numbers, figs, n=n: [f"## section {n}\n"])
+    args = cli.build_parser().parse_args(["reproduce", "--only", "rates,tuning", "--out", str(tmp_path), "--json"])
+    args.level = "smoke"
+    assert R.cli(args) == 0
+    doc = json.loads((tmp_path / "results.json").read_text())
+    assert ran == ["rates", "tuning"] and doc["meta"]["studies"] == ["rates", "tuning"]
+    assert doc["studies"] == {"rates": {"value": 1}, "tuning": {"value": 2}}
+    assert doc["figures"] == {"rates_fig": {"path": "x.png", "caption": "rates"},
+                              "tuning_fig": {"path": "x.png", "caption": "tuning"}}
+    assert doc["claims"] == []  # the claims come from the numbers, and these have none
+    report = (tmp_path / "report.md").read_text()
+    assert "## section rates" in report and "## section tuning" in report and "## section observer" not in report
