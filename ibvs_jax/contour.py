@@ -92,6 +92,10 @@ The morphological clean-up still removes what is narrower than its kernel
 (hairs, but also the last pixels of a pointed tip — 2.5–5.5 px of a spike
 with a 16° point — and fills slots narrower than ≈ 3 px); ``morph_kernel=0`` keeps
 them, for images without hairs or specks.
+
+Size (~950 lines, a third of them docstrings): one offline pipeline — the
+built-in object, its rendering and the extraction from an image share the
+pixel and orientation conventions above; nothing here is traced.
 """
 
 from __future__ import annotations

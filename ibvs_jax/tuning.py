@@ -30,6 +30,10 @@ The jitted objective is cached (a few entries) on everything it depends on
 except the starting values of the tuned gains (they are overwritten by
 ``exp θ``), so repeated runs on one scenario — resuming in-process, sweeps
 over starting gains, the CMA-ES comparison — compile once.
+
+Size (~720 lines): one tuner whose objective, seed streams, checkpoint and
+loop share their state; the loss figure and the CLI glue at the end are its
+only separable parts.
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""The package's import graph: no circle, and nothing imports the command line.
+"""The package's import graph: no circle, and nothing imports the command line;
+and no module over ~600 lines without a reason in its docstring.
 
 The graph is read from the source with :mod:`ast` (nothing is imported), and
 every ``import`` counts, the ones inside functions too: a late import hides a
@@ -184,3 +185,22 @@ def test_checks_imports_nothing_above_the_loop(graph):
              "ibvs_jax.metrics"}
     assert not (graph["ibvs_jax.checks"] & above), graph["ibvs_jax.checks"]
     assert not any(d.startswith("ibvs_jax.studies") for d in graph["ibvs_jax.checks"])
+
+
+#: Lines above which a module's docstring must say why it is one module (a paragraph "Size ...").
+MAX_LINES = 600
+#: Over the limit, reason still to be written by the owners of work in progress there
+#: (issue 13 did not edit them: the speed work of issue 12 is in sim.py and robot.py).
+SIZE_PENDING = {"ibvs_jax/sim.py", "ibvs_jax/robot.py"}
+
+
+def test_long_modules_say_why():
+    long = {}
+    for path in sorted(PKG.rglob("*.py")):
+        n = len(path.read_text().splitlines())
+        if n > MAX_LINES:
+            doc = ast.get_docstring(ast.parse(path.read_text())) or ""
+            name = path.relative_to(PKG.parent).as_posix()
+            if not any(line.startswith("Size") for line in doc.splitlines()) and name not in SIZE_PENDING:
+                long[name] = n
+    assert not long, f"modules over {MAX_LINES} lines without a 'Size ...' paragraph in the docstring: {long}"
