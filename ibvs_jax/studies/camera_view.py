@@ -28,12 +28,13 @@ def run(ctx: Context) -> StudyResult:
                        title=f"Simulated camera view every 0.62 s, lap 2 ({t0:.2f}-{t1:.2f} s): SMC-tanh + depth "
                              f"observer, seed 0. Blue: arm; orange: tip; magenta ring: command f*; green: last 3 s")
     figs["fig12"] = ctx.figure(mont["path"], "Fig. 12 analogue: snapshots of the simulated camera view every 0.62 s "
-                                           "over lap 2 (arm, tip, command and desired contour).")
+                                             "over lap 2 (arm, tip, command and desired contour).")
     gif = _cv.animate(view, str(ctx.fig_dir / "camera_view_lap2.gif"), start=t0, stop=t1, step_s=ctx.s.gif_step_s)
     figs["gif"] = ctx.figure(gif["path"], f"Animated camera view of lap 2 ({gif['n_frames']} frames, one per "
                                           f"{ctx.s.gif_step_s:g} s, played at {gif['frame_ms']} ms per frame).")
-    return StudyResult({"montage_frames": mont["n_frames"], "montage_times_s": mont["times"], "gif_frames": gif["n_frames"],
-            "gif_frame_ms": gif["frame_ms"], "gif_bytes": os.path.getsize(gif["path"])}, figs)
+    numbers = {"montage_frames": mont["n_frames"], "montage_times_s": mont["times"], "gif_frames": gif["n_frames"],
+               "gif_frame_ms": gif["frame_ms"], "gif_bytes": os.path.getsize(gif["path"])}
+    return StudyResult(numbers, figs)
 
 
 def section(cv: dict, figs: dict) -> list:

@@ -48,7 +48,7 @@ def save(fig, path: str) -> str:
 
 
 def bar_figure(groups: list, keys: Sequence[str], path: str, title: str, ref: int | None = None,
-                cmp: int | None = None, rel_to: int | None = None) -> str:
+               cmp: int | None = None, rel_to: int | None = None) -> str:
     """Bars of per-seed means with 95 % CIs; ``groups``: (label, Batch, color, hatch).
     With ``ref``/``cmp`` indices, each panel's subtitle gives the paired
     difference cmp − ref (relative, with its CI); with ``rel_to``, every other
@@ -102,7 +102,8 @@ def shade_lap2(ax, b: Batch, N: int):
         ax.axvspan(t[m][0], t[m][-1], color="0.9", zorder=0, lw=0)
 
 
-def contour_figure(ctx: Context, sc: Scenario, b: Batch, label: str, color: str, path: str, zoom_px: float = 9.0) -> str:
+def contour_figure(ctx: Context, sc: Scenario, b: Batch, label: str, color: str, path: str,
+                   zoom_px: float = 9.0) -> str:
     plt = pyplot()
     N = sc.path.n_segments
     lap = lap2(b, N)

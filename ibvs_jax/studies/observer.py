@@ -29,7 +29,7 @@ def run(ctx: Context) -> StudyResult:
                     "feature as input, eq. 16) started from the same value",
            "fixed": summarize(fixed), "observer": summarize(obs),
            "observer_minus_fixed": {k: paired(obs.m[k], fixed.m[k]) for k in CATEGORIES + ("tracking_rms",
-                                                                                            "contour_rms")}}
+                                                                                           "contour_rms")}}
     res["verdicts"] = {k: verdict(res["observer_minus_fixed"][k]) for k in CATEGORIES}
     # Noise-free: isolates the depth effect from noise amplification (a leaf change, same compiles).
     f0 = ctx.evaluate(with_noise(ctx.scenario("smc_tanh/fixed"), sigma_px=0.0), "fixed, σ = 0", n=ctx.s.chunk,
@@ -87,15 +87,15 @@ def run(ctx: Context) -> StudyResult:
         figs[key] = ctx.figure(p, f"Fig. {key[3:]} analogue: {what} against time for (a) the fixed depth and (b) "
                                   f"the depth observer (SMC-tanh).")
     p11 = bar_figure([("fixed depth (0.85 Z)", fixed, C["fixed"], None),
-                       ("depth observer", obs, C["observer"], None),
-                       ("control: fixed depth, calibrated", fcal, C["fixed"], "//"),
-                       ("control: observer, gains × 0.85", og, C["observer"], "//")],
-                      CATEGORIES, ctx.fig_path("fig11_observer_vs_fixed.png"),
-                      f"Fig. 11 analogue: SMC-tanh with fixed depth vs depth observer, lap 2, {obs.n} seeds "
-                      f"(subtitles: paired difference; hatched: controls)", ref=0, cmp=1)
+                      ("depth observer", obs, C["observer"], None),
+                      ("control: fixed depth, calibrated", fcal, C["fixed"], "//"),
+                      ("control: observer, gains × 0.85", og, C["observer"], "//")],
+                     CATEGORIES, ctx.fig_path("fig11_observer_vs_fixed.png"),
+                     f"Fig. 11 analogue: SMC-tanh with fixed depth vs depth observer, lap 2, {obs.n} seeds "
+                     f"(subtitles: paired difference; hatched: controls)", ref=0, cmp=1)
     figs["fig11"] = ctx.figure(p11, "Fig. 11 analogue: average tracking and contour errors with a fixed depth and with "
-                                  "the depth observer, 95 % CIs; hatched: a calibrated fixed depth, and the observer "
-                                  "with the feedback gains scaled like the short fixed depth scales them.")
+                                    "the depth observer, 95 % CIs; hatched: a calibrated fixed depth, and the observer "
+                                    "with the feedback gains scaled like the short fixed depth scales them.")
     with style():
         fig, (ax, axe) = plt.subplots(2, 1, figsize=(11, 5.0), sharex=True, gridspec_kw=dict(height_ratios=[1.6, 1]))
         t = obs.t
@@ -167,19 +167,19 @@ def section(ob: dict, figs: dict) -> list:
     L.append(f"Setup: {ob['setup']}.\n")
     L.append(img(figs, "fig9") + "\n" + img(figs, "fig10") + "\n" + img(figs, "fig11"))
     L.append(table(metric_rows({"fixed depth": ob["fixed"], "observer": ob["observer"]}),
-                    ["lap 2 (px)", "fixed depth", "observer"]))
+                   ["lap 2 (px)", "fixed depth", "observer"]))
     L.append(table([[LABELS[k], fmt_diff(ob["observer_minus_fixed"][k]), ob["verdicts"][k],
-                      fmt_diff(ob["noise_free"]["observer_minus_fixed"][k])] for k in CATEGORIES],
-                    ["", "observer − fixed (σ = 0.5 px)", "observer is", "observer − fixed, noise-free"]))
+                     fmt_diff(ob["noise_free"]["observer_minus_fixed"][k])] for k in CATEGORIES],
+                   ["", "observer − fixed (σ = 0.5 px)", "observer is", "observer − fixed, noise-free"]))
     co = ob.get("controls")
     if co:
         L.append("Controls (same seeds): a fixed depth that is short by 15 % also scales the command by ≈ 0.85, "
                  "i.e. lowers the loop gain, which amplifies the image noise less.\n")
         L.append(table([[LABELS[k], fmt(ob["fixed"][k]), fmt(ob["observer"][k]),
-                          fmt(co["fixed_calibrated"][k]), fmt(co["observer_gain085"][k]),
-                          fmt_diff(co["observer_gain085"]["minus_fixed"][k])] for k in CATEGORIES],
-                        ["lap 2 (px)", "fixed 0.85 Z", "observer", "fixed, calibrated",
-                         "observer, k & K_s × 0.85", "observer ×0.85 − fixed 0.85 Z"]))
+                         fmt(co["fixed_calibrated"][k]), fmt(co["observer_gain085"][k]),
+                         fmt_diff(co["observer_gain085"]["minus_fixed"][k])] for k in CATEGORIES],
+                       ["lap 2 (px)", "fixed 0.85 Z", "observer", "fixed, calibrated",
+                        "observer, k & K_s × 0.85", "observer ×0.85 − fixed 0.85 Z"]))
     L.append(f"Noise-free runs: {ob['noise_free']['note']}.\n")
     d = ob["depth"]
     L.append(f"Depth: true tip depth on lap 2 {d['true_depth_lap2_m']['min']:.3f}–{d['true_depth_lap2_m']['max']:.3f}"

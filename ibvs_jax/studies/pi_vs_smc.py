@@ -37,27 +37,27 @@ def run(ctx: Context) -> StudyResult:
         "pi": {k: ci95(v) for k, v in cb_p.items() if k not in ("fraction_near_corner", "per_corner")},
         "smc": {k: ci95(v) for k, v in cb_s.items() if k not in ("fraction_near_corner", "per_corner")},
         "smc_minus_pi": {k: paired(cb_s[k], cb_p[k]) for k in ("contour_corner", "contour_straight",
-                                                                "tracking_corner", "tracking_straight")},
+                                                               "tracking_corner", "tracking_straight")},
         "per_corner_smc_minus_pi": per_corner(sc, smc, pi),
     }
     ctx.status("figures 6-8")
     p6 = contour_figure(ctx, sc, pi, "PI", C["pi"], ctx.fig_path("fig6_pi_contour.png"))
     figs["fig6"] = ctx.figure(p6, "Fig. 6 analogue: PI, fixed depth — desired vs actual contour (lap 2), zoom on the "
-                                "sharpest corner.")
+                                  "sharpest corner.")
     p7 = contour_figure(ctx, sc, smc, "SMC-tanh", C["smc_tanh"], ctx.fig_path("fig7_smc_contour.png"))
-    figs["fig7"] = ctx.figure(p7, "Fig. 7 analogue: SMC-tanh, fixed depth — desired vs actual contour (lap 2), zoom on "
-                                "the sharpest corner.")
+    figs["fig7"] = ctx.figure(p7, "Fig. 7 analogue: SMC-tanh, fixed depth — desired vs actual contour (lap 2), "
+                                  "zoom on the sharpest corner.")
     p8 = bar_figure([("PI", pi, C["pi"], None), ("SMC-tanh", smc, C["smc_tanh"], None)], CATEGORIES,
-                     ctx.fig_path("fig8_pi_vs_smc.png"),
-                     f"Fig. 8 analogue: PI vs SMC-tanh, fixed depth, lap 2, {smc.n} seeds (bars: mean, whiskers: "
-                     f"95 % CI; subtitles: paired difference)", ref=0, cmp=1)
+                    ctx.fig_path("fig8_pi_vs_smc.png"),
+                    f"Fig. 8 analogue: PI vs SMC-tanh, fixed depth, lap 2, {smc.n} seeds (bars: mean, whiskers: "
+                    f"95 % CI; subtitles: paired difference)", ref=0, cmp=1)
     figs["fig8"] = ctx.figure(p8, f"Fig. 8 analogue: average tracking and contour errors (mean and max over lap 2) of "
-                                f"PI and SMC-tanh over {smc.n} seeds with 95 % CIs.")
+                                  f"PI and SMC-tanh over {smc.n} seeds with 95 % CIs.")
     pa = along_path_figure(ctx, sc, [("PI", pi, C["pi"], "-"), ("SMC-tanh", smc, C["smc_tanh"], "-")],
-                            ctx.fig_path("contour_error_along_path.png"),
-                            "Where the contour error arises: PI vs SMC-tanh (fixed depth) along the contour")
+                           ctx.fig_path("contour_error_along_path.png"),
+                           "Where the contour error arises: PI vs SMC-tanh (fixed depth) along the contour")
     figs["along_path"] = ctx.figure(pa, "Contour error against position on the contour (lap 2, mean over seeds, "
-                                      "corners shaded) and the paired difference SMC-tanh − PI.")
+                                        "corners shaded) and the paired difference SMC-tanh − PI.")
     return StudyResult(res, figs)
 
 
@@ -100,15 +100,15 @@ def section(st: dict, figs: dict) -> list:
     L.append(img(figs, "fig6") + "\n" + img(figs, "fig7"))
     L.append(img(figs, "fig8"))
     L.append(table(metric_rows({"PI": st["pi"], "SMC-tanh": st["smc"]}) ,
-                    ["lap 2 (px)", "PI", "SMC-tanh"]))
+                   ["lap 2 (px)", "PI", "SMC-tanh"]))
     L.append("Paired difference SMC − PI:\n")
     L.append(table([[LABELS[k], fmt_diff(st["smc_minus_pi"][k]), st["verdicts"].get(k, "")]
-                     for k in CATEGORIES], ["", "SMC − PI", "SMC is"]))
+                    for k in CATEGORIES], ["", "SMC − PI", "SMC is"]))
     co = st["corners"]
     L.append(f"Where: {co['definition']} ({100 * co['fraction_near_corner']:.0f} % of lap 2).\n")
     L.append(table([[k.replace("_", " "), fmt(co["pi"][k]), fmt(co["smc"][k]), fmt_diff(co["smc_minus_pi"][k])]
-                     for k in ("contour_corner", "contour_straight", "tracking_corner", "tracking_straight")],
-                    ["mean error (px)", "PI", "SMC-tanh", "SMC − PI"]))
+                    for k in ("contour_corner", "contour_straight", "tracking_corner", "tracking_straight")],
+                   ["mean error (px)", "PI", "SMC-tanh", "SMC − PI"]))
     if co.get("per_corner_smc_minus_pi"):
         L.append("Per corner (lap-2 mean contour error near each corner region):\n")
         L.append(per_corner_table(co["per_corner_smc_minus_pi"], "PI", "SMC-tanh"))

@@ -55,7 +55,7 @@ def run(ctx: Context) -> StudyResult:
             res["single50"] = {"crossover_hz": best["crossover_hz"], "gain_scale": best["gain_scale"],
                                **summarize(b50),
                                "minus_dual": {k: paired(b50.m[k], dual.m[k]) for k in CATEGORIES + ("contour_rms",
-                                                                                                     "tracking_rms")}}
+                                                                                                    "tracking_rms")}}
             out["single 50 Hz (re-tuned)"] = b50
     else:
         res["note"] = f"single-rate loops not run at level {s.level!r}"
@@ -85,8 +85,8 @@ def run(ctx: Context) -> StudyResult:
     cols = ["#1b9e77", "#7570b3", "#e7298a", "#66a61e", "#e6ab02"]
     groups = [(k, b, cols[i % len(cols)], None) for i, (k, b) in enumerate(out.items())]
     p = bar_figure(groups, CATEGORIES, ctx.fig_path("rates_dual_vs_single.png"),
-                    f"Dual-rate vs single-rate loops (SMC-tanh, fixed depth, {dual.n} seeds; in brackets: paired "
-                    f"difference to the dual-rate loop)", rel_to=0)
+                   f"Dual-rate vs single-rate loops (SMC-tanh, fixed depth, {dual.n} seeds; in brackets: paired "
+                   f"difference to the dual-rate loop)", rel_to=0)
     figs["rates"] = ctx.figure(p, "Dual-rate (50 Hz visual / 1 kHz joint) vs single-rate loops.")
     if len(grid) > 1:
         with style():
@@ -116,7 +116,8 @@ def run(ctx: Context) -> StudyResult:
             ax.set_title(f"Single-rate 50 Hz: selection grid ({s.chunk} selection seeds)")
             fig.tight_layout()
             pg = save(fig, ctx.fig_path("rates_single50_grid.png"))
-        figs["rates_grid"] = ctx.figure(pg, "Selection of the single-rate 50 Hz joint and visual gains (selection seeds).")
+        figs["rates_grid"] = ctx.figure(pg, "Selection of the single-rate 50 Hz joint and visual gains (selection "
+                                            "seeds).")
     return StudyResult(res, figs)
 
 

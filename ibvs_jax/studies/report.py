@@ -132,7 +132,7 @@ def render_report(doc: dict) -> str:
                                for k in CATEGORIES if nums.get(k) and nums[k]["rel_pct"] is not None)
         rows.append([c["claim"], c["condition"], f"**{c['verdict']}**", detail])
     L.append(table(rows, ["claim", "condition", "verdict here", "paired difference (negative = SMC / observer "
-                                                                  "better)"]))
+                                                                "better)"]))
     L.append("Verdict rules: per category, *better* when the paired 95 % CI of the difference lies below 0, *worse* "
              "above, *tie* otherwise; a claim **holds** when better in every category, **partly** when better in some "
              "and never worse, **mixed** when better in some and worse in others, **does not hold** when better in "

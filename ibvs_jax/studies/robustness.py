@@ -33,7 +33,7 @@ def run(ctx: Context) -> StudyResult:
         return tuned_scenario(ctx, ctrl, gains, config) if gains else ctx.scenario(config)
 
     sweeps = {"noise": ("image noise σ (px)", list(s.noise_px)), "delay": ("measurement delay (visual steps of 20 ms)",
-                                                                         list(s.delays)),
+                                                                           list(s.delays)),
               "focal": ("model focal length / true (μ̂/μ)", list(s.mu_scales)),
               "outliers": ("outlier probability per frame (20 px)", list(s.outlier_probs))}
     res = {"setup": f"fixed depth, {s.n_sweep} seeds per point (same seeds everywhere); defaults σ = 0.5 px, delay 1, "
@@ -97,7 +97,7 @@ def run(ctx: Context) -> StudyResult:
                           for vn, rows in d.items()} for sw, d in data.items()}
     ctx.status("robustness figure")
     look = {"PI (hand)": (C["pi"], "--", "o", "none"), "SMC-tanh (hand)": (C["smc_tanh"], "--", "s", "none"),
-             "PI (tuned)": (C["pi"], "-", "o", None), "SMC-tanh (tuned)": (C["smc_tanh"], "-", "s", None)}
+            "PI (tuned)": (C["pi"], "-", "o", None), "SMC-tanh (tuned)": (C["smc_tanh"], "-", "s", None)}
     with style():
         fig, axes = plt.subplots(2, 4, figsize=(15, 6.4), squeeze=False)
         for j, (sw, (xlabel, _)) in enumerate(sweeps.items()):
@@ -138,7 +138,7 @@ def run(ctx: Context) -> StudyResult:
         fig.tight_layout()
         p = save(fig, ctx.fig_path("robustness.png"))
     figs["robustness"] = ctx.figure(p, "Robustness sweeps over image noise, measurement delay, focal-length error and "
-                                     "outliers for hand and tuned PI and SMC-tanh.")
+                                       "outliers for hand and tuned PI and SMC-tanh.")
     return StudyResult(res, figs)
 
 

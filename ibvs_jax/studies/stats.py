@@ -79,8 +79,8 @@ def claim_verdict(per_metric: dict, emphasis: Sequence[str] = ()) -> str:
 
 
 def summarize(b: Batch, keys: Sequence[str] = ("tracking_mean", "tracking_rms", "tracking_max", "contour_mean",
-                                                "contour_rms", "contour_max", "depth_err_mean", "chatter",
-                                                "tau_peak")) -> dict:
+                                               "contour_rms", "contour_max", "depth_err_mean", "chatter",
+                                               "tau_peak")) -> dict:
     out = {k: ci95(b.m[k]) for k in keys}
     out["n_seeds"] = b.n
     out["n_nonfinite"] = int((~b.finite).sum())

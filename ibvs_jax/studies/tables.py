@@ -53,7 +53,7 @@ def per_corner_table(rows: list, b_label: str, a_label: str) -> str:
             out.append([f"{r['corner']}", f"{r['arc_px']:.0f}", f"{r['radius_px']:.0f}", part, fmt(r[kb]),
                         fmt(r[ka]), fmt_diff(r[kd]), verdict(r[kd])])
     return (table(out, ["corner", "sharpest at arc (px)", "min radius (px)", "window", b_label, a_label,
-                         f"{a_label} − {b_label}", f"{a_label} is"])
+                        f"{a_label} − {b_label}", f"{a_label} is"])
             + f"\nWindows: whole corner = {CORNER_BEFORE_PX:.0f} px before to {CORNER_AFTER_PX:.0f} px after the "
               f"portion with radius < {CORNER_RADIUS_PX:.0f} px; error peak = ±{PEAK_HALF_PX:.0f} px around the "
               f"largest seed-mean contour error in the corner (both configurations averaged: the same window for "

@@ -85,7 +85,7 @@ def _tracking_weighted(ctx: Context) -> dict | None:
     else:
         out["smc_kept"] = "hand"
     out["smc_minus_pi"] = {k: paired(smc.m[k], batches[("pi", "hand")].m[k]) for k in CATEGORIES + ("contour_rms",
-                                                                                                     "tracking_rms")}
+                                                                                                    "tracking_rms")}
     out["verdicts"] = {k: verdict(out["smc_minus_pi"][k]) for k in CATEGORIES}
     return out
 
@@ -118,7 +118,7 @@ def _multistart(ctx: Context, tuned: dict, tb: dict) -> dict | None:
                      "val_best_low_start": vl, "selected": sel, "tuned": summarize(b),
                      "low_minus_hand_start": {k: paired(b.m[k], tb[ctrl].m[k]) for k in CATEGORIES + ("contour_rms",)}}
     out["smc_minus_pi"] = {k: paired(best["smc_tanh"].m[k], best["pi"].m[k]) for k in CATEGORIES + ("contour_rms",
-                                                                                                     "tracking_rms")}
+                                                                                                    "tracking_rms")}
     out["verdicts"] = {k: verdict(out["smc_minus_pi"][k]) for k in CATEGORIES}
     # PI = linearisation of the selected tuned SMC (K_p = k + K_s K_b, K_i = k K_s K_b), as for the hand gains.
     g = restart["smc_tanh"].gains_after if out["smc_tanh"]["selected"] == "low" else tuned["smc_tanh"].gains_after
@@ -197,7 +197,7 @@ def run(ctx: Context) -> StudyResult:
     tb = {}
     for ctrl, r in tuned.items():
         b = ctx.batch(f"tuned {ctrl}/fixed", lambda r=r, ctrl=ctrl: (tuned_scenario(ctx, ctrl, r.gains_after),
-                                                                      f"{ctrl}/fixed"))
+                                                                     f"{ctrl}/fixed"))
         tb[ctrl] = b
         res[ctrl] = {"gains_hand": gains_jsonable(r.gains_before), "gains_tuned": gains_jsonable(r.gains_after),
                      "best_step": r.best_step, "steps_done": r.steps_done, "wall_s": r.wall_s,
@@ -249,16 +249,16 @@ def run(ctx: Context) -> StudyResult:
     groups = [("PI (hand)", hand["pi"], C["pi"], "//"), ("SMC-tanh (hand)", hand["smc_tanh"], C["smc_tanh"], "//"),
               ("PI (tuned)", tb["pi"], C["pi"], None), ("SMC-tanh (tuned)", tb["smc_tanh"], C["smc_tanh"], None)]
     p = bar_figure(groups, CATEGORIES + ("contour_rms",), ctx.fig_path("tuned_vs_hand.png"),
-                    f"Hand vs gradient-tuned gains on {tb['pi'].n} held-out seeds (fixed depth); subtitles: tuned SMC "
-                    f"vs tuned PI, paired", ref=2, cmp=3)
-    figs["tuned_vs_hand"] = ctx.figure(p, "Hand and gradient-tuned gains of PI and SMC-tanh on held-out seeds: the fair "
-                                        "version of the paper's comparison is the pair of solid bars.")
+                   f"Hand vs gradient-tuned gains on {tb['pi'].n} held-out seeds (fixed depth); subtitles: tuned SMC "
+                   f"vs tuned PI, paired", ref=2, cmp=3)
+    figs["tuned_vs_hand"] = ctx.figure(p, "Hand and gradient-tuned gains of PI and SMC-tanh on held-out seeds: the "
+                                          "fair version of the paper's comparison is the pair of solid bars.")
     pa = along_path_figure(ctx, sc, [("PI (tuned)", tb["pi"], C["pi"], "-"),
-                                      ("SMC-tanh (tuned)", tb["smc_tanh"], C["smc_tanh"], "-")],
-                            ctx.fig_path("contour_error_along_path_tuned.png"),
-                            "Where the contour error arises after fair tuning: tuned PI vs tuned SMC-tanh")
+                                     ("SMC-tanh (tuned)", tb["smc_tanh"], C["smc_tanh"], "-")],
+                           ctx.fig_path("contour_error_along_path_tuned.png"),
+                           "Where the contour error arises after fair tuning: tuned PI vs tuned SMC-tanh")
     figs["along_path_tuned"] = ctx.figure(pa, "Contour error along the contour for the tuned PI and tuned SMC-tanh, "
-                                            "and their paired difference.")
+                                              "and their paired difference.")
     res["cmaes"] = _cmaes(ctx, figs)
     return StudyResult(res, figs)
 
@@ -300,12 +300,12 @@ def section(tu: dict, figs: dict) -> list:
                          fmt(t["hand"]["contour_rms"]), fmt(t["tuned"]["contour_rms"]),
                          fmt_diff(t["tuned_minus_hand"]["contour_rms"])])
         L.append(table(rows, ["", "hand gains", "tuned gains", "best step", "contour RMS, hand",
-                               "contour RMS, tuned", "tuned − hand (held-out, paired)"]))
+                              "contour RMS, tuned", "tuned − hand (held-out, paired)"]))
         fair = tu["fair"]
         L.append("Tuned SMC-tanh − tuned PI (held-out seeds):\n")
         L.append(table([[LABELS[k], fmt_diff(fair["smc_minus_pi_tuned"][k]), fair["verdicts"].get(k, "")]
-                         for k in CATEGORIES + ("contour_rms", "tracking_rms")], ["", "SMC − PI (tuned)",
-                                                                                   "SMC is"]))
+                        for k in CATEGORIES + ("contour_rms", "tracking_rms")], ["", "SMC − PI (tuned)",
+                                                                                 "SMC is"]))
         L.append(f"Near corners: {fmt_diff(fair['corners_smc_minus_pi']['contour_corner'])}; elsewhere: "
                  f"{fmt_diff(fair['corners_smc_minus_pi']['contour_straight'])}.\n")
         if fair.get("per_corner_smc_minus_pi"):
@@ -323,11 +323,11 @@ def section(tu: dict, figs: dict) -> list:
                              fmt(t["tuned"]["contour_rms"]), fmt(t["tuned"]["tracking_max"]),
                              fmt_diff(t["low_minus_hand_start"]["contour_rms"])])
             L.append(table(rows, ["", "low start", "tuned from it", "best val loss: hand / low start",
-                                   "kept", "contour RMS (low start)", "tracking max (low start)",
-                                   "low − hand start, contour RMS"]))
+                                  "kept", "contour RMS (low start)", "tracking max (low start)",
+                                  "low − hand start, contour RMS"]))
             L.append("Best of the two starts, SMC-tanh − PI (held-out seeds):\n")
             L.append(table([[LABELS[k], fmt_diff(ms["smc_minus_pi"][k]), ms["verdicts"].get(k, "")]
-                             for k in CATEGORIES + ("contour_rms", "tracking_rms")], ["", "SMC − PI", "SMC is"]))
+                            for k in CATEGORIES + ("contour_rms", "tracking_rms")], ["", "SMC − PI", "SMC is"]))
             pl = ms["pi_linearised"]
             L.append(f"The PI that is the linearisation of the kept SMC ({fmt_gains(pl['gains'])}): contour RMS "
                      f"{fmt(pl['contour_rms'])}, tracking max {fmt(pl['tracking_max'])}; SMC − this PI, contour "
@@ -347,10 +347,10 @@ def section(tu: dict, figs: dict) -> list:
                              f"{t['val_best']:.4f}", fmt(t["loss"]), fmt(t["tuned"]["contour_rms"]),
                              fmt(t["tuned"]["tracking_rms"]), fmt(t["tuned"]["tracking_max"])])
             L.append(table(rows, ["", "tuned gains", "best val loss", "loss (held-out)", "contour RMS",
-                                   "tracking RMS", "tracking max"]))
+                                  "tracking RMS", "tracking max"]))
             L.append(f"SMC-tanh ({tw['smc_kept']} start, chosen on validation) − PI, both tuned on this loss:\n")
             L.append(table([[LABELS[k], fmt_diff(tw["smc_minus_pi"][k]), tw["verdicts"].get(k, "")]
-                             for k in CATEGORIES + ("contour_rms", "tracking_rms")], ["", "SMC − PI", "SMC is"]))
+                            for k in CATEGORIES + ("contour_rms", "tracking_rms")], ["", "SMC − PI", "SMC is"]))
     cm = tu.get("cmaes", {})
     L.append("### Gradient tuner vs CMA-ES\n")
     L.append(f"Status: **{cm.get('status', 'n/a')}**" + (f" — {cm['note']}" if cm.get("note") else "") + ".\n")
