@@ -50,8 +50,7 @@ from ._pytree import check_choice, is_tracer
 #: Guards against absurd feed rates (``feed_rate=1e-6`` would allocate ~1e12 steps).
 MAX_VISUAL_STEPS = 500_000
 
-#: ``sim.DEPTH_MODES``, ``sim.OBSERVER_INPUTS``, ``sim.INTEGRATORS``, ``sim.PROFILES``, restated:
-#: sim imports this module, so this one cannot import sim (tests/test_errors.py: the same tuples).
+#: The scenario's choices (``sim`` re-exports them: defined here because sim imports this module).
 DEPTH_MODES = ("fixed", "observer", "true")
 OBSERVER_INPUTS = ("command", "measured")
 INTEGRATORS = ("euler", "rk4")

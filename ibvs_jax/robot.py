@@ -30,6 +30,10 @@ Euler or RK4, optionally with substeps).
 
 All functions are pure, jittable, vmappable and differentiable, and follow the
 dtype of their inputs (float32 or float64). 2×2 inverses are written out.
+
+Size (~850 lines): kinematics, dynamics, encoders and the joint loop are one
+plant model with shared parameters; the fused hold period is kept next to
+its readable reference; about a third is docstrings.
 """
 
 from __future__ import annotations

@@ -12,6 +12,10 @@
 :func:`default_scenario` is the one documented place for every default of
 SPEC §3. A :class:`Scenario` is a frozen-dataclass pytree: continuous
 parameters are leaves (traced, differentiable), strings and sizes are static.
+
+Size (~800 lines): the Scenario, its defaults and validation, and the one
+scan share their static fields; the readable visual step stays here as the
+reference of the lean one (``ibvs_jax._lean``), about a third is docstrings.
 """
 
 from __future__ import annotations
@@ -43,14 +47,11 @@ from ._pytree import (
     static_field,
 )
 from .camera import CameraParams, NoiseParams
+from .checks import DEPTH_MODES, INTEGRATORS, OBSERVER_INPUTS, PROFILES  # the choices live with the validation
 from .controllers import CONTROLLERS, PIGains, SMCGains
 from .observer import ObserverGains
 from .robot import RobotParams
 
-DEPTH_MODES = ("fixed", "observer", "true")
-OBSERVER_INPUTS = ("command", "measured")
-PROFILES = ("scurve", "trapezoid")
-INTEGRATORS = ("euler", "rk4")
 
 #: Rematerialisation in reverse mode (read when ``_simulate`` is traced: set
 #: before the first call). Default: ``jax.checkpoint`` on the *outer* (visual)

@@ -251,10 +251,7 @@ def test_check_scenario_accepts_valid(sc):
     checks.check_scenario(b, batch_ndim=1)
 
 
-def test_checks_restates_the_simulators_choices():
-    # checks cannot import sim (sim calls it): its copies of sim's static choices must agree
-    for name in ("DEPTH_MODES", "OBSERVER_INPUTS", "INTEGRATORS", "PROFILES"):
-        assert getattr(checks, name) == getattr(sim, name), name
+def test_checked_runners_are_one_set_of_functions():
     # the checked runners live in batch; the documented names in checks are the same functions
     from ibvs_jax import batch
 

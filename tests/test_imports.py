@@ -191,7 +191,7 @@ def test_checks_imports_nothing_above_the_loop(graph):
 MAX_LINES = 600
 #: Over the limit, reason still to be written by the owners of work in progress there
 #: (issue 13 did not edit them: the speed work of issue 12 is in sim.py and robot.py).
-SIZE_PENDING = {"ibvs_jax/sim.py", "ibvs_jax/robot.py"}
+SIZE_PENDING: set = set()  # modules allowed to owe their reason (none now)
 
 
 def test_long_modules_say_why():
