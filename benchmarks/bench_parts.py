@@ -16,9 +16,12 @@ core with ``os.sched_setaffinity`` so the other core's load does not leak in):
   bound by per-element work, not by kernel launches;
 * the metrics step (``metrics._evaluate`` on stored rollouts) and its contour
   search alone — ms per batch;
-* ``--hlo``: instead, the kernels (fusions) and copies per iteration of each
-  while-loop body in the optimised HLO of the B-seed forward, for the lean and
-  the readable step (``sim.LEAN_STEP``, ``sim.FUSED_JOINT_LOOP``).
+* ``--hlo``: instead, the kernels (fusions), copies and fused operations per
+  iteration of each while-loop body in the optimised HLO of the B-seed
+  forward: ``simulate`` with the lean and the readable step
+  (``sim.LEAN_STEP``, ``sim.FUSED_JOINT_LOOP``), and ``batch.rollout_metrics``
+  (what ``monte_carlo`` runs) with and without the staging of
+  ``ibvs_jax._fusion.stage`` (``_lean.STAGES``, ``robot.HOLD_STAGES``).
 
 Timings are minima of 3–5 runs after a warm-up; nothing here is asserted.
 """
@@ -31,7 +34,10 @@ import time
 
 
 def _loop_bodies(hlo: str) -> list:
-    """'fusions + copies' per while-loop body of an optimised HLO module, largest first."""
+    """'fusions + copies (fused ops)' per while-loop body of an optimised HLO
+    module, largest first; fused ops = the arithmetic inside the body's fusions
+    (parameters, constants, broadcasts and bitcasts not counted): what XLA
+    computes per element and iteration, recomputation included."""
     import re
 
     comps, cur = {}, None
@@ -41,13 +47,20 @@ def _loop_bodies(hlo: str) -> list:
             comps[cur] = []
         elif cur and line.startswith("  "):
             comps[cur].append(line)
+    op = re.compile(r"\s*(?:ROOT )?%[\w.\-]+ = \S+ ([\w\-]+)\(")
+    skip = {"parameter", "constant", "broadcast", "bitcast", "get-tuple-element", "tuple"}
+
+    def fused_ops(comp):
+        return sum(1 for x in comps.get(comp, []) for m in [op.match(x)] if m and m.group(1) not in skip)
+
     bodies = {m.group(1) for ls in comps.values() for x in ls if " while(" in x
               for m in [re.search(r"body=%?([\w.\-]+)", x)] if m}
     out = []
     for b in bodies:
-        ops = [m.group(1) for x in comps[b] for m in [re.match(r"\s*(?:ROOT )?%[\w.\-]+ = \S+ ([\w\-]+)\(", x)] if m]
-        out.append((ops.count("fusion"), ops.count("copy")))
-    return [f"{f} fusions + {c} copies" for f, c in sorted(set(out), reverse=True)]
+        ops = [m.group(1) for x in comps[b] for m in [op.match(x)] if m]
+        work = sum(fused_ops(c.group(1)) for x in comps[b] if " fusion(" in x for c in [re.search(r"calls=%([\w.\-]+)", x)] if c)
+        out.append((ops.count("fusion"), ops.count("copy"), work))
+    return [f"{f} fusions + {c} copies ({w} fused ops)" for f, c, w in sorted(set(out), reverse=True)]
 
 
 def main(argv=None) -> int:
@@ -55,6 +68,9 @@ def main(argv=None) -> int:
     ap.add_argument("--B", type=int, default=256)
     ap.add_argument("--cores", type=int, nargs="*", default=None, help="pin to these cores (default: no pinning)")
     ap.add_argument("--hlo", action="store_true", help="count kernels per loop iteration instead of timing")
+    ap.add_argument("--slope", default=None, metavar="B,B,...",
+                    help="instead: joint-step and visual-step cost for these batch sizes (2 vs 40 joint steps "
+                         "per visual step, 200 visual steps, simulate only)")
     a = ap.parse_args(argv)
     if a.cores:
         os.sched_setaffinity(0, set(a.cores))
@@ -78,11 +94,31 @@ def main(argv=None) -> int:
         return min(ts)
 
     sc = ij.make_scenario()
+    if a.slope:
+        print(f"float32, {len(jax.devices())} device(s), affinity {sorted(os.sched_getaffinity(0))}")
+        for b in [int(x) for x in a.slope.split(",")]:
+            kb, pts = ij.seed_keys(0, b), []
+            for tj in (0.01, 0.0005):  # 2 and 40 joint steps per 20 ms visual step
+                s2 = ij.make_scenario(Tj=tj, n_steps=200)
+                c = jax.jit(jax.vmap(lambda s, k: jnp.sum(sim._simulate(s, k).q), in_axes=(None, 0))).lower(s2, kb).compile()
+                pts.append((s2.joint_steps_per_visual, best(c, s2, kb) / s2.n_steps))
+            (n1, t1), (n2, t2) = pts
+            tj_ = (t2 - t1) / (n2 - n1)
+            tv = t1 - n1 * tj_
+            print(f"B = {b:5d}: joint step {tj_ * 1e9:7.0f} ns ({tj_ / b * 1e9:5.1f} ns/seed), "
+                  f"visual step {tv * 1e9:8.0f} ns ({tv / b * 1e9:5.0f} ns/seed)")
+        return 0
     if a.hlo:
+        from ibvs_jax import _lean, batch
+
         for lean in (False, True):
             sim.LEAN_STEP = sim.FUSED_JOINT_LOOP = lean
             txt = jax.jit(jax.vmap(sim._simulate, in_axes=(None, 0))).lower(sc, keys).compile().as_text()
-            print(f"LEAN_STEP = FUSED_JOINT_LOOP = {lean}: " + "; ".join(_loop_bodies(txt)))
+            print(f"simulate, LEAN_STEP = FUSED_JOINT_LOOP = {lean}: " + "; ".join(_loop_bodies(txt)))
+        for staged in (False, True):  # what monte_carlo runs: simulate with the metrics inside the scan
+            _lean.STAGES = robot.HOLD_STAGES = staged
+            txt = jax.jit(jax.vmap(batch.rollout_metrics, in_axes=(None, 0))).lower(sc, keys).compile().as_text()
+            print(f"rollout_metrics (lean), _lean.STAGES = robot.HOLD_STAGES = {staged}: " + "; ".join(_loop_bodies(txt)))
         return 0
     p, dtype = sc.robot, sc.fixed_depth.dtype
     n_vis = sc.n_steps
