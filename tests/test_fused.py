@@ -58,8 +58,9 @@ def test_closed_loop_metrics_equal_with_the_fused_hold(monkeypatch):
     assert np.array_equal(np.asarray(m_fused.n_saturated), np.asarray(m_ref.n_saturated))
 
 
+# (The default configuration, SMC-tanh + command-input observer, is "faults" with the faults off: those
+# are traced values, so it is covered by that case's program; one substep by the measured-input cases.)
 LEAN_CASES = {
-    "smc_tanh-observer": dict(),
     "pi-fixed": dict(controller="pi", depth_mode="fixed"),
     "p-true": dict(controller="p", depth_mode="true"),
     "smc_sign-fixed": dict(controller="smc_sign", depth_mode="fixed"),

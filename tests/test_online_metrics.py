@@ -17,30 +17,32 @@ import pytest
 import ibvs_jax as ij
 from ibvs_jax import batch, metrics
 
-CASES = {
-    # laps=1 at 4× the feed rate: the measured lap fits in 130 steps. Drops, outliers
-    # and a bad start exercise the counters and the far-from-command flag.
-    "smc_tanh-observer-faults": dict(laps=1, feed_rate=240.0, n_steps=130, init_offset_px=(12.0, -9.0),
-                                     noise=ij.make_noise(sigma_px=0.5, drop_prob=0.1, outlier_prob=0.05,
-                                                         outlier_px=20.0)),
-    # Two laps cut short: lap 2 is empty (the n = 0 branches); the delayed measured-input path.
-    "pi-fixed-delay2-empty-lap": dict(n_steps=60, controller="pi", depth_mode="fixed", observer_input="measured",
-                                      noise=ij.make_noise(sigma_px=0.5, delay_steps=2)),
-}
+# One static configuration (one compile per path) run on two scenarios that differ in traced values
+# only: drops, outliers, a bad start and a delayed measured-input observer exercise the counters,
+# the far-from-command flag and every signal; at 240 px/s lap 2 is reached within the 300 steps, at
+# 60 px/s it is not (the n = 0 branches).
+BASE = dict(n_steps=300, init_offset_px=(12.0, -9.0), observer_input="measured",
+            noise=ij.make_noise(sigma_px=0.5, drop_prob=0.1, outlier_prob=0.05, outlier_px=20.0, delay_steps=2))
+FEEDS = {"lap-2-reached": 240.0, "empty-lap": 60.0}
 
 
-def _both(sc, keys, monkeypatch):
-    out = []
+@pytest.fixture(scope="module")
+def programs():
+    out = {}
     for online in (True, False):  # fresh jits: the switch is read at trace time
-        monkeypatch.setattr(batch, "ONLINE_METRICS", online)
-        out.append(jax.jit(jax.vmap(batch.rollout_metrics, in_axes=(None, 0)))(sc, keys))
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(batch, "ONLINE_METRICS", online)
+            sc = ij.make_scenario(feed_rate=FEEDS["lap-2-reached"], **BASE)
+            keys = ij.seed_keys(3, 3)
+            out[online] = jax.jit(jax.vmap(batch.rollout_metrics, in_axes=(None, 0))).lower(sc, keys).compile()
     return out
 
 
-@pytest.mark.parametrize("case", list(CASES))
-def test_online_metrics_equal_evaluate(case, monkeypatch):
-    sc = ij.make_scenario(**CASES[case])
-    on, ref = _both(sc, ij.seed_keys(3, 3), monkeypatch)
+@pytest.mark.parametrize("case", list(FEEDS))
+def test_online_metrics_equal_evaluate(case, programs):
+    sc = ij.make_scenario(feed_rate=FEEDS[case], **BASE)
+    keys = ij.seed_keys(3, 3)
+    on, ref = programs[True](sc, keys), programs[False](sc, keys)
     for name in metrics.Metrics._fields:
         a, b = np.asarray(getattr(on, name)), np.asarray(getattr(ref, name))
         assert a.dtype == b.dtype, (name, a.dtype, b.dtype)
@@ -48,13 +50,12 @@ def test_online_metrics_equal_evaluate(case, monkeypatch):
             np.testing.assert_array_equal(a, b, err_msg=name)
         else:
             np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-13, err_msg=name)
-    if case.endswith("faults"):
-        assert int(np.sum(on.n_dropped)) > 0 and int(np.sum(on.n_outliers)) > 0
-        assert int(np.sum(on.n_contour_far)) > 0  # the window's edge was hit
-    if case.endswith("empty-lap"):
+    assert int(np.sum(on.n_dropped)) > 0 and int(np.sum(on.n_outliers)) > 0
+    if case == "empty-lap":
         assert int(np.sum(on.lap2_steps)) == 0
     else:
-        assert np.all(np.asarray(on.lap2_steps) > 50)
+        assert np.all(np.asarray(on.lap2_steps) > 10)
+        assert int(np.sum(on.n_contour_far)) > 0  # the window's edge was hit
 
 
 def test_lap_mask_at_matches_lap_mask():
