@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 
@@ -22,4 +23,12 @@ def stage(values: tuple, one) -> tuple:
     return tuple(v / one if jnp.issubdtype(jnp.result_type(v), jnp.floating) else v for v in values)
 
 
-__all__ = ["stage"]
+def runtime_one(x) -> jax.Array:
+    """Exactly 1.0 (dtype of ``x``), computed from a program input ``x`` so that XLA
+    cannot fold it into a constant (a division by a constant 1.0 would be simplified
+    away). ``x / x`` is exactly 1 for finite ``x > 0``; any other ``x`` gives 1.0 too. No gradient."""
+    x = jax.lax.stop_gradient(jnp.asarray(x))
+    return jnp.where(jnp.isfinite(x) & (x > 0), x / jnp.where(x > 0, x, 1.0), jnp.ones_like(x))
+
+
+__all__ = ["runtime_one", "stage"]

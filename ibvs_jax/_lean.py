@@ -25,6 +25,7 @@ import jax.numpy as jnp
 
 from . import observer as _observer
 from . import robot as _robot
+from ._fusion import runtime_one
 from ._fusion import stage as _stage
 from ._trig import sincos
 
@@ -84,8 +85,8 @@ def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool):
             return fsd - sc.smc.k * e - sc.smc.Ks[j] * jnp.sign(S)  # eq. 25
         return fsd - sc.smc.k * e - sc.smc.Ks[j] * jnp.tanh(sc.smc.Kb[j] * S)  # eq. 27
 
-    # A 1.0 that XLA cannot fold (a parameter of the program): see _stage.
-    one = jax.lax.stop_gradient(sc.fixed_depth / sc.fixed_depth) if STAGES else None
+    # A 1.0 that XLA cannot fold (computed from a program input): see _fusion.stage.
+    one = runtime_one(sc.fixed_depth) if STAGES else None
 
     def step(c, xs):
         f_star, f_star_dot, f_ref, draw = xs

@@ -46,6 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from ._fusion import runtime_one
 from ._fusion import stage as _stage
 from ._trig import sincos
 from ._pytree import (
@@ -820,7 +821,7 @@ def joint_hold_flat(p: RobotParams, flat: tuple, c1: jax.Array, c2: jax.Array, d
         x = q / r
         return r * (x + lax.stop_gradient(jnp.floor(x + 0.5) - x))
 
-    one = lax.stop_gradient(p.tau_max[0] / p.tau_max[0]) if HOLD_STAGES else None  # a run-time 1.0 for _stage
+    one = runtime_one(p.tau_max[0]) if HOLD_STAGES else None  # a 1.0 XLA cannot fold, for _stage
 
     def pi(cmd, qe, ei, j):
         e = cmd - qe

@@ -88,3 +88,19 @@ def test_lean_visual_step_equals_the_readable_step(case, monkeypatch):
             np.testing.assert_array_equal(a, b, err_msg=name)
         else:
             np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12, err_msg=name)
+
+
+def test_runtime_one_is_exactly_one_and_staging_is_exact():
+    """_fusion.runtime_one: exactly 1.0 for any input (a NaN or 0 there would poison every staged
+    value); stage() leaves values and gradients unchanged."""
+    from ibvs_jax import _fusion
+
+    for dt in (jnp.float32, jnp.float64):
+        for x in (0.85, 1e-30, 3e38, 0.0, -2.0, np.inf, np.nan):
+            assert float(jax.jit(_fusion.runtime_one)(jnp.asarray(x, dt))) == 1.0, (dt, x)
+    v = jnp.asarray([0.3, -1.7e-8, 4.2e5])
+    one = _fusion.runtime_one(jnp.asarray(0.85))
+    (staged,) = jax.jit(lambda a, o: _fusion.stage((a,), o))(v, one)
+    assert np.array_equal(np.asarray(staged), np.asarray(v))
+    g = jax.grad(lambda a: jnp.sum(_fusion.stage((a * a,), _fusion.runtime_one(a[0]))[0]))(v)
+    np.testing.assert_array_equal(np.asarray(g), np.asarray(2 * v))
