@@ -85,11 +85,11 @@ def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool):
             return fsd - sc.smc.k * e - sc.smc.Ks[j] * jnp.sign(S)  # eq. 25
         return fsd - sc.smc.k * e - sc.smc.Ks[j] * jnp.tanh(sc.smc.Kb[j] * S)  # eq. 27
 
-    # A 1.0 that XLA cannot fold (computed from a program input): see _fusion.stage.
-    one = runtime_one(sc.fixed_depth) if STAGES else None
-
     def step(c, xs):
         f_star, f_star_dot, f_ref, draw = xs
+        # A 1.0 that XLA cannot fold (see _fusion.stage), from this step's noise draw: the
+        # scenario may be a compile-time constant (the tuner closes over it), the draws never are.
+        one = runtime_one(draw.drop_u + 1.0).astype(dtype) if STAGES else None
         joint = c[:12]
         q1, q2, qd1, qd2 = joint[0], joint[1], joint[2], joint[3]
         qe1, qe2 = joint[6], joint[7]
@@ -193,7 +193,8 @@ def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool):
                 n3 = jnp.where(n3 < lo, jnp.asarray(lo, n3.dtype), jnp.where(n3 > hi, jnp.asarray(hi, n3.dtype), n3))
                 xh1, xh2, xh3 = n1, n2, n3
         # The 20 joint steps with q̇_cmd held.
-        out = _robot.joint_hold_flat(rob, joint, qc1, qc2, sc.Tj, n_sub, quantize_encoders=sc.quantize_encoders)
+        out = _robot.joint_hold_flat(rob, joint, qc1, qc2, sc.Tj, n_sub, quantize_encoders=sc.quantize_encoders,
+                                     one=one)
         nj = out[:12]
         ts1, ts2, pk1, pk2, dtau, nsat = out[12:]
         fin = jnp.isfinite(nj[0]) & jnp.isfinite(nj[1]) & jnp.isfinite(nj[2]) & jnp.isfinite(nj[3])

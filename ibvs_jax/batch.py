@@ -48,7 +48,8 @@ def _check_count(name: str, n) -> int:
 
 #: Accumulate the metrics inside the loop's scan (default) instead of storing
 #: the rollout and evaluating it afterwards (``metrics.evaluate``, the
-#: reference; also what ``window=None`` runs). Read when traced.
+#: reference; also what ``window=None`` runs). Read when a function is traced:
+#: set it before the first call (a compiled function keeps its setting).
 ONLINE_METRICS = True
 
 
@@ -58,8 +59,12 @@ def rollout_metrics(sc: Scenario, key: jax.Array, window: int | None = 10) -> Me
 
     Same numbers as ``metrics.evaluate(sc, sim.simulate(sc, key))`` with that
     window (up to the order of summation), but the lap-2 statistics are
-    accumulated inside the closed loop's scan: nothing of length T is stored,
-    which makes the batched forward ~1.3× faster on CPU (BENCHMARKS.md).
+    accumulated inside the closed loop's scan: nothing of length T is stored
+    but the tip position, which made the batched forward ~1.4× faster on CPU
+    (BENCHMARKS.md). With encoder quantisation on (the default) the rollout is
+    sensitive to round-off (an encoder count can flip), so values and
+    gradients agree with the stored-rollout path to round-off only with
+    ``quantize_encoders=False``; otherwise to the statistical level.
     """
     if window is None or not ONLINE_METRICS:
         return _metrics._evaluate(sc, _sim._simulate(sc, key), window)

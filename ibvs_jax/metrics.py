@@ -214,7 +214,7 @@ def _sums3(x, mask):
 def _sums3_jvp(primals, tangents):
     # lax.reduce with several operands has no JVP rule: differentiate by hand
     # (linear in dx, so reverse mode transposes it). The max's derivative is
-    # dx at the first maximiser, as for jnp.max.
+    # dx at the first maximiser (jnp.max would share it among ties).
     x, mask = primals
     dx, _ = tangents
     s1, s2, mx = _reduce3(x, mask)

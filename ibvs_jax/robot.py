@@ -792,11 +792,12 @@ HOLD_STAGES = True
 
 
 def joint_hold_flat(p: RobotParams, flat: tuple, c1: jax.Array, c2: jax.Array, dt: float, n: int,
-                    quantize_encoders: bool = True) -> tuple:
+                    quantize_encoders: bool = True, one=None) -> tuple:
     """:func:`joint_hold` on a flat tuple of per-joint scalars (what the lean
     closed loop carries): ``flat = (q1, q2, q̇1, q̇2, q_m,prev 1, 2, q̇_est 1, 2,
     e_int 1, 2, τ_prev 1, 2)`` and the held command ``(c1, c2)``; returns those
-    12 updated, then ``(Στ1, Στ2, peak1, peak2, dtau, n_saturated)``."""
+    12 updated, then ``(Στ1, Στ2, peak1, peak2, dtau, n_saturated)``. ``one``: the
+    run-time 1.0 of :func:`ibvs_jax._fusion.stage` (default: from ``p.tau_max``)."""
     dtype = flat[0].dtype
     res = joint_resolution(p).astype(jnp.result_type(flat[0], p.G))
     alpha = dt / (p.vel_filter_tau + dt)
@@ -821,7 +822,8 @@ def joint_hold_flat(p: RobotParams, flat: tuple, c1: jax.Array, c2: jax.Array, d
         x = q / r
         return r * (x + lax.stop_gradient(jnp.floor(x + 0.5) - x))
 
-    one = runtime_one(p.tau_max[0]) if HOLD_STAGES else None  # a 1.0 XLA cannot fold, for _stage
+    if HOLD_STAGES and one is None:  # a 1.0 XLA cannot fold, for _stage (folded if p is a constant)
+        one = runtime_one(p.tau_max[0])
 
     def pi(cmd, qe, ei, j):
         e = cmd - qe

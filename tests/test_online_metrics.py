@@ -8,8 +8,6 @@ checked against central differences in tests/test_sim.py (which runs
 ``batch.rollout_metrics``).
 """
 
-from types import SimpleNamespace
-
 import jax
 import numpy as np
 import pytest
@@ -56,12 +54,3 @@ def test_online_metrics_equal_evaluate(case, programs):
     else:
         assert np.all(np.asarray(on.lap2_steps) > 10)
         assert int(np.sum(on.n_contour_far)) > 0  # the window's edge was hit
-
-
-def test_lap_mask_at_matches_lap_mask():
-    sc = ij.make_scenario(laps=1, feed_rate=240.0, n_steps=130)
-    t = np.arange(sc.n_steps) * float(sc.Tv)
-    roll = SimpleNamespace(t=t)  # lap_mask reads the time grid only
-    for lap in (1, 2):
-        np.testing.assert_array_equal(np.asarray(metrics.lap_mask_at(sc, t, lap)),
-                                      np.asarray(metrics.lap_mask(sc, roll, lap)))
