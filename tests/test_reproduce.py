@@ -15,7 +15,11 @@ that run (float32, 2 host devices) made by the code before the studies were
 split into modules (commit 4b0a376, from cae465f), with the keys of
 :data:`GOLDEN_EXCLUDE` (timings, versions, file sizes) dropped. Every other key
 and value must match: strings, ints and bools exactly, floats to
-rtol 1e-6 / atol 1e-9. A change that is *meant* to move the numbers (the
+rtol 1e-6 / atol 1e-9 — except under the prefixes of :data:`GOLDEN_LOOSE`
+(gradient-tuned runs amplify round-off, and a CPU with other vector units
+compiles other round-off). With encoder quantisation on, any change of the
+compiled program (a fusion, an FMA) moves the numbers at the round-off level
+and the tuned ones by more. A change that is *meant* to move the numbers (the
 simulator, a study) regenerates it: ``IBVS_JAX_WRITE_GOLDEN=1 pytest
 tests/test_reproduce.py -k golden`` (then review the diff of the JSON).
 """
@@ -332,10 +336,23 @@ def _golden_view(x):
     return x
 
 
-def _differences(got, want, path="", out=None, rtol=1e-6, atol=1e-9) -> list:
+#: Path prefixes compared loosely, (rtol, atol): a gradient-tuned run feeds round-off back into
+#: the dynamics, where encoder quantisation amplifies it. Measured: the same code compiled for
+#: AVX2 instead of AVX-512 (``XLA_FLAGS=--xla_cpu_max_isa=AVX2``) moved 62 values under
+#: ``.studies.tuning.multistart`` by up to 5.7 % and nothing else beyond 1e-6.
+GOLDEN_LOOSE = {".studies.tuning": (0.15, 1e-6)}
+
+
+def _differences(got, want, path="", out=None, rtol=1e-6, atol=1e-9, loose=None) -> list:
     """Every place where ``got`` differs from ``want``: keys, lengths and types;
-    strings, ints, bools and None exactly; floats to ``atol + rtol |want|`` (NaN = NaN)."""
+    strings, ints, bools and None exactly; floats to ``atol + rtol |want|`` (NaN = NaN),
+    or to the tolerances of the first ``loose`` prefix of their path."""
     out = [] if out is None else out
+    loose = {} if loose is None else loose
+    for prefix, tol in loose.items():
+        if path == prefix or path.startswith(prefix + ".") or path.startswith(prefix + "["):
+            rtol, atol, loose = tol[0], tol[1], {}
+            break
     if isinstance(want, dict) and isinstance(got, dict):
         for k in sorted(set(want) | set(got), key=str):
             if k not in got:
@@ -343,12 +360,12 @@ def _differences(got, want, path="", out=None, rtol=1e-6, atol=1e-9) -> list:
             elif k not in want:
                 out.append(f"{path}.{k}: not in the golden file")
             else:
-                _differences(got[k], want[k], f"{path}.{k}", out, rtol, atol)
+                _differences(got[k], want[k], f"{path}.{k}", out, rtol, atol, loose)
     elif isinstance(want, list) and isinstance(got, list):
         if len(got) != len(want):
             out.append(f"{path}: length {len(got)}, golden {len(want)}")
         for i, (g, w) in enumerate(zip(got, want)):
-            _differences(g, w, f"{path}[{i}]", out, rtol, atol)
+            _differences(g, w, f"{path}[{i}]", out, rtol, atol, loose)
     elif isinstance(want, float) and isinstance(got, float):
         if not (got == want or (math.isnan(got) and math.isnan(want)) or abs(got - want) <= atol + rtol * abs(want)):
             out.append(f"{path}: {got!r}, golden {want!r}")
@@ -369,6 +386,15 @@ def test_golden_comparison_finds_differences():
     assert _differences({**want, "b": [1, 2.0]}, want) == [".b[1]: 2.0, golden 2"]
     assert _differences({**want, "d": {}}, want) == [".d.e: missing"]
     assert _differences({**want, "g": 0}, want) == [".g: not in the golden file"]
+    # loose prefixes: a tuned value may move by round-off amplified, not by 20 %, and not a string
+    tuned = {"studies": {"tuning": {"x": 1.0, "v": "holds"}, "rates": {"x": 1.0}}}
+    moved = {"studies": {"tuning": {"x": 1.05, "v": "holds"}, "rates": {"x": 1.0}}}
+    assert _differences(moved, tuned, loose=GOLDEN_LOOSE) == []
+    assert _differences(moved, tuned) == [".studies.tuning.x: 1.05, golden 1.0"]
+    far = {"studies": {"tuning": {"x": 1.2, "v": "mixed"}, "rates": {"x": 1.05}}}
+    assert _differences(far, tuned, loose=GOLDEN_LOOSE) == [
+        ".studies.rates.x: 1.05, golden 1.0", ".studies.tuning.v: 'mixed', golden 'holds'",
+        ".studies.tuning.x: 1.2, golden 1.0"]
 
 
 @pytest.mark.slow
@@ -380,7 +406,7 @@ def test_quick_run_matches_the_golden_results(quick_run):
     if os.environ.get("IBVS_JAX_WRITE_GOLDEN"):
         GOLDEN.write_text(json.dumps(got, indent=1, ensure_ascii=False) + "\n")
         pytest.skip(f"wrote {GOLDEN}")
-    diff = _differences(got, json.loads(GOLDEN.read_text()))
+    diff = _differences(got, json.loads(GOLDEN.read_text()), loose=GOLDEN_LOOSE)
     assert not diff, f"{len(diff)} differences from {GOLDEN.name}, e.g.:\n" + "\n".join(diff[:30])
 
 
