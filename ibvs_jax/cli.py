@@ -133,6 +133,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--grad-mode", choices=("auto", "reverse", "forward"), default="auto",
                    help="gradient by reverse mode, forward mode (one jvp per scalar gain) or auto (default: forward "
                         "when scalar gains x seeds <= 512)")
+    t.add_argument("--starts", type=_int_at_least("--starts", 1, 4096), default=1, metavar="P",
+                   help="multi-start: P starting gain sets in one program, successive halving (default 1)")
     r = sub.add_parser("reproduce", help="regenerate every experiment, figure and the report")
     r.add_argument("--out", default="results", metavar="DIR", help="output directory (default results/)")
     r.add_argument("--quick", action="store_true", help="fewer seeds and shorter studies (~2 min)")

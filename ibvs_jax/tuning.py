@@ -31,9 +31,14 @@ except the starting values of the tuned gains (they are overwritten by
 ``exp θ``), so repeated runs on one scenario — resuming in-process, sweeps
 over starting gains, the CMA-ES comparison — compile once.
 
-Size (~720 lines): one tuner whose objective, seed streams, checkpoint and
-loop share their state; the loss figure and the CLI glue at the end are its
-only separable parts.
+Multi-start (``starts=P``): P starting gain sets optimised together in one
+vmapped program (each batch element carries its own gains), one optimiser
+state per start, successive halving on the validation loss
+(:func:`_multistart_loop`, :func:`halving_steps`).
+
+Size (~970 lines): one tuner whose objective, seed streams, checkpoint and
+loops (single- and multi-start) share their state; the loss figure and the
+CLI glue at the end are its only separable parts.
 """
 
 from __future__ import annotations
@@ -42,6 +47,7 @@ import collections
 import dataclasses
 import functools
 import json
+import math
 import os
 import time
 from typing import Sequence
@@ -118,6 +124,9 @@ class TuneResult:
       best_step: step whose gains were returned (0: the starting gains); steps_done;
         stopped_early; wall_s.
       settings: the tuning options (names, steps, seeds, optimiser, ...), JSON-ready.
+      starts: multi-start runs only (``starts > 1``): one dict per start — ``gains_start``,
+        ``gains_best`` (its best-by-validation gains), ``best_val``, ``last_val``,
+        ``eliminated_at`` (the step successive halving dropped it, None if it survived).
     """
 
     scenario: Scenario
@@ -131,6 +140,7 @@ class TuneResult:
     stopped_early: bool
     wall_s: float
     settings: dict = dataclasses.field(default_factory=dict)
+    starts: list | None = None
 
 
 def _check_int(name, v, lo):
@@ -206,9 +216,10 @@ def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, 
         return _per_seed_loss(sc, m), m
 
     if grad_mode == "forward":
-        per_seed_vg = jax.jit(jax.vmap(functools.partial(_forward_value_and_grad, one_seed), in_axes=(None, 0, 0)))
+        vg_one = functools.partial(_forward_value_and_grad, one_seed)
     else:
-        per_seed_vg = jax.jit(jax.vmap(jax.value_and_grad(one_seed, has_aux=True), in_axes=(None, 0, 0)))
+        vg_one = jax.value_and_grad(one_seed, has_aux=True)
+    per_seed_vg = jax.jit(jax.vmap(vg_one, in_axes=(None, 0, 0)))
     per_seed_ev = jax.jit(jax.vmap(one_seed, in_axes=(None, 0, 0)))
 
     def value_and_grad(theta, keys, ukeys):
@@ -227,6 +238,10 @@ def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, 
 
     value_and_grad.per_seed = per_seed_vg  # the jitted programs (tests check they hold no collective)
     evaluate.per_seed = per_seed_ev
+    # Each batch element with its own gains (theta with a leading element axis): the
+    # multi-start tuner's one program for all starts (compiled only if used).
+    value_and_grad.per_element = jax.jit(jax.vmap(vg_one, in_axes=(0, 0, 0)))
+    evaluate.per_element = jax.jit(jax.vmap(one_seed, in_axes=(0, 0, 0)))
     return value_and_grad, evaluate
 
 
@@ -412,6 +427,8 @@ def tune(
     devices=None,
     stop_after: int | None = None,
     grad_mode: str = "auto",
+    starts: int = 1,
+    start_bounds: tuple = (0.1, 10.0),
 ) -> TuneResult:
     """Tune gains by gradient descent on the closed-loop loss.
 
@@ -441,6 +458,18 @@ def tune(
         ``jax.jvp`` per scalar parameter: no residuals, memory constant in the
         horizon) or "auto" (forward when scalars × ``n_seeds`` ≤ :data:`FORWARD_MAX_WORK`).
         Same gradient to round-off.
+      starts: optimise this many starting gain sets together (multi-start; 1: the
+        given start only, exactly the single-start tuner). Start 0 is the given
+        gains; the others are drawn log-uniformly, per scalar gain, in
+        ``[g·lo, g·hi]`` (``start_bounds``) by a scrambled Sobol sequence seeded with
+        ``seed``. All starts run in one vmapped program of ``starts × n_seeds``
+        rollouts, each with its own optimiser state (clipping and Adam per start);
+        successive halving on the validation loss keeps the better half of the live
+        starts at ⌈log₂ starts⌉ validations spread evenly over the run
+        (:func:`halving_steps`), and the freed rollouts go to the survivors (each
+        live start gets ``starts × n_seeds / live`` training seeds). The result is the
+        best start's best-by-validation gains; ``TuneResult.starts`` lists every start.
+      start_bounds: ``(lo, hi)`` factors around the given gains, ``0 < lo ≤ 1 ≤ hi``.
     Returns:
       :class:`TuneResult`.
     Raises:
@@ -499,6 +528,14 @@ def tune(
     for n in names:
         if np.any(np.asarray(get_path(sc, n)) <= 0):
             raise ValueError(f"gain {n} must be > 0 to be tuned in log space; got {np.asarray(get_path(sc, n))}.")
+    starts = _check_int("starts", starts, 1)
+    try:
+        lo, hi = (float(b) for b in start_bounds)
+    except (TypeError, ValueError):
+        raise ValueError(f"start_bounds must be two numbers (lo, hi); got {start_bounds!r}.") from None
+    if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo <= 1.0 <= hi and lo < hi):
+        raise ValueError(f"start_bounds must be factors (lo, hi) with 0 < lo <= 1 <= hi and lo < hi, so that the "
+                         f"given start lies inside; got {start_bounds!r}.")
     if resume and checkpoint_path is None:
         raise ValueError("resume=True needs checkpoint_path.")
     if optimizer is not None and not isinstance(optimizer, optax.GradientTransformation):
@@ -507,7 +544,7 @@ def tune(
     t_start = time.perf_counter()
     opt = optax.chain(optax.clip_by_global_norm(clip_norm), optimizer or optax.adam(lr))
     theta0 = {n: jnp.log(get_path(sc, n)) for n in names}
-    mode = resolve_grad_mode(grad_mode, n_scalar_params(sc, names), n_seeds)
+    mode = resolve_grad_mode(grad_mode, n_scalar_params(sc, names), n_seeds * starts)
     vg, ev = cached_objective(sc, names, uncertainty, risk, cvar_alpha, devices, grad_mode=mode)
 
     held = heldout_seeds(seed, val_seeds, test_seeds, devices)
@@ -522,6 +559,15 @@ def tune(
                 clip_norm=float(clip_norm), val_seeds=val_seeds, test_seeds=test_seeds, val_every=val_every,
                 patience=patience, uncertainty=None if uncertainty is None else _io.fingerprint(uncertainty),
                 x64=bool(jax.config.jax_enable_x64), scenario=_io.fingerprint(sc), grad_mode=mode)
+    if starts > 1:
+        meta.update(starts=starts, start_bounds=[lo, hi])
+        ms = _multistart_loop(
+            _draw_starts(theta0, starts, (lo, hi), seed), opt, vg, ev, seed, steps, n_seeds, fresh_seeds, devices,
+            risk, cvar_alpha, (val_keys, u_val), val_every, patience, checkpoint_path, checkpoint_every, resume,
+            stop_after, progress, meta)
+        return _result(sc, names, theta0, ms["best_theta"], ms["best_step"], ms["history"], ms["steps_done"],
+                       ms["stopped_early"], t_start, meta, checkpoint_every, devices, uncertainty, ev,
+                       (test_keys, u_test), risk, cvar_alpha, starts=ms["starts"])
     theta = theta0
     opt_state = opt.init(theta)
     history = {"step": [], "loss": [], "grad_norm": [], "val_step": [], "val_loss": []}
@@ -610,8 +656,17 @@ def tune(
     if not np.isfinite(best_val):  # the start and every validation were non-finite
         v1 = float(ev(theta, val_keys, u_val)[0])
         best_theta, best_step = (theta, steps_done) if np.isfinite(v1) else (theta0, 0)
+    return _result(sc, names, theta0, best_theta, best_step, history, steps_done, stopped_early, t_start, meta,
+                   checkpoint_every, devices, uncertainty, ev, (test_keys, u_test), risk, cvar_alpha)
+
+
+def _result(sc, names, theta0, best_theta, best_step, history, steps_done, stopped_early, t_start, meta,
+            checkpoint_every, devices, uncertainty, ev, test, risk, cvar_alpha, starts=None) -> TuneResult:
+    """The :class:`TuneResult` of a finished run: held-out test metrics before and after."""
+    test_keys, u_test = test
     # best_step 0: hand back the input gains exactly (not exp(log g), an ulp off).
     tuned = sc if best_step == 0 else with_log_gains(sc, best_theta)
+
     def heldout(theta):
         """Test-seed metrics with exact contour errors: seeds whose windowed
         closest-point search may have missed (tip far from the command) are
@@ -631,8 +686,198 @@ def tune(
         scenario=tuned, history=history, before=before, after=after,
         gains_before=gains_of(sc, names), gains_after=gains_of(tuned, names), best_step=best_step,
         steps_done=steps_done, stopped_early=stopped_early, wall_s=time.perf_counter() - t_start,
-        settings=settings,
+        settings=settings, starts=starts,
     )
+
+
+# --------------------------------------------------------------------------- multi-start
+
+
+def _draw_starts(theta0: dict, n: int, bounds: tuple, seed: int) -> dict:
+    """``theta0`` (log-gains) and ``n − 1`` starts drawn log-uniformly in
+    ``[log lo, log hi]`` around it, per scalar, by a scrambled Sobol sequence
+    (``scipy.stats.qmc``, seeded with ``seed``): a dict of (n, …) arrays."""
+    import warnings
+
+    from scipy.stats import qmc
+
+    flat, unravel = ravel_pytree(theta0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "balance properties" warning when n − 1 is not a power of 2
+        u = qmc.Sobol(int(flat.size), scramble=True, seed=seed).random(n - 1)
+    lo, hi = np.log(bounds[0]), np.log(bounds[1])
+    base = np.asarray(flat, np.float64)
+    rows = np.vstack([base[None], base[None] + lo + (hi - lo) * u])
+    return jax.vmap(unravel)(jnp.asarray(rows, flat.dtype))
+
+
+def halving_steps(steps: int, val_every: int, n_starts: int) -> list:
+    """Steps at which multi-start :func:`tune` keeps the better half of the live
+    starts: ⌈log₂ n_starts⌉ rounds at the validation steps nearest (at or after)
+    ``steps · r / (rounds + 1)``, r = 1 … rounds (fewer if there are fewer
+    validations), so the survivors get the last part of the run to themselves."""
+    rounds = math.ceil(math.log2(n_starts)) if n_starts > 1 else 0
+    vals = sorted(set(range(val_every, steps + 1, val_every)) | {steps})
+    out = []
+    for r in range(1, rounds + 1):
+        later = [v for v in vals if v >= steps * r / (rounds + 1) and v not in out and v < steps]
+        if later:
+            out.append(later[0])
+    return sorted(out)
+
+
+def _multistart_loop(theta, opt, vg, ev, seed, steps, n_seeds, fresh_seeds, devices, risk, cvar_alpha, val,
+                     val_every, patience, checkpoint_path, checkpoint_every, resume, stop_after, progress, meta):
+    """The training loop of :func:`tune` for P > 1 starts (``theta``: dict of (P, …) log-gains)."""
+    P = int(jax.tree_util.tree_leaves(theta)[0].shape[0])
+    N = P * n_seeds
+    val_keys, u_val = val
+    V = int(val_keys.shape[0])
+    v_idx = np.tile(np.arange(V), P)
+    vk, vu, v_owner = val_keys[v_idx], u_val[v_idx], np.repeat(np.arange(P), V)
+    update = jax.jit(jax.vmap(opt.update))
+    pick = lambda tree, idx: jax.tree_util.tree_map(lambda x: x[idx], tree)  # noqa: E731
+
+    def per_start(l, owner, used, live):
+        w = {}
+        for j in live:
+            idx = np.flatnonzero(used & (owner == j))
+            w[j] = (idx, _aggregate_weights(l[idx], risk, cvar_alpha))
+        return w
+
+    def validate(th):
+        l = np.asarray(ev.per_element(pick(th, v_owner), vk, vu)[0], np.float64)
+        return np.array([_aggregate_weights(l[v_owner == j], risk, cvar_alpha) @ l[v_owner == j] for j in range(P)])
+
+    theta0 = theta
+    opt_state = jax.vmap(opt.init)(theta)
+    halve = set(halving_steps(steps, val_every, P))
+    st = dict(alive=[True] * P, start_best=[float("inf")] * P, start_last=[float("nan")] * P,
+              eliminated=[None] * P, best_start=0, start_best_theta={k: np.asarray(v).tolist() for k, v in theta.items()})
+    history = {"step": [], "loss": [], "grad_norm": [], "val_step": [], "val_loss": [], "start_val": [], "alive": []}
+    best_theta, best_val, best_step, bad_evals, start = pick(theta, 0), float("inf"), 0, 0, 0
+    resumed = False
+    if resume and os.path.exists(checkpoint_path):
+        state, theta, opt_state, best_theta = _load_checkpoint(checkpoint_path, opt_state, theta, meta)
+        state_best = pick(theta0, 0)
+        best_theta = {k: jnp.asarray(v, state_best[k].dtype).reshape(np.shape(state_best[k]))
+                      for k, v in best_theta.items()}
+        start, best_step, bad_evals = int(state["step"]), int(state["best_step"]), int(state["bad_evals"])
+        best_val = float("inf") if state["best_val"] is None else float(state["best_val"])
+        history = {k: [float("nan") if v is None else v for v in vs] if k not in ("start_val", "alive") else vs
+                   for k, vs in state["history"].items() if k != "multistart"}
+        st = state["history"]["multistart"]
+        st["start_best"] = [float("inf") if v is None else v for v in st["start_best"]]
+        st["start_last"] = [float("nan") if v is None else v for v in st["start_last"]]
+        resumed = True
+
+    def record_validation(done, v):
+        nonlocal best_theta, best_val, best_step, bad_evals
+        alive = np.asarray(st["alive"])
+        history["val_step"].append(done)
+        history["start_val"].append([float(x) for x in v])
+        vl = np.where(alive & np.isfinite(v), v, np.inf)
+        j = int(np.argmin(vl))
+        history["val_loss"].append(float(v[j]) if np.isfinite(vl[j]) else float("nan"))
+        for i in np.flatnonzero(alive):
+            st["start_last"][i] = float(v[i])
+            if np.isfinite(v[i]) and v[i] < st["start_best"][i]:
+                st["start_best"][i] = float(v[i])
+                for k in theta:
+                    st["start_best_theta"][k][i] = np.asarray(theta[k][i]).tolist()
+        if np.isfinite(vl[j]) and vl[j] < best_val:
+            best_val, best_theta, best_step, bad_evals, st["best_start"] = float(vl[j]), pick(theta, j), done, 0, j
+        else:
+            bad_evals += 1
+        live = np.flatnonzero(alive)
+        if done in halve and live.size > 1:
+            order = live[np.argsort(vl[live], kind="stable")]
+            for i in order[math.ceil(live.size / 2):]:
+                st["alive"][int(i)], st["eliminated"][int(i)] = False, done
+        history["alive"].append(list(st["alive"]))
+
+    if not resumed:
+        record_validation(0, validate(theta))
+
+    def snapshot(done):
+        # Everything a resume needs after `done` finished steps (history lists only grow).
+        return (done, theta, opt_state, best_theta, best_val, best_step, bad_evals,
+                {k: len(v) for k, v in history.items()}, json.loads(json.dumps(_io.to_jsonable(st))))
+
+    def save(snap):
+        done, th, os_, bt, bv, bs, be, lens, st_ = snap
+        hist = dict({k: history[k][:n] for k, n in lens.items()}, multistart=st_)
+        _save_checkpoint(checkpoint_path, done, th, os_, bt, bv, bs, hist, be, meta)
+
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=steps, initial=start, desc=f"tune ({P} starts)", unit="step")
+    stopped_early, step, saved_at = False, start, start if resumed else -1
+    last_good = snapshot(start)
+    try:
+        for step in range(start, steps):
+            if stop_after is not None and step >= stop_after:
+                break
+            live = np.flatnonzero(st["alive"])
+            m = N // live.size
+            owner = np.concatenate([np.repeat(live, m), np.full(N - m * live.size, live[0])])
+            used = np.arange(N) < m * live.size  # the remainder's rollouts carry no weight
+            keys, ukeys = training_seeds(seed, step, N, fresh_seeds, devices)
+            (l, _), g = vg.per_element(pick(theta, owner), keys, ukeys)
+            l, g = np.asarray(l, np.float64), {k: np.asarray(x, np.float64) for k, x in g.items()}
+            G = {k: np.zeros(np.shape(theta[k])) for k in theta}
+            vals, gn = np.full(P, np.nan), np.full(P, np.nan)
+            for j, (idx, w) in per_start(l, owner, used, live).items():
+                vals[j] = float(w @ l[idx])
+                for k in G:
+                    G[k][j] = np.tensordot(w, g[k][idx], axes=1)
+                gn[j] = math.sqrt(sum(float(np.sum(G[k][j] ** 2)) for k in G))
+            # Only live starts with a finite step move (their parameters and optimiser state).
+            ok = np.asarray(st["alive"]) & np.isfinite(vals) & np.isfinite(gn)
+            upd, new_state = update({k: jnp.asarray(G[k], theta[k].dtype) for k in G}, opt_state, theta)
+            new_theta = optax.apply_updates(theta, upd)
+            sel = lambda a, b: jnp.where(jnp.asarray(ok).reshape((P,) + (1,) * (jnp.ndim(a) - 1)), a, b)  # noqa: E731
+            theta = jax.tree_util.tree_map(sel, new_theta, theta)
+            opt_state = jax.tree_util.tree_map(sel, new_state, opt_state)
+            jb = int(live[np.argmin(np.where(np.isfinite(vals[live]), vals[live], np.inf))])
+            history["step"].append(step)
+            history["loss"].append(float(vals[jb]))
+            history["grad_norm"].append(float(gn[jb]))
+            done = step + 1
+            if done % val_every == 0 or done == steps:
+                record_validation(done, validate(theta))
+            if bar is not None:
+                bar.set_postfix(best_val=f"{best_val:.4g}", live=int(np.sum(st["alive"])))
+                bar.update(1)
+            last_good = snapshot(done)
+            if checkpoint_path is not None and (done % checkpoint_every == 0 or done == steps):
+                save(last_good)
+                saved_at = done
+            step = done
+            if patience is not None and bad_evals >= patience:
+                stopped_early = True
+                break
+    except KeyboardInterrupt:
+        # Keep the last finished step (a step interrupted half-way is redone on resume).
+        if checkpoint_path is not None and last_good[0] != saved_at:
+            save(last_good)
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+    names = list(theta)
+    starts = []
+    for i in range(P):
+        starts.append(dict(
+            gains_start={k: np.exp(np.asarray(theta0[k][i])) for k in names},
+            gains_best={k: np.exp(np.asarray(st["start_best_theta"][k][i])) for k in names},
+            best_val=st["start_best"][i], last_val=st["start_last"][i], eliminated_at=st["eliminated"][i]))
+    if best_step == 0:
+        best_theta = pick(theta0, 0)
+    return dict(best_theta=best_theta, best_step=best_step, history=history, steps_done=step,
+                stopped_early=stopped_early, starts=starts)
 
 
 def loss_curve_figure(res: TuneResult, path: str, title: str = "") -> str:
@@ -680,6 +925,8 @@ def result_dict(res: TuneResult, sc: Scenario, summary) -> dict:
         "stopped_early": res.stopped_early, "wall_s": res.wall_s,
         "settings": scenario_settings(sc),
         "tune_settings": res.settings,
+        # multi-start: every start's gains, best and final validation loss, and when halving dropped it
+        "starts": res.starts,
     }
 
 
@@ -709,7 +956,7 @@ def cli(args, scenario_fn, summary) -> int:
         os.remove(ckpt)
     res = tune(sc, steps=args.steps, n_seeds=args.seeds, lr=args.lr, val_seeds=args.val_seeds, seed=args.seed,
                checkpoint_path=ckpt, resume=args.resume, progress=not args.json,
-               grad_mode=getattr(args, "grad_mode", "auto"))
+               grad_mode=getattr(args, "grad_mode", "auto"), starts=getattr(args, "starts", 1))
     d = result_dict(res, sc, summary)
     if out:
         d["figure"] = loss_curve_figure(res, os.path.join(out, "tune_loss.png"))

@@ -340,6 +340,51 @@ def test_checkpoint_of_other_settings_is_refused(poor, tmp_path):
         _run(_div_smc(poor, 2.0), checkpoint_path=ckpt, checkpoint_every=2, resume=True)
 
 
+# ----------------------------------------------------------------------------- multi-start
+
+
+@pytest.fixture(scope="module")
+def multi(poor):
+    return _run(poor, starts=4)  # 6 steps, validation every 2: halving at steps 2 and 4
+
+
+def test_multistart_starts_in_bounds_halving_keeps_the_better_half(poor, multi):
+    g0 = T.gains_of(poor, T.default_gains(poor))
+    assert len(multi.starts) == 4
+    for name, v in multi.starts[0]["gains_start"].items():  # start 0 is the given gains
+        np.testing.assert_allclose(v, g0[name], rtol=1e-12)
+    ratios = np.array([np.concatenate([np.ravel(np.asarray(s["gains_start"][n]) / np.asarray(g0[n])) for n in g0])
+                       for s in multi.starts[1:]])
+    assert np.all(ratios >= 0.1 * (1 - 1e-12)) and np.all(ratios <= 10.0 * (1 + 1e-12))
+    assert len({tuple(np.round(r, 9)) for r in ratios}) == 3  # distinct draws
+    assert T.halving_steps(6, 2, 4) == [2, 4] and T.halving_steps(100, 5, 8) == [25, 50, 75]
+    alive = np.asarray(multi.history["alive"])  # after the validations at steps 0, 2, 4, 6
+    assert multi.history["val_step"] == [0, 2, 4, 6] and alive.sum(1).tolist() == [4, 2, 1, 1]
+    sv = np.asarray(multi.history["start_val"])
+    for k in (1, 2):  # at each halving no dropped start was better than a kept one
+        dropped, kept = alive[k - 1] & ~alive[k], alive[k]
+        assert sv[k][dropped].min() >= sv[k][kept].max()
+    assert [s["eliminated_at"] for s in multi.starts].count(None) == 1
+    # the result: the best start's best-by-validation gains, and better than the poor start on test seeds
+    j = int(np.argmin([s["best_val"] for s in multi.starts]))
+    for name, v in multi.gains_after.items():
+        np.testing.assert_allclose(v, multi.starts[j]["gains_best"][name], rtol=1e-10)
+    assert np.mean(multi.after.contour_rms) < 0.5 * np.mean(multi.before.contour_rms)
+
+
+def test_multistart_interrupt_and_resume_equals_uninterrupted(poor, multi, tmp_path):
+    ckpt = tmp_path / "multi.npz"
+    part = _run(poor, starts=4, checkpoint_path=ckpt, checkpoint_every=1, stop_after=3)  # after the first halving
+    assert part.steps_done == 3
+    res = _run(poor, starts=4, checkpoint_path=ckpt, checkpoint_every=1, resume=True)
+    assert res.history["alive"] == multi.history["alive"]
+    assert [s["eliminated_at"] for s in res.starts] == [s["eliminated_at"] for s in multi.starts]
+    np.testing.assert_allclose(res.history["val_loss"], multi.history["val_loss"], rtol=1e-10)
+    np.testing.assert_allclose(res.history["loss"], multi.history["loss"], rtol=1e-10)
+    for name in multi.gains_after:
+        np.testing.assert_allclose(res.gains_after[name], multi.gains_after[name], rtol=1e-10)
+
+
 # ----------------------------------------------------------------------------- invalid settings
 
 
@@ -362,6 +407,11 @@ def test_checkpoint_of_other_settings_is_refused(poor, tmp_path):
     (dict(patience=0), ValueError, r"patience must be an integer >= 1"),
     (dict(resume=True), ValueError, r"resume=True needs checkpoint_path"),
     (dict(optimizer="adam"), TypeError, r"optax.GradientTransformation; got str"),
+    (dict(starts=0), ValueError, r"starts must be an integer >= 1; got 0"),
+    (dict(starts=2.5), ValueError, r"starts must be an integer >= 1"),
+    (dict(starts=True), ValueError, r"starts must be an integer >= 1"),
+    (dict(starts=4, start_bounds=(2.0, 10.0)), ValueError, r"start_bounds must be factors .* given start lies inside"),
+    (dict(starts=4, start_bounds=(0.1,)), ValueError, r"start_bounds must be two numbers"),
 ])
 def test_invalid_settings_raise_clear_errors(short, kw, exc, match):
     args = dict(steps=2, n_seeds=2, progress=False)
@@ -387,6 +437,7 @@ def test_nonpositive_gain_cannot_be_tuned_in_log_space(short):
     (["--controller", "lqr"], r"invalid choice: 'lqr'"),
     (["--depth", "true"], r"invalid choice: 'true'"),
     (["--resume"], r"--resume needs --out DIR"),
+    (["--starts", "0"], r"--starts must be an integer in \[1, 4096\]; got '0'"),
 ])
 def test_cli_bad_arguments_exit_2_with_one_line(argv, match, capsys):
     try:
