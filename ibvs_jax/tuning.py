@@ -893,22 +893,35 @@ def loss_curve_figure(res: TuneResult, path: str, title: str = "") -> str:
     fig, ax = plt.subplots(figsize=(7.5, 4))
     seeds = "fresh" if st.get("fresh_seeds", True) else "fixed"
     n = f"{st['n_seeds']} " if "n_seeds" in st else ""
-    ax.plot(np.asarray(h["step"]) + 1, h["loss"], color="0.6", lw=1, label=f"training loss ({n}{seeds} seeds per step)")
+    multi = bool(res.starts)
+    if multi:  # every start's validation loss while it was alive (log scale: starts differ by decades)
+        sv, alive = np.asarray(h["start_val"], float), np.asarray(h["alive"], bool)
+        was_alive = np.vstack([np.ones((1, sv.shape[1]), bool), alive[:-1]])  # alive when validated
+        for j in range(sv.shape[1]):
+            ax.plot(h["val_step"], np.where(was_alive[:, j], sv[:, j], np.nan), color="#7570b3", lw=0.8, alpha=0.6,
+                    label=f"each of {sv.shape[1]} starts (validation, until halving drops it)" if j == 0 else None)
+    ax.plot(np.asarray(h["step"]) + 1, h["loss"], color="0.6", lw=1,
+            label=("training loss of the best live start" if multi else f"training loss ({n}{seeds} seeds per step)"))
     nv = f"{st['val_seeds']} " if "val_seeds" in st else ""
     ax.plot(h["val_step"], h["val_loss"], "o-", color="#1b9e77", ms=3.5, lw=1.5,
-            label=f"validation loss ({nv}held-out seeds)")
+            label=f"validation loss ({nv}held-out seeds{', best live start' if multi else ''})")
     if h["val_step"] and h["val_step"][0] == 0:
-        ax.axhline(h["val_loss"][0], color="0.5", ls=":", lw=1, label="start gains (validation)")
+        ax.axhline(h["val_loss"][0], color="0.5", ls=":", lw=1,
+                   label="best start at step 0 (validation)" if multi else "start gains (validation)")
     if res.best_step:
         ax.axvline(res.best_step, color="#1b9e77", ls=":", lw=1, label=f"returned gains (step {res.best_step})")
     ax.set_xlabel("optimiser step")
     ax.set_ylabel("lap-2 RMS contour error (px)")
     ax.set_yscale("log")
     ax.yaxis.set_major_formatter(mticker.FormatStrFormatter("%g"))
-    ax.yaxis.set_minor_formatter(mticker.FormatStrFormatter("%g"))
-    ax.tick_params(axis="y", which="minor", labelsize=7)
+    if multi:  # several decades: label the decades only
+        ax.yaxis.set_minor_formatter(mticker.NullFormatter())
+        ax.tick_params(axis="y", which="major", labelsize=9)
+    else:
+        ax.yaxis.set_minor_formatter(mticker.FormatStrFormatter("%g"))
+        ax.tick_params(axis="y", which="minor", labelsize=7)
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper right" if multi else "best")
     ax.set_title(title or "gradient-based gain tuning")
     _io.savefig(fig, path)
     plt.close(fig)
