@@ -133,6 +133,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--grad-mode", choices=("auto", "reverse", "forward"), default="auto",
                    help="gradient by reverse mode, forward mode (one jvp per scalar gain) or auto (default: forward "
                         "when scalar gains x seeds <= 512)")
+    # (= tuning.LOSSES, restated: importing tuning here would start JAX before --devices is applied)
+    t.add_argument("--loss", choices=("contour", "contour+tracking", "corners"), default="contour",
+                   help="training loss: RMS contour error (default), + RMS tracking error, or the max contour error")
     t.add_argument("--starts", type=_int_at_least("--starts", 1, 4096), default=1, metavar="P",
                    help="multi-start: P starting gain sets in one program, successive halving (default 1)")
     r = sub.add_parser("reproduce", help="regenerate every experiment, figure and the report")

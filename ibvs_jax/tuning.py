@@ -149,8 +149,21 @@ def _check_int(name, v, lo):
     return int(v)
 
 
-def _per_seed_loss(sc: Scenario, m: Metrics) -> jax.Array:
-    L = m.contour_rms
+#: Named training losses of :func:`tune` (per seed, lap 2, px): ``"contour"`` the RMS contour
+#: error (default; it rewards lagging along the path: the tip may trail the command as long as it
+#: stays on the curve), ``"contour+tracking"`` RMS contour + RMS tracking error (no lag for
+#: free), ``"corners"`` the max contour error along the path (on a contour with corners, where
+#: the error peaks). The scenario's ``loss_w_tracking`` / ``loss_w_chatter`` terms are added to each.
+LOSSES = ("contour", "contour+tracking", "corners")
+
+
+def _per_seed_loss(sc: Scenario, m: Metrics, loss: str = "contour") -> jax.Array:
+    if loss == "contour+tracking":
+        L = m.contour_rms + m.tracking_rms
+    elif loss == "corners":
+        L = m.contour_max
+    else:
+        L = m.contour_rms
     if sc.loss_w_tracking:
         L = L + sc.loss_w_tracking * m.tracking_rms
     if sc.loss_w_chatter:
@@ -187,7 +200,7 @@ def _aggregate(per_seed: jax.Array, risk: str, cvar_alpha: float) -> jax.Array:
 
 
 def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, risk: str, cvar_alpha: float,
-                   devices=None, window: int | None = 10, grad_mode: str = "reverse"):
+                   devices=None, window: int | None = 10, grad_mode: str = "reverse", loss: str = "contour"):
     """``(value_and_grad, evaluate)`` of the tuning objective.
 
     ``value_and_grad(theta, keys, ukeys) -> (loss, grad, per-seed metrics)`` and
@@ -213,7 +226,7 @@ def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, 
         for name in names:
             sc_i = set_path(sc_i, name, jnp.exp(theta[name]).astype(get_path(sc_i, name).dtype))
         m = _batch.rollout_metrics(sc_i, key, window)
-        return _per_seed_loss(sc, m), m
+        return _per_seed_loss(sc, m, loss), m
 
     if grad_mode == "forward":
         vg_one = functools.partial(_forward_value_and_grad, one_seed)
@@ -301,7 +314,8 @@ def _unit_gains(sc: Scenario, names: Sequence[str]) -> Scenario:
 
 
 def cached_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None = None, risk: str = "mean",
-                     cvar_alpha: float = 0.25, devices=None, window: int | None = 10, grad_mode: str = "reverse"):
+                     cvar_alpha: float = 0.25, devices=None, window: int | None = 10, grad_mode: str = "reverse",
+                     loss: str = "contour"):
     """:func:`make_objective`, memoised (LRU, a few entries) on the scenario
     with its tuned gains normalised, the gain names, the uncertainty, the risk
     measure and the devices: calls that differ only in the starting gains
@@ -309,12 +323,12 @@ def cached_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None
     names = tuple(names)
     devs = tuple(d.id for d in (jax.devices() if devices is None else devices))
     key = (_io.fingerprint(_unit_gains(sc, names)), names, None if unc is None else _io.fingerprint(unc), risk,
-           float(cvar_alpha), devs, bool(jax.config.jax_enable_x64), window, grad_mode)
+           float(cvar_alpha), devs, bool(jax.config.jax_enable_x64), window, grad_mode, loss)
     if key in _OBJECTIVES:
         _OBJECTIVES.move_to_end(key)
     else:
         _OBJECTIVES[key] = make_objective(_unit_gains(sc, names), names, unc, risk, cvar_alpha, devices, window,
-                                          grad_mode)
+                                          grad_mode, loss)
         while len(_OBJECTIVES) > _OBJECTIVE_CACHE_SIZE:
             _OBJECTIVES.popitem(last=False)
     return _OBJECTIVES[key]
@@ -429,6 +443,7 @@ def tune(
     grad_mode: str = "auto",
     starts: int = 1,
     start_bounds: tuple = (0.1, 10.0),
+    loss: str = "contour",
 ) -> TuneResult:
     """Tune gains by gradient descent on the closed-loop loss.
 
@@ -470,6 +485,8 @@ def tune(
         live start gets ``starts × n_seeds / live`` training seeds). The result is the
         best start's best-by-validation gains; ``TuneResult.starts`` lists every start.
       start_bounds: ``(lo, hi)`` factors around the given gains, ``0 < lo ≤ 1 ≤ hi``.
+      loss: the per-seed training loss, one of :data:`LOSSES` (``"contour"``: today's
+        RMS contour error; ``"contour+tracking"``; ``"corners"``: the max along the path).
     Returns:
       :class:`TuneResult`.
     Raises:
@@ -528,6 +545,8 @@ def tune(
     for n in names:
         if np.any(np.asarray(get_path(sc, n)) <= 0):
             raise ValueError(f"gain {n} must be > 0 to be tuned in log space; got {np.asarray(get_path(sc, n))}.")
+    if loss not in LOSSES:
+        raise ValueError(f"loss must be one of {', '.join(LOSSES)}; got {loss!r}.")
     starts = _check_int("starts", starts, 1)
     try:
         lo, hi = (float(b) for b in start_bounds)
@@ -545,7 +564,7 @@ def tune(
     opt = optax.chain(optax.clip_by_global_norm(clip_norm), optimizer or optax.adam(lr))
     theta0 = {n: jnp.log(get_path(sc, n)) for n in names}
     mode = resolve_grad_mode(grad_mode, n_scalar_params(sc, names), n_seeds * starts)
-    vg, ev = cached_objective(sc, names, uncertainty, risk, cvar_alpha, devices, grad_mode=mode)
+    vg, ev = cached_objective(sc, names, uncertainty, risk, cvar_alpha, devices, grad_mode=mode, loss=loss)
 
     held = heldout_seeds(seed, val_seeds, test_seeds, devices)
     val_keys, u_val = held["val"]
@@ -559,6 +578,8 @@ def tune(
                 clip_norm=float(clip_norm), val_seeds=val_seeds, test_seeds=test_seeds, val_every=val_every,
                 patience=patience, uncertainty=None if uncertainty is None else _io.fingerprint(uncertainty),
                 x64=bool(jax.config.jax_enable_x64), scenario=_io.fingerprint(sc), grad_mode=mode)
+    if loss != "contour":  # (the default adds nothing: checkpoints of earlier versions stay valid)
+        meta.update(loss=loss)
     if starts > 1:
         meta.update(starts=starts, start_bounds=[lo, hi])
         ms = _multistart_loop(
@@ -969,7 +990,8 @@ def cli(args, scenario_fn, summary) -> int:
         os.remove(ckpt)
     res = tune(sc, steps=args.steps, n_seeds=args.seeds, lr=args.lr, val_seeds=args.val_seeds, seed=args.seed,
                checkpoint_path=ckpt, resume=args.resume, progress=not args.json,
-               grad_mode=getattr(args, "grad_mode", "auto"), starts=getattr(args, "starts", 1))
+               grad_mode=getattr(args, "grad_mode", "auto"), starts=getattr(args, "starts", 1),
+               loss=getattr(args, "loss", "contour"))
     d = result_dict(res, sc, summary)
     if out:
         d["figure"] = loss_curve_figure(res, os.path.join(out, "tune_loss.png"))
@@ -984,4 +1006,26 @@ def cli(args, scenario_fn, summary) -> int:
         for k, v in res.gains_after.items():
             print(f"  {k:12s} {np.asarray(res.gains_before[k]).round(5).tolist()} -> {np.asarray(v).round(5).tolist()}",
                   file=sys.stderr)
+    warn = tradeoff_warning(d["before"], d["after"], getattr(args, "loss", "contour"))
+    if warn:
+        print(warn, file=sys.stderr)
     return 0
+
+
+def tradeoff_warning(before: dict, after: dict, loss: str, limit: float = 0.25) -> str | None:
+    """One warning line when tuning lowered the loss's error but raised an error the
+    loss does not contain (or, for ``"contour+tracking"``, either of its two) by more
+    than ``limit`` (held-out means; ``before``/``after``: summaries of :func:`result_dict`)."""
+    m = lambda d, k: float(d[k]["mean"])  # noqa: E731
+    rel = {k: m(after, k) / m(before, k) - 1.0 for k in ("contour_rms", "tracking_rms", "contour_max")}
+    parts = {"contour": ("contour_rms",), "corners": ("contour_max",), "contour+tracking": ("contour_rms", "tracking_rms")}
+    loss_rel = sum(m(after, k) for k in parts[loss]) / sum(m(before, k) for k in parts[loss]) - 1.0
+    others = ("tracking_rms",) if loss != "contour+tracking" else ("tracking_rms", "contour_rms")
+    if loss_rel >= 0:
+        return None
+    for k in others:
+        if rel[k] > limit:
+            hint = "; consider --loss contour+tracking" if loss != "contour+tracking" else ""
+            return (f"warning: tuning lowered the loss ({loss}) by {-100 * loss_rel:.0f} % but raised the "
+                    f"{k.replace('_', ' ')} by {100 * rel[k]:.0f} % (held-out){hint}")
+    return None

@@ -345,7 +345,8 @@ def test_checkpoint_of_other_settings_is_refused(poor, tmp_path):
 
 @pytest.fixture(scope="module")
 def multi(poor):
-    return _run(poor, starts=4)  # 6 steps, validation every 2: halving at steps 2 and 4
+    # 6 steps, validation every 2: halving at steps 2 and 4; a named loss (one compile either way)
+    return _run(poor, starts=4, loss="contour+tracking")
 
 
 def test_multistart_starts_in_bounds_halving_keeps_the_better_half(poor, multi):
@@ -370,19 +371,51 @@ def test_multistart_starts_in_bounds_halving_keeps_the_better_half(poor, multi):
     for name, v in multi.gains_after.items():
         np.testing.assert_allclose(v, multi.starts[j]["gains_best"][name], rtol=1e-10)
     assert np.mean(multi.after.contour_rms) < 0.5 * np.mean(multi.before.contour_rms)
+    assert multi.settings["loss"] == "contour+tracking"
+    # the named loss is what was optimised: start 0's validation loss at step 0 is its contour + tracking RMS
+    vk, vu = T.heldout_seeds(1, SEEDS)["val"]
+    _, ev = T.cached_objective(poor, T.default_gains(poor))
+    m0 = ev({n: jnp.log(T.get_path(poor, n)) for n in T.default_gains(poor)}, vk, vu)[1]
+    # (another compiled program of the same rollouts: equal to round-off amplified by the encoders; the
+    # contour term alone is ~14 of the ~37)
+    np.testing.assert_allclose(multi.history["start_val"][0][0], np.mean(m0.contour_rms + m0.tracking_rms), rtol=1e-4)
 
 
 def test_multistart_interrupt_and_resume_equals_uninterrupted(poor, multi, tmp_path):
     ckpt = tmp_path / "multi.npz"
-    part = _run(poor, starts=4, checkpoint_path=ckpt, checkpoint_every=1, stop_after=3)  # after the first halving
+    kw = dict(starts=4, loss="contour+tracking", checkpoint_path=ckpt, checkpoint_every=1)
+    part = _run(poor, stop_after=3, **kw)  # after the first halving
     assert part.steps_done == 3
-    res = _run(poor, starts=4, checkpoint_path=ckpt, checkpoint_every=1, resume=True)
+    res = _run(poor, resume=True, **kw)
     assert res.history["alive"] == multi.history["alive"]
     assert [s["eliminated_at"] for s in res.starts] == [s["eliminated_at"] for s in multi.starts]
     np.testing.assert_allclose(res.history["val_loss"], multi.history["val_loss"], rtol=1e-10)
     np.testing.assert_allclose(res.history["loss"], multi.history["loss"], rtol=1e-10)
     for name in multi.gains_after:
         np.testing.assert_allclose(res.gains_after[name], multi.gains_after[name], rtol=1e-10)
+
+
+# ----------------------------------------------------------------------------- named losses
+
+
+def test_named_losses_and_the_tradeoff_warning():
+    m = ij.Metrics(**{f: np.float64(i + 1.0) for i, f in enumerate(ij.Metrics._fields)})
+    sc = ij.default_scenario()
+    assert float(T._per_seed_loss(sc, m, "contour")) == float(m.contour_rms)
+    assert float(T._per_seed_loss(sc, m, "contour+tracking")) == float(m.contour_rms + m.tracking_rms)
+    assert float(T._per_seed_loss(sc, m, "corners")) == float(m.contour_max)
+    parser_choices = [a for a in cli.build_parser()._subparsers._group_actions[0].choices["tune"]._actions
+                      if a.dest == "loss"][0].choices
+    assert tuple(parser_choices) == T.LOSSES
+    s = lambda c, t, cm=1.0: {"contour_rms": {"mean": c}, "tracking_rms": {"mean": t}, "contour_max": {"mean": cm}}  # noqa: E731
+    w = T.tradeoff_warning(s(0.41, 0.59), s(0.11, 0.92), "contour")
+    assert w.startswith("warning: tuning lowered the loss (contour) by 73 % but raised the tracking rms by 56 %")
+    assert T.tradeoff_warning(s(0.41, 0.59), s(0.11, 0.70), "contour") is None  # +19 %: no warning
+    assert T.tradeoff_warning(s(0.41, 0.59), s(0.45, 0.92), "contour") is None  # the loss did not improve
+    w = T.tradeoff_warning(s(0.41, 0.59, 1.2), s(0.60, 0.50, 0.9), "corners")
+    assert w is None  # corners: tracking improved; the RMS is not the 'other' error of that loss
+    # contour+tracking: the sum fell 1.00 -> 0.90, but the contour error rose 46 %
+    assert "raised the contour rms by 46 %" in T.tradeoff_warning(s(0.41, 0.59), s(0.6, 0.3), "contour+tracking")
 
 
 # ----------------------------------------------------------------------------- invalid settings
@@ -407,6 +440,7 @@ def test_multistart_interrupt_and_resume_equals_uninterrupted(poor, multi, tmp_p
     (dict(patience=0), ValueError, r"patience must be an integer >= 1"),
     (dict(resume=True), ValueError, r"resume=True needs checkpoint_path"),
     (dict(optimizer="adam"), TypeError, r"optax.GradientTransformation; got str"),
+    (dict(loss="lag"), ValueError, r"loss must be one of contour, contour\+tracking, corners; got 'lag'"),
     (dict(starts=0), ValueError, r"starts must be an integer >= 1; got 0"),
     (dict(starts=2.5), ValueError, r"starts must be an integer >= 1"),
     (dict(starts=True), ValueError, r"starts must be an integer >= 1"),
@@ -438,6 +472,7 @@ def test_nonpositive_gain_cannot_be_tuned_in_log_space(short):
     (["--depth", "true"], r"invalid choice: 'true'"),
     (["--resume"], r"--resume needs --out DIR"),
     (["--starts", "0"], r"--starts must be an integer in \[1, 4096\]; got '0'"),
+    (["--loss", "lag"], r"invalid choice: 'lag'"),
 ])
 def test_cli_bad_arguments_exit_2_with_one_line(argv, match, capsys):
     try:
