@@ -134,10 +134,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="gradient by reverse mode, forward mode (one jvp per scalar gain) or auto (default: forward "
                         "when scalar gains x seeds <= 512)")
     # (= tuning.LOSSES, restated: importing tuning here would start JAX before --devices is applied)
-    t.add_argument("--loss", choices=("contour", "contour+tracking", "corners"), default="contour",
-                   help="training loss: RMS contour error (default), + RMS tracking error, or the max contour error")
+    t.add_argument("--loss", choices=("contour", "contour+tracking", "corners"), default="contour+tracking",
+                   help="training loss: RMS contour + RMS tracking error (default), RMS contour error alone (rewards "
+                        "lag along the path), or the max contour error")
     t.add_argument("--starts", type=_int_at_least("--starts", 1, 4096), default=1, metavar="P",
                    help="multi-start: P starting gain sets in one program, successive halving (default 1)")
+    t.add_argument("--robust", action="store_true",
+                   help="train and score under a 5 %% focal-length calibration error per seed (tuning.ROBUST): "
+                        "gains that do not overfit the nominal camera model")
     r = sub.add_parser("reproduce", help="regenerate every experiment, figure and the report")
     r.add_argument("--out", default="results", metavar="DIR", help="output directory (default results/)")
     r.add_argument("--quick", action="store_true", help="fewer seeds and shorter studies (~2 min)")

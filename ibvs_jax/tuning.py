@@ -1,10 +1,10 @@
 """Gradient-based gain tuning with optax (SPEC §4–§6).
 
 The gains are optimised in log space (``g = exp θ``: always positive) with an
-optax optimiser (Adam by default) behind global-norm gradient clipping, on the
-loss of :func:`ibvs_jax.batch.loss_from_metrics` (lap-2 RMS contour error,
-optionally + tracking error / chattering), averaged — or CVaR-ed — over the
-training seeds. Three disjoint seed streams:
+optax optimiser (Adam by default) behind global-norm gradient clipping, on a
+named per-seed loss (:data:`LOSSES`; default lap-2 RMS contour + RMS tracking
+error, optionally + the scenario's tracking / chattering weights), averaged — or
+CVaR-ed — over the training seeds. Three disjoint seed streams:
 
 * training: fresh seeds every step (``fresh_seeds=True``, default; an
   unbiased stochastic gradient of the expected loss) or one fixed set;
@@ -36,7 +36,7 @@ vmapped program (each batch element carries its own gains), one optimiser
 state per start, successive halving on the validation loss
 (:func:`_multistart_loop`, :func:`halving_steps`).
 
-Size (~970 lines): one tuner whose objective, seed streams, checkpoint and
+Size (~1,060 lines): one tuner whose objective, seed streams, checkpoint and
 loops (single- and multi-start) share their state; the loss figure and the
 CLI glue at the end are its only separable parts.
 """
@@ -143,18 +143,50 @@ class TuneResult:
     starts: list | None = None
 
 
+class _Clock:
+    """Seconds of this run so far, for ``history["val_wall_s"]`` (the wall time of
+    each validation, compilation included; a resumed run continues from the last
+    recorded time, so the clock counts compute, not the pause)."""
+
+    def __init__(self, recorded: list, t_start: float):
+        self.t0 = t_start - (float(recorded[-1]) if recorded else 0.0)
+
+    def __call__(self) -> float:
+        return time.perf_counter() - self.t0
+
+
 def _check_int(name, v, lo):
     if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
         raise ValueError(f"{name} must be an integer >= {lo}; got {v!r}.")
     return int(v)
 
 
-#: Named training losses of :func:`tune` (per seed, lap 2, px): ``"contour"`` the RMS contour
-#: error (default; it rewards lagging along the path: the tip may trail the command as long as it
-#: stays on the curve), ``"contour+tracking"`` RMS contour + RMS tracking error (no lag for
-#: free), ``"corners"`` the max contour error along the path (on a contour with corners, where
-#: the error peaks). The scenario's ``loss_w_tracking`` / ``loss_w_chatter`` terms are added to each.
+#: Named training losses of :func:`tune` (per seed, lap 2, px): ``"contour+tracking"`` RMS contour
+#: + RMS tracking error (default), ``"contour"`` the RMS contour error alone, ``"corners"`` the max
+#: contour error along the path (on a contour with corners, where the error peaks). The
+#: scenario's ``loss_w_tracking`` / ``loss_w_chatter`` terms are added to each.
+#:
+#: Why the default counts both: the contour error alone rewards lagging along the path (the
+#: tip may trail the command as long as it stays on the curve). Measured on the default
+#: scenario (16 starts, 120 steps, docs/tuning.md): ``"contour"`` reaches 0.115 px contour
+#: RMS but raises the tracking error 0.59 -> 0.92 px (+55 %), ``"corners"`` the same
+#: (0.117 / 0.91 px); ``"contour+tracking"`` lowers both, 0.41 -> 0.17 px and 0.59 -> 0.23 px.
 LOSSES = ("contour", "contour+tracking", "corners")
+
+
+#: Default ``(lo, hi)`` factors around the given gains within which multi-start :func:`tune`
+#: draws its other starts: three decades below, one above (see ``start_bounds``).
+START_BOUNDS = (1e-3, 10.0)
+
+#: The calibration uncertainty of ``tune(robust=True)`` (which also sets ``risk="cvar"``):
+#: per-seed relative std of the model's focal length (``sim.Uncertainty.mu_scale``). 5 % puts
+#: the robustness study's sweep (μ̂/μ = 0.9 … 1.1) at ±2 σ.
+ROBUST = {"mu_scale": 0.05}
+
+
+def robust_uncertainty() -> Uncertainty:
+    """The :class:`~ibvs_jax.sim.Uncertainty` of ``tune(robust=True)`` (:data:`ROBUST`)."""
+    return _sim.make_uncertainty(**ROBUST)
 
 
 def _per_seed_loss(sc: Scenario, m: Metrics, loss: str = "contour") -> jax.Array:
@@ -431,7 +463,7 @@ def tune(
     patience: int | None = None,
     fresh_seeds: bool = True,
     uncertainty: Uncertainty | None = None,
-    risk: str = "mean",
+    risk: str | None = None,
     cvar_alpha: float = 0.25,
     seed: int = 0,
     checkpoint_path: str | os.PathLike | None = None,
@@ -442,8 +474,9 @@ def tune(
     stop_after: int | None = None,
     grad_mode: str = "auto",
     starts: int = 1,
-    start_bounds: tuple = (0.1, 10.0),
-    loss: str = "contour",
+    start_bounds: tuple = START_BOUNDS,
+    loss: str = "contour+tracking",
+    robust: bool = False,
 ) -> TuneResult:
     """Tune gains by gradient descent on the closed-loop loss.
 
@@ -461,7 +494,8 @@ def tune(
       patience: stop after this many validations without improvement (None: never).
       fresh_seeds: new training seeds every step (True) or one fixed set.
       uncertainty: per-seed calibration randomisation (robust tuning).
-      risk: "mean" or "cvar" (mean of the worst ``cvar_alpha`` fraction of seeds).
+      risk: "mean" or "cvar" (mean of the worst ``cvar_alpha`` fraction of seeds);
+        default "mean", or "cvar" with ``robust=True``.
       seed: root seed of the training, validation and test streams
         (:func:`training_seeds`, :func:`heldout_seeds`).
       checkpoint_path: ``.npz`` written atomically every ``checkpoint_every`` steps,
@@ -484,9 +518,20 @@ def tune(
         (:func:`halving_steps`), and the freed rollouts go to the survivors (each
         live start gets ``starts × n_seeds / live`` training seeds). The result is the
         best start's best-by-validation gains; ``TuneResult.starts`` lists every start.
-      start_bounds: ``(lo, hi)`` factors around the given gains, ``0 < lo ≤ 1 ≤ hi``.
-      loss: the per-seed training loss, one of :data:`LOSSES` (``"contour"``: today's
-        RMS contour error; ``"contour+tracking"``; ``"corners"``: the max along the path).
+      start_bounds: ``(lo, hi)`` factors around the given gains, ``0 < lo ≤ 1 ≤ hi``;
+        the default reaches 3 decades below the hand gains and one above: the good
+        basins of this loop lie far below (the SMC switching term off: K_s → 1e-3 of
+        the hand value), and gains far above the hand ones go unstable.
+      loss: the per-seed training loss, one of :data:`LOSSES` (``"contour+tracking"``,
+        the default: RMS contour + RMS tracking error; ``"contour"``: the RMS contour
+        error alone, which rewards lag; ``"corners"``: the max contour error along the path).
+      robust: train (and validate, and test) under the calibration uncertainty of
+        :data:`ROBUST` (the model's focal length off by a per-seed N(0, 5 %) factor,
+        the spread of the robustness study's ±10 % sweep) with CVaR risk, so the
+        gains do not overfit the nominal camera model: the same as
+        ``uncertainty=robust_uncertainty(), risk="cvar"``. Measured (fixed-depth SMC,
+        64 seeds, docs/tuning.md): the mean over that uncertainty is not enough (the
+        tuned gains still lose to the hand gains at μ̂/μ = 1.1); CVaR_0.25 is.
     Returns:
       :class:`TuneResult`.
     Raises:
@@ -512,6 +557,10 @@ def tune(
     checkpoint_every = _check_int("checkpoint_every", checkpoint_every, 1)
     if patience is not None:
         patience = _check_int("patience", patience, 1)
+    if not isinstance(robust, (bool, np.bool_)):
+        raise TypeError(f"robust must be True or False; got {robust!r}.")
+    if risk is None:
+        risk = "cvar" if robust else "mean"
     if risk not in ("mean", "cvar"):
         raise ValueError(f"risk must be 'mean' or 'cvar'; got {risk!r}.")
     if not 0.0 < float(cvar_alpha) <= 1.0:
@@ -547,6 +596,11 @@ def tune(
             raise ValueError(f"gain {n} must be > 0 to be tuned in log space; got {np.asarray(get_path(sc, n))}.")
     if loss not in LOSSES:
         raise ValueError(f"loss must be one of {', '.join(LOSSES)}; got {loss!r}.")
+    if robust:
+        if uncertainty is not None:
+            raise ValueError("give robust=True or uncertainty=..., not both (robust=True means "
+                             "uncertainty=tuning.robust_uncertainty()).")
+        uncertainty = robust_uncertainty()
     starts = _check_int("starts", starts, 1)
     try:
         lo, hi = (float(b) for b in start_bounds)
@@ -578,20 +632,20 @@ def tune(
                 clip_norm=float(clip_norm), val_seeds=val_seeds, test_seeds=test_seeds, val_every=val_every,
                 patience=patience, uncertainty=None if uncertainty is None else _io.fingerprint(uncertainty),
                 x64=bool(jax.config.jax_enable_x64), scenario=_io.fingerprint(sc), grad_mode=mode)
-    if loss != "contour":  # (the default adds nothing: checkpoints of earlier versions stay valid)
+    if loss != "contour":  # (contour adds nothing: checkpoints of earlier versions stay valid)
         meta.update(loss=loss)
     if starts > 1:
         meta.update(starts=starts, start_bounds=[lo, hi])
         ms = _multistart_loop(
             _draw_starts(theta0, starts, (lo, hi), seed), opt, vg, ev, seed, steps, n_seeds, fresh_seeds, devices,
             risk, cvar_alpha, (val_keys, u_val), val_every, patience, checkpoint_path, checkpoint_every, resume,
-            stop_after, progress, meta)
+            stop_after, progress, meta, t_start)
         return _result(sc, names, theta0, ms["best_theta"], ms["best_step"], ms["history"], ms["steps_done"],
                        ms["stopped_early"], t_start, meta, checkpoint_every, devices, uncertainty, ev,
                        (test_keys, u_test), risk, cvar_alpha, starts=ms["starts"])
     theta = theta0
     opt_state = opt.init(theta)
-    history = {"step": [], "loss": [], "grad_norm": [], "val_step": [], "val_loss": []}
+    history = {"step": [], "loss": [], "grad_norm": [], "val_step": [], "val_loss": [], "val_wall_s": []}
     best_theta, best_val, best_step, bad_evals, start = theta0, float("inf"), 0, 0, 0
     resumed = False
     if resume and os.path.exists(checkpoint_path):
@@ -600,12 +654,15 @@ def tune(
         best_val = float("inf") if best_val is None else float(best_val)
         history, bad_evals = state["history"], int(state["bad_evals"])
         history = {k: [float("nan") if v is None else v for v in vs] for k, vs in history.items()}
+        history.setdefault("val_wall_s", [])
         resumed = True
+    clock = _Clock(history["val_wall_s"], t_start)
     if not resumed:
         # Step 0 is validated too, so the starting gains are returned when no step beats them.
         v0 = float(ev(theta0, val_keys, u_val)[0])
         history["val_step"].append(0)
         history["val_loss"].append(v0)
+        history["val_wall_s"].append(clock())
         if np.isfinite(v0):
             best_val = v0
 
@@ -649,6 +706,7 @@ def tune(
                 v = float(ev(theta, val_keys, u_val)[0])
                 history["val_step"].append(done)
                 history["val_loss"].append(v)
+                history["val_wall_s"].append(clock())
                 if np.isfinite(v) and v < best_val:
                     best_val, best_theta, best_step, bad_evals = v, theta, done, 0
                 else:
@@ -748,7 +806,8 @@ def halving_steps(steps: int, val_every: int, n_starts: int) -> list:
 
 
 def _multistart_loop(theta, opt, vg, ev, seed, steps, n_seeds, fresh_seeds, devices, risk, cvar_alpha, val,
-                     val_every, patience, checkpoint_path, checkpoint_every, resume, stop_after, progress, meta):
+                     val_every, patience, checkpoint_path, checkpoint_every, resume, stop_after, progress, meta,
+                     t_start):
     """The training loop of :func:`tune` for P > 1 starts (``theta``: dict of (P, …) log-gains)."""
     P = int(jax.tree_util.tree_leaves(theta)[0].shape[0])
     N = P * n_seeds
@@ -775,7 +834,8 @@ def _multistart_loop(theta, opt, vg, ev, seed, steps, n_seeds, fresh_seeds, devi
     halve = set(halving_steps(steps, val_every, P))
     st = dict(alive=[True] * P, start_best=[float("inf")] * P, start_last=[float("nan")] * P,
               eliminated=[None] * P, best_start=0, start_best_theta={k: np.asarray(v).tolist() for k, v in theta.items()})
-    history = {"step": [], "loss": [], "grad_norm": [], "val_step": [], "val_loss": [], "start_val": [], "alive": []}
+    history = {"step": [], "loss": [], "grad_norm": [], "val_step": [], "val_loss": [], "val_wall_s": [],
+               "start_val": [], "alive": []}
     best_theta, best_val, best_step, bad_evals, start = pick(theta, 0), float("inf"), 0, 0, 0
     resumed = False
     if resume and os.path.exists(checkpoint_path):
@@ -790,12 +850,15 @@ def _multistart_loop(theta, opt, vg, ev, seed, steps, n_seeds, fresh_seeds, devi
         st = state["history"]["multistart"]
         st["start_best"] = [float("inf") if v is None else v for v in st["start_best"]]
         st["start_last"] = [float("nan") if v is None else v for v in st["start_last"]]
+        history.setdefault("val_wall_s", [])
         resumed = True
+    clock = _Clock(history["val_wall_s"], t_start)
 
     def record_validation(done, v):
         nonlocal best_theta, best_val, best_step, bad_evals
         alive = np.asarray(st["alive"])
         history["val_step"].append(done)
+        history["val_wall_s"].append(clock())
         history["start_val"].append([float(x) for x in v])
         vl = np.where(alive & np.isfinite(v), v, np.inf)
         j = int(np.argmin(vl))
@@ -991,7 +1054,7 @@ def cli(args, scenario_fn, summary) -> int:
     res = tune(sc, steps=args.steps, n_seeds=args.seeds, lr=args.lr, val_seeds=args.val_seeds, seed=args.seed,
                checkpoint_path=ckpt, resume=args.resume, progress=not args.json,
                grad_mode=getattr(args, "grad_mode", "auto"), starts=getattr(args, "starts", 1),
-               loss=getattr(args, "loss", "contour"))
+               loss=getattr(args, "loss", "contour+tracking"), robust=bool(getattr(args, "robust", False)))
     d = result_dict(res, sc, summary)
     if out:
         d["figure"] = loss_curve_figure(res, os.path.join(out, "tune_loss.png"))
@@ -1006,7 +1069,7 @@ def cli(args, scenario_fn, summary) -> int:
         for k, v in res.gains_after.items():
             print(f"  {k:12s} {np.asarray(res.gains_before[k]).round(5).tolist()} -> {np.asarray(v).round(5).tolist()}",
                   file=sys.stderr)
-    warn = tradeoff_warning(d["before"], d["after"], getattr(args, "loss", "contour"))
+    warn = tradeoff_warning(d["before"], d["after"], getattr(args, "loss", "contour+tracking"))
     if warn:
         print(warn, file=sys.stderr)
     return 0

@@ -45,7 +45,7 @@ GIF = b"GIF89a"
 GOLDEN = Path(__file__).parent / "data" / "reproduce_quick_golden.json"
 #: Keys (at any depth) not compared with the golden file: wall times, versions and the
 #: GIF's size in bytes (its encoder's version), none of them a result.
-GOLDEN_EXCLUDE = frozenset({"runtime_s", "timings", "versions", "wall_s", "gif_bytes"})
+GOLDEN_EXCLUDE = frozenset({"runtime_s", "timings", "versions", "wall_s", "val_wall_s", "gif_bytes"})
 
 
 # --------------------------------------------------------------------------- statistics
@@ -286,7 +286,7 @@ def test_quick_run_writes_report_results_and_figures(quick_run):
     assert doc["meta"]["level"] == "quick" and doc["meta"]["studies"] == list(R.STUDIES)
     assert summary["claims"] == doc["claims"]
     ids = {c["id"]: c for c in doc["claims"]}
-    assert {"smc_beats_pi", "smc_better_at_corners", "smc_beats_pi_fair", "smc_beats_pi_fair_multistart",
+    assert {"smc_beats_pi", "smc_better_at_corners", "smc_beats_pi_fair",
             "observer_beats_fixed", "observer_beats_fixed_equal_gain", "observer_beats_fixed_noise_free"} <= set(ids)
     _check_claim_verdicts(doc["claims"])  # every verdict is the one its numbers imply
     expected = {"fig6", "fig7", "fig8", "along_path", "fig9", "fig10", "fig11", "depth", "fig12", "gif", "rates",
@@ -310,20 +310,27 @@ def test_quick_run_writes_report_results_and_figures(quick_run):
     for ctrl in ("smc_tanh", "pi"):
         d = tun[ctrl]["tuned_minus_hand"]["contour_rms"]
         assert d["diff"] + d["ci95"] < 0, (ctrl, d)
-    # the second tuning start: started at hand ÷ 10, kept by validation loss, and the PI that
-    # linearises the kept SMC (K_p = k + K_s K_b, K_i = k K_s K_b)
-    ms = tun["multistart"]
+    # the multi-start tuner: start 0 is the hand gains; every start is in exactly one basin, and
+    # basin 0 holds the best start; the PI that linearises the tuned SMC (K_p = k + K_s K_b, K_i = k K_s K_b)
+    P = R.LEVELS["quick"].tune_starts
     for ctrl in ("smc_tanh", "pi"):
-        hand_g = tun[ctrl]["gains_hand"]
-        for name, g in ms[ctrl]["gains_start"].items():
-            np.testing.assert_allclose(g, np.asarray(hand_g[name]) / R.LEVELS["quick"].tune_restart_div, rtol=1e-5)
-        better = "low" if ms[ctrl]["val_best_low_start"] < ms[ctrl]["val_best_hand_start"] else "hand"
-        assert ms[ctrl]["selected"] == better
-    g = ms["smc_tanh"]["gains_tuned"] if ms["smc_tanh"]["selected"] == "low" else tun["smc_tanh"]["gains_tuned"]
+        bs = tun[ctrl]["basins"]
+        assert [st["start"] for st in bs["starts"]] == list(range(P))
+        for name, g in bs["starts"][0]["gains_start"].items():
+            np.testing.assert_allclose(g, tun[ctrl]["gains_hand"][name], rtol=1e-6)
+        assert sorted(i for b in bs["basins"] for i in b["starts"]) == list(range(P))
+        assert bs["basins"][0]["best_val"] == min(st["best_val"] for st in bs["starts"])
+        assert all(bs["starts"][i]["basin"] == b["basin"] for b in bs["basins"] for i in b["starts"])
+    g = tun["smc_tanh"]["gains_tuned"]
     k, Ks, Kb = (np.asarray(g[n]) for n in ("smc.k", "smc.Ks", "smc.Kb"))
-    np.testing.assert_allclose(ms["pi_linearised"]["gains"]["pi.Kp"], k + Ks * Kb, rtol=1e-4)
-    np.testing.assert_allclose(ms["pi_linearised"]["gains"]["pi.Ki"], k * Ks * Kb, rtol=1e-4)
-    assert "A second tuning start" in report
+    pl = tun["fair"]["pi_linearised"]
+    np.testing.assert_allclose(pl["gains"]["pi.Kp"], k + Ks * Kb, rtol=1e-4)
+    np.testing.assert_allclose(pl["gains"]["pi.Ki"], k * Ks * Kb, rtol=1e-4)
+    # tune(robust=True) swept on the focal-length points against the hand gains
+    rv = doc["studies"]["robustness"]["robust_vs_hand"]["smc_tanh"]
+    assert [p["value"] for p in rv["points"]] == list(R.LEVELS["quick"].mu_scales)
+    assert rv["no_worse_everywhere"] == all(p["contour_rms"]["diff"] <= 0 for p in rv["points"])
+    assert "Which basin each start ended in" in report
     assert doc["meta"]["runtime_s"] > 0 and doc["meta"]["versions"]["jax"]
 
 

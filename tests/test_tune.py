@@ -71,6 +71,8 @@ def test_tuning_from_poor_gains_lowers_heldout_loss(tuned):
     assert tuned.history["val_step"] == [0, 4, 8, 12, 16, 20, 24]
     assert v[-1] < v[0] / 5.0
     assert len(tuned.history["loss"]) == 24 and np.all(np.isfinite(tuned.history["grad_norm"]))
+    t = np.asarray(tuned.history["val_wall_s"])  # the wall clock of each validation
+    assert t.shape == (7,) and t[0] > 0 and np.all(np.diff(t) > 0) and t[-1] <= tuned.wall_s
 
 
 def test_tuned_gains_positive_finite_and_in_the_scenario(poor, tuned):
@@ -110,7 +112,7 @@ def _assert_best_by_validation_returned(start, res, seed):
     i = int(np.argmin(h["val_loss"]))
     assert res.best_step == h["val_step"][i]
     names = tuple(res.gains_after)
-    _, ev = T.cached_objective(start, names)  # the compiled objective tune used
+    _, ev = T.cached_objective(start, names, loss=res.settings.get("loss", "contour"))  # the objective tune used
     val_keys, u_val = T.heldout_seeds(seed, SEEDS)["val"]
     theta = {n: jnp.log(T.get_path(res.scenario, n)) for n in names}
     for n in names:
@@ -356,7 +358,11 @@ def test_multistart_starts_in_bounds_halving_keeps_the_better_half(poor, multi):
         np.testing.assert_allclose(v, g0[name], rtol=1e-12)
     ratios = np.array([np.concatenate([np.ravel(np.asarray(s["gains_start"][n]) / np.asarray(g0[n])) for n in g0])
                        for s in multi.starts[1:]])
-    assert np.all(ratios >= 0.1 * (1 - 1e-12)) and np.all(ratios <= 10.0 * (1 + 1e-12))
+    lo, hi = T.START_BOUNDS
+    assert np.all(ratios >= lo * (1 - 1e-12)) and np.all(ratios <= hi * (1 + 1e-12))
+    # log-uniform over the whole range: 12 scalars x 3 draws reach both ends' tenths
+    u = np.log(ratios / lo) / np.log(hi / lo)
+    assert u.min() < 0.1 and u.max() > 0.9
     assert len({tuple(np.round(r, 9)) for r in ratios}) == 3  # distinct draws
     assert T.halving_steps(6, 2, 4) == [2, 4] and T.halving_steps(100, 5, 8) == [25, 50, 75]
     alive = np.asarray(multi.history["alive"])  # after the validations at steps 0, 2, 4, 6
@@ -446,12 +452,83 @@ def test_named_losses_and_the_tradeoff_warning():
     (dict(starts=True), ValueError, r"starts must be an integer >= 1"),
     (dict(starts=4, start_bounds=(2.0, 10.0)), ValueError, r"start_bounds must be factors .* given start lies inside"),
     (dict(starts=4, start_bounds=(0.1,)), ValueError, r"start_bounds must be two numbers"),
+    (dict(robust=True, uncertainty=ij.sim.make_uncertainty(mu_scale=0.01)), ValueError,
+     r"give robust=True or uncertainty=\.\.\., not both"),
+    (dict(robust="yes"), TypeError, r"robust must be True or False; got 'yes'"),
 ])
 def test_invalid_settings_raise_clear_errors(short, kw, exc, match):
     args = dict(steps=2, n_seeds=2, progress=False)
     args.update(kw)
     with pytest.raises(exc, match=match):
         T.tune(short, **args)
+
+
+def test_robust_is_the_calibration_uncertainty_with_cvar(short, monkeypatch):
+    """robust=True hands the objective tuning.ROBUST's uncertainty and CVaR (checked where
+    tune() asks for its compiled objective, so nothing is compiled here)."""
+    seen = {}
+
+    class Built(Exception):
+        pass
+
+    def spy(sc, names, unc=None, risk="mean", cvar_alpha=0.25, *a, **kw):
+        seen.update(unc=unc, risk=risk, alpha=cvar_alpha)
+        raise Built
+
+    monkeypatch.setattr(T, "cached_objective", spy)
+    with pytest.raises(Built):
+        T.tune(short, steps=1, n_seeds=2, robust=True, progress=False)
+    assert seen["risk"] == "cvar" and seen["alpha"] == 0.25
+    assert float(seen["unc"].mu_scale) == T.ROBUST["mu_scale"] == 0.05
+    assert all(float(getattr(seen["unc"], f)) == 0.0 for f in ("cam_rot", "cam_pos", "l_scale", "depth_scale"))
+    with pytest.raises(Built):
+        T.tune(short, steps=1, n_seeds=2, robust=True, risk="mean", progress=False)  # an explicit risk wins
+    assert seen["risk"] == "mean"
+    with pytest.raises(Built):
+        T.tune(short, steps=1, n_seeds=2, progress=False)
+    assert seen["unc"] is None and seen["risk"] == "mean"
+    args = cli.build_parser().parse_args(["tune", "--robust"])
+    assert args.robust is True and cli.build_parser().parse_args(["tune"]).robust is False
+
+
+def test_basins_group_starts_by_their_end_gains():
+    from ibvs_jax.studies.tuning import basins
+
+    def st(k, Ks, Kb, val, dropped=None):
+        g = {"smc.k": np.array(k), "smc.Ks": np.full(2, Ks), "smc.Kb": np.full(2, Kb)}
+        return {"gains_start": g, "gains_best": g, "best_val": val, "eliminated_at": dropped}
+
+    starts = [st(6.0, 22.0, 0.37, 0.30), st(6.3, 21.0, 0.38, 0.31, 20),  # one basin: within a few %
+              st(7.7, 1e-3, 1e-3, 0.16),                                   # switching off: far away
+              st(6.0 * 1.8, 22.0 * 1.8, 0.37 * 1.8, 0.5, 10)]              # 0.59 RMS log-units from start 0
+    b = basins("smc_tanh", starts)
+    assert [x["starts"] for x in b["basins"]] == [[2], [0, 1], [3]]  # ordered by best validation loss
+    assert [r["basin"] for r in b["starts"]] == [1, 1, 0, 2]
+    assert b["basins"][0]["structure"] == "switching off (P + feed-forward)"
+    assert b["basins"][1]["structure"] == "sliding mode" and b["basins"][1]["best_val"] == 0.30
+    assert [r["dropped_at"] for r in b["starts"]] == [None, 20, None, 10]
+    # single linkage: a chain of near neighbours is one basin
+    chain = [st(6.0 * 1.5 ** i, 22.0, 0.37, 0.3 + i) for i in range(4)]
+    assert len(basins("smc_tanh", chain)["basins"]) == 1
+
+
+def test_comparison_summary_counts_levels_and_ratios():
+    from ibvs_jax.studies import cmaes
+
+    assert cmaes._running_min([0.5, None, 0.7, 0.2, float("nan"), 0.3]) == [0.5, 0.5, 0.5, 0.2, 0.2, 0.2]
+    assert cmaes._first_reach([0, 10, 20, 30], [0.4, 0.2, 0.3, 0.1], 0.25) == 10
+    assert cmaes._first_reach([0, 10], [0.4, 0.3], 0.25) is None
+    ms = {"rep": 0, "test_after": 0.14, "curve": {"time_s": [0, 10, 20], "val_loss": [0.4, 0.15, 0.14]}}
+    ms1 = {"rep": 1, "test_after": 0.15, "curve": {"time_s": [0, 10, 20], "val_loss": [0.4, 0.2, 0.144]}}
+    cm = {"rep": 0, "test_after": 0.146, "budget_s": 120, "curve": {"time_s": [0, 60, 100], "val_loss": [0.4, 0.2, 0.145]}}
+    cm1 = {"rep": 1, "test_after": 0.2, "budget_s": 120, "curve": {"time_s": [0, 60], "val_loss": [0.4, 0.2]}}
+    sm = cmaes._summary({"multistart": [ms, ms1], "cma": [cm, cm1]}, "observer", np)
+    assert sm["level_px"] == 0.145 and sm["multistart_reached"] == 1 and sm["cma_reached"] == 0
+    r0, r1 = sm["rows"]
+    assert (r0["multistart_time_s"], r0["cma_time_s"], r0["time_ratio"]) == (20, 100, 5.0)
+    assert r1["time_ratio"] is None and r1["time_ratio_at_least"] == 6.0  # CMA-ES never got there in 120 s
+    # fixed depth: the level is CMA-ES's best test loss of any repetition
+    assert cmaes._summary({"multistart": [ms], "cma": [cm]}, "fixed", np)["level_px"] == 0.146
 
 
 def test_nonpositive_gain_cannot_be_tuned_in_log_space(short):

@@ -63,13 +63,12 @@ class Settings:
     sr1k_latency_steps: 1 kHz single-rate variants (measurement latency in
       1 ms frames; empty: skipped). gif_step_s: simulated time between GIF frames.
     cmaes: run the CMA-ES comparison if ``experiments/tune_vs_cmaes.py`` provides it.
-    tune_restart_steps / _lr / _div: a second tuning start for each controller,
-      the hand gains ÷ ``tune_restart_div`` (0 steps: skipped). The loss is not
-      convex (two basins, see the report), so the fair comparison is also made
-      with the better of the two starts, chosen on validation seeds.
-    tune_tracking_w: also tune both controllers (hand start; SMC also from the low
-      start) on contour RMS + w × tracking RMS (0: skipped): is the low-start
-      basin an artefact of a loss that ignores the lag along the path?
+    tune_starts: starts of the multi-start tuner (the hand gains + Sobol draws;
+      the loss has several basins, the report says which start ended in which).
+    tune_contour_only: also tune both controllers on the contour error alone
+      (the loss that rewards lag along the path).
+    tune_robust: controllers also tuned with ``robust=True`` (calibration
+      uncertainty + CVaR); the robustness study sweeps them.
     """
 
     level: str
@@ -90,10 +89,9 @@ class Settings:
     sr1k_latency_steps: tuple
     gif_step_s: float
     cmaes: bool
-    tune_restart_steps: int = 0
-    tune_restart_lr: float = 0.1
-    tune_restart_div: float = 10.0
-    tune_tracking_w: float = 0.0
+    tune_starts: int = 1
+    tune_contour_only: bool = False
+    tune_robust: tuple = ()
 
 
 LEVELS = {
@@ -101,18 +99,19 @@ LEVELS = {
         level="full", chunk=128, n_main=256, n_sweep=128,
         noise_px=(0.0, 0.25, 0.5, 1.0, 1.5, 2.0), mu_scales=(0.9, 0.95, 1.0, 1.05, 1.1),
         delays=(0, 1, 2, 3), delay_controllers=("pi", "smc_tanh"), outlier_probs=(0.0, 0.01, 0.02, 0.05),
-        tune_steps=30, tune_seeds=16, tune_val=16, tune_lr=0.05,
+        tune_steps=60, tune_seeds=8, tune_val=16, tune_lr=0.1,
         sr50_crossover_hz=(6.0, 8.0, 10.0, 12.5, 15.0, 20.0), sr50_gain_scale=(0.5, 0.75, 1.0),
         sr1k_latency_steps=(1, 20),
-        gif_step_s=0.2, cmaes=True, tune_restart_steps=60, tune_restart_lr=0.1, tune_tracking_w=1.0,
+        gif_step_s=0.2, cmaes=True, tune_starts=8, tune_contour_only=True,
+        tune_robust=("smc_tanh", "pi"),
     ),
     "quick": Settings(
         level="quick", chunk=32, n_main=64, n_sweep=32,
         noise_px=(0.0, 0.5, 1.0, 2.0), mu_scales=(0.9, 1.0, 1.1),
         delays=(1, 3), delay_controllers=("smc_tanh",), outlier_probs=(0.0, 0.02),
-        tune_steps=8, tune_seeds=8, tune_val=8, tune_lr=0.1,
+        tune_steps=8, tune_seeds=4, tune_val=8, tune_lr=0.1,
         sr50_crossover_hz=(8.0, 12.5), sr50_gain_scale=(0.75, 1.0), sr1k_latency_steps=(),
-        gif_step_s=0.25, cmaes=False, tune_restart_steps=4, tune_restart_lr=0.1,
+        gif_step_s=0.25, cmaes=False, tune_starts=2, tune_robust=("smc_tanh",),
     ),
     "smoke": Settings(
         level="smoke", chunk=4, n_main=4, n_sweep=4,

@@ -1,6 +1,8 @@
 """Study ``robustness`` (beyond the paper): image noise, measurement delay,
 focal-length error and outliers, for PI and SMC-tanh with the hand gains and
-with the gains of the tuning study (tuned at the defaults)."""
+with the gains of the tuning study (tuned at the defaults); on the focal-length
+sweep also with the gains of ``tune(robust=True)`` (tuned under calibration
+uncertainty, CVaR), checked point by point against the hand gains."""
 
 from __future__ import annotations
 
@@ -11,9 +13,10 @@ from .base import LABELS, UNSTABLE_FACTOR, Context, StudyResult, gains_jsonable,
 from .figures import colors, pyplot, save, style
 from .stats import ci95, paired, verdict
 from .tables import fmt, img, table
-from .tuning import tuned_gains, tuned_scenario
+from .tuning import robust_tuned_gains, tuned_gains, tuned_scenario
 
 NAME = "robustness"
+LABELS_CTRL = {"pi": "PI", "smc_tanh": "SMC-tanh"}
 
 
 def run(ctx: Context) -> StudyResult:
@@ -28,6 +31,7 @@ def run(ctx: Context) -> StudyResult:
     variants["SMC-tanh (hand)"] = ("smc_tanh", None)
     if "smc_tanh" in tuned:
         variants["SMC-tanh (tuned)"] = ("smc_tanh", tuned["smc_tanh"].gains_after)
+    robust = {f"{LABELS_CTRL[c]} (tuned, robust)": (c, r.gains_after) for c, r in robust_tuned_gains(ctx).items()}
 
     def scen(ctrl, gains, config):
         return tuned_scenario(ctx, ctrl, gains, config) if gains else ctx.scenario(config)
@@ -39,11 +43,11 @@ def run(ctx: Context) -> StudyResult:
     res = {"setup": f"fixed depth, {s.n_sweep} seeds per point (same seeds everywhere); defaults σ = 0.5 px, delay 1, "
                     f"μ̂/μ = 1, no outliers; tuned gains from the tuning study (tuned at the defaults)",
            "variants": {k: {"controller": c, "gains": gains_jsonable(g) if g else "hand"} for k, (c, g) in
-                        variants.items()}}
+                        dict(variants, **robust).items()}}
     data = {}
     for sw, (_, values) in sweeps.items():
         data[sw] = {}
-        for vname, (ctrl, gains) in variants.items():
+        for vname, (ctrl, gains) in (dict(variants, **robust) if sw == "focal" else variants).items():
             rows = []
             for v in values:
                 if sw == "delay":
@@ -93,11 +97,20 @@ def run(ctx: Context) -> StudyResult:
                  "tracking_max": paired(r["_tracking_max"], rb[r["value"]]["_tracking_max"]),
                  "unstable": [n for n, x in ((a, r), (b, rb[r["value"]])) if x["unstable"]]}
                 for r in data[sw][a] if r["value"] in rb]
+    # tune(robust=True) vs the hand gains at every focal-length point (the issue's check)
+    res["robust_vs_hand"] = {}
+    for vname, (ctrl, _) in robust.items():
+        hand = {r["value"]: r for r in data["focal"][f"{LABELS_CTRL[ctrl]} (hand)"]}
+        pts = [{"value": r["value"], "contour_rms": paired(r["_contour_rms"], hand[r["value"]]["_contour_rms"])}
+               for r in data["focal"][vname]]
+        res["robust_vs_hand"][ctrl] = {"points": pts, "no_worse_everywhere": bool(all(
+            p["contour_rms"]["diff"] <= 0 for p in pts))}
     res["sweeps"] = {sw: {vn: [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows]
                           for vn, rows in d.items()} for sw, d in data.items()}
     ctx.status("robustness figure")
     look = {"PI (hand)": (C["pi"], "--", "o", "none"), "SMC-tanh (hand)": (C["smc_tanh"], "--", "s", "none"),
-            "PI (tuned)": (C["pi"], "-", "o", None), "SMC-tanh (tuned)": (C["smc_tanh"], "-", "s", None)}
+            "PI (tuned)": (C["pi"], "-", "o", None), "SMC-tanh (tuned)": (C["smc_tanh"], "-", "s", None),
+            "PI (tuned, robust)": (C["pi"], ":", "^", None), "SMC-tanh (tuned, robust)": (C["smc_tanh"], ":", "D", None)}
     with style():
         fig, axes = plt.subplots(2, 4, figsize=(15, 6.4), squeeze=False)
         for j, (sw, (xlabel, _)) in enumerate(sweeps.items()):
@@ -133,6 +146,8 @@ def run(ctx: Context) -> StudyResult:
                 else:
                     ax.set_ylim(top=top * 1.15)
         axes[0, 0].legend(loc="upper left")
+        if robust:
+            axes[0, 2].legend(loc="upper center", fontsize=7)
         fig.suptitle(f"Robustness, fixed depth, {s.n_sweep} seeds per point (mean ± 95 % CI); top: lap-2 RMS contour "
                      f"error, bottom: lap-2 max tracking error", fontsize=10.5)
         fig.tight_layout()
@@ -161,4 +176,9 @@ def section(rb: dict, figs: dict) -> list:
                 + (f"; unstable: {', '.join(r['unstable'])}" if r.get("unstable") else "") + ")"
                 for r in lst if r["contour_rms"]["rel_pct"] is not None) + "\n")
         L.append("\n")
+    for ctrl, rv in rb.get("robust_vs_hand", {}).items():
+        L.append(f"**{LABELS_CTRL[ctrl]} tuned with `robust=True` − hand gains** (contour RMS, paired) at μ̂/μ = " + "; ".join(
+            f"{p['value']:g}: {p['contour_rms']['rel_pct']:+.1f} %" for p in rv["points"]
+            if p["contour_rms"]["rel_pct"] is not None)
+                 + f" — {'no worse than the hand gains at every point' if rv['no_worse_everywhere'] else 'worse than the hand gains somewhere'}.\n")
     return L

@@ -31,61 +31,105 @@ NAME = "tuning"
 
 
 def tuned_gains(ctx: Context) -> dict:
-    """Gradient-tune PI and SMC-tanh (fixed depth) with the same tuner, loss and seeds (memoised)."""
+    """Multi-start-tune PI and SMC-tanh (fixed depth) with the same tuner, loss and seeds (memoised)."""
     if "_tuned" not in ctx._batches:
-        s = ctx.s
-        ctrls = ("smc_tanh", "pi") if s.tune_steps > 0 else ()
-        ctx._batches["_tuned"] = {ctrl: _tune_from(ctx, ctrl, "hand") for ctrl in ctrls}
-        ctx._batches["_tuned_restart"] = {ctrl: _tune_from(ctx, ctrl, "low")
-                                          for ctrl in (ctrls if s.tune_restart_steps > 0 else ())}
+        ctrls = ("smc_tanh", "pi") if ctx.s.tune_steps > 0 else ()
+        ctx._batches["_tuned"] = {ctrl: _tune_from(ctx, ctrl) for ctrl in ctrls}
     return ctx._batches["_tuned"]
 
 
-def _tune_from(ctx: Context, ctrl: str, start: str, loss_w_tracking: float = 0.0):
-    """``tune()`` of ``ctrl``/fixed from the hand gains (``start="hand"``: ``tune_steps``
-    at ``tune_lr``) or from hand ÷ ``tune_restart_div`` (``"low"``: ``tune_restart_steps``
-    at ``tune_restart_lr``); same seeds for every call."""
+def robust_tuned_gains(ctx: Context) -> dict:
+    """``tune(robust=True)`` of the controllers in ``Settings.tune_robust`` (memoised; the
+    robustness study sweeps them beside the nominally tuned gains)."""
+    if "_tuned_robust" not in ctx._batches:
+        ctrls = ctx.s.tune_robust if ctx.s.tune_steps > 0 else ()
+        ctx._batches["_tuned_robust"] = {ctrl: _tune_from(ctx, ctrl, robust=True) for ctrl in ctrls}
+    return ctx._batches["_tuned_robust"]
+
+
+def _tune_from(ctx: Context, ctrl: str, loss: str | None = None, robust: bool = False):
+    """Multi-start ``tune()`` of ``ctrl``/fixed from the hand gains (``tune_starts`` starts,
+    ``tune_steps`` steps at ``tune_lr``, the tuner's default loss unless ``loss``);
+    the same seeds for every call."""
     s = ctx.s
     base = ctx.scenario(f"{ctrl}/fixed")
     names = _tune.default_gains(base)
-    sc = base.replace(loss_w_tracking=float(loss_w_tracking)) if loss_w_tracking else base
-    if start == "low":
-        sc = with_gains(sc, {n: np.asarray(_tune.get_path(base, n)) / s.tune_restart_div for n in names})
-    steps, lr = (s.tune_steps, s.tune_lr) if start == "hand" else (s.tune_restart_steps, s.tune_restart_lr)
-    loss = " on contour + tracking" if loss_w_tracking else ""
-    ctx.status(f"tuning {ctrl}{loss} ({start} start, {steps} steps × {s.tune_seeds} seeds)")
-    return _tune.tune(_replicate_gains(sc, names), steps=steps, n_seeds=s.tune_seeds, val_seeds=s.tune_val, lr=lr,
-                      test_seeds=s.tune_val, val_every=max(1, steps // 6), seed=TUNE_SEED, progress=ctx.progress)
+    kw = {} if loss is None else {"loss": loss}
+    what = (f" on {loss}" if loss else "") + (" (robust)" if robust else "")
+    ctx.status(f"tuning {ctrl}{what} ({s.tune_starts} starts, {s.tune_steps} steps × {s.tune_seeds} seeds)")
+    return _tune.tune(_replicate_gains(base, names), steps=s.tune_steps, n_seeds=s.tune_seeds, val_seeds=s.tune_val,
+                      lr=s.tune_lr, test_seeds=s.tune_val, val_every=max(1, s.tune_steps // 6), seed=TUNE_SEED,
+                      progress=ctx.progress, starts=s.tune_starts, robust=robust, **kw)
 
 
-def _tracking_weighted(ctx: Context) -> dict | None:
-    """Both controllers tuned on contour RMS + w × tracking RMS from the hand gains, and
-    the SMC also from the low start; evaluated on the evaluation seeds."""
+def _structure(ctrl: str, g: dict) -> str:
+    """What a gain set is, as a control law: the SMC's switching term on or off, PI's
+    integral action on or off (thresholds: K_s K_b < 5 % of k; K_i < 1 % of K_p²)."""
+    if ctrl == "smc_tanh":
+        k, Ks, Kb = (np.asarray(g[n], np.float64) for n in ("smc.k", "smc.Ks", "smc.Kb"))
+        return "switching off (P + feed-forward)" if np.max(Ks * Kb) < 0.05 * float(np.min(k)) else "sliding mode"
+    Kp, Ki = (np.asarray(g[n], np.float64) for n in ("pi.Kp", "pi.Ki"))
+    return "integral off (P + feed-forward)" if np.max(Ki) < 0.01 * float(np.min(Kp)) ** 2 else "PI"
+
+
+def basins(ctrl: str, starts: list, radius: float = 0.5) -> dict:
+    """Which basin each start of a multi-start run ended in.
+
+    Starts whose best gains lie within ``radius`` RMS log-gain units of each other
+    (single linkage; 0.5 ≈ a factor 1.65 per gain) share a basin. A start dropped
+    by successive halving is counted where it was when dropped. Returns
+    ``{"starts": [...], "basins": [...]}``, basins numbered by their best validation loss."""
+    logs = [np.concatenate([np.log(np.ravel(np.asarray(v, np.float64))) for v in st["gains_best"].values()])
+            for st in starts]
+    n = len(logs)
+    parent = list(range(n))
+
+    def find(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for i in range(n):
+        for j in range(i + 1, n):
+            if np.sqrt(np.mean((logs[i] - logs[j]) ** 2)) < radius:
+                parent[find(i)] = find(j)
+    groups = {}
+    for i in range(n):
+        groups.setdefault(find(i), []).append(i)
+    best = lambda idx: min(float(starts[i]["best_val"]) for i in idx)  # noqa: E731
+    order = sorted(groups.values(), key=best)
+    out_b, label = [], {}
+    for b, idx in enumerate(order):
+        top = min(idx, key=lambda i: float(starts[i]["best_val"]))
+        out_b.append({"basin": b, "starts": idx, "best_val": best(idx), "gains": gains_jsonable(starts[top]["gains_best"]),
+                      "structure": _structure(ctrl, starts[top]["gains_best"])})
+        for i in idx:
+            label[i] = b
+    rows = [{"start": i, "gains_start": gains_jsonable(st["gains_start"]), "gains_end": gains_jsonable(st["gains_best"]),
+             "best_val": float(st["best_val"]), "dropped_at": st["eliminated_at"], "basin": label[i],
+             "structure": _structure(ctrl, st["gains_best"])} for i, st in enumerate(starts)]
+    return {"starts": rows, "basins": out_b}
+
+
+def _contour_only(ctx: Context) -> dict | None:
+    """Both controllers multi-start-tuned on the contour error alone (``loss="contour"``),
+    evaluated on the evaluation seeds: the lag along the path that this loss does not see."""
     s = ctx.s
-    if s.tune_tracking_w <= 0 or s.tune_steps <= 0:
+    if not s.tune_contour_only or s.tune_steps <= 0:
         return None
-    out = {"setup": f"loss = contour RMS + {s.tune_tracking_w:g} × tracking RMS (lap 2), otherwise as above; "
-                    f"hand start {s.tune_steps} steps (lr {s.tune_lr:g}), low start (hand ÷ {s.tune_restart_div:g}) "
-                    f"{s.tune_restart_steps} steps (lr {s.tune_restart_lr:g})", "runs": {}}
+    out = {"setup": "loss = lap-2 RMS contour error alone, otherwise as above", "runs": {}}
     batches = {}
-    runs = [("pi", "hand"), ("smc_tanh", "hand")] + ([("smc_tanh", "low")] if s.tune_restart_steps > 0 else [])
-    for ctrl, start in runs:
-        r = _tune_from(ctx, ctrl, start, loss_w_tracking=s.tune_tracking_w)
-        b = ctx.batch(f"tuned (contour+tracking, {start} start) {ctrl}/fixed",
+    for ctrl in ("pi", "smc_tanh"):
+        r = _tune_from(ctx, ctrl, loss="contour")
+        b = ctx.batch(f"tuned (contour loss) {ctrl}/fixed",
                       lambda r=r, ctrl=ctrl: (tuned_scenario(ctx, ctrl, r.gains_after), f"{ctrl}/fixed"))
-        batches[(ctrl, start)] = b
-        w = s.tune_tracking_w
-        out["runs"][f"{ctrl}/{start}"] = {"gains_tuned": gains_jsonable(r.gains_after), "best_step": r.best_step,
-                                          "val_best": _best_val(r), "wall_s": r.wall_s, "tuned": summarize(b),
-                                          "loss": ci95(np.asarray(b.m["contour_rms"]) + w * np.asarray(b.m["tracking_rms"]))}
-    smc = batches[("smc_tanh", "hand")]
-    if ("smc_tanh", "low") in batches and out["runs"]["smc_tanh/low"]["val_best"] < out["runs"]["smc_tanh/hand"]["val_best"]:
-        smc = batches[("smc_tanh", "low")]
-        out["smc_kept"] = "low"
-    else:
-        out["smc_kept"] = "hand"
-    out["smc_minus_pi"] = {k: paired(smc.m[k], batches[("pi", "hand")].m[k]) for k in CATEGORIES + ("contour_rms",
-                                                                                                    "tracking_rms")}
+        batches[ctrl] = b
+        out["runs"][ctrl] = {"gains_tuned": gains_jsonable(r.gains_after), "best_step": r.best_step,
+                             "val_best": _best_val(r), "wall_s": r.wall_s, "tuned": summarize(b),
+                             "basins": basins(ctrl, r.starts) if r.starts else None}
+    out["smc_minus_pi"] = {k: paired(batches["smc_tanh"].m[k], batches["pi"].m[k])
+                           for k in CATEGORIES + ("contour_rms", "tracking_rms")}
     out["verdicts"] = {k: verdict(out["smc_minus_pi"][k]) for k in CATEGORIES}
     return out
 
@@ -95,41 +139,16 @@ def _best_val(r) -> float:
     return float(np.nanmin(v)) if v.size and np.isfinite(v).any() else float("inf")
 
 
-def _multistart(ctx: Context, tuned: dict, tb: dict) -> dict | None:
-    """The fair comparison again with the better of two tuning starts per controller
-    (hand gains, hand ÷ div; chosen on the tuner's validation seeds, evaluated on the
-    held-out evaluation seeds), and the PI that is the linearisation of the tuned SMC."""
-    restart = ctx._batches.get("_tuned_restart") or {}
-    if not restart:
-        return None
-    s = ctx.s
-    out = {"setup": f"second start: hand gains ÷ {s.tune_restart_div:g}, {s.tune_restart_steps} steps, lr "
-                    f"{s.tune_restart_lr:g}, same seeds; the start with the lower best validation loss is kept "
-                    f"(selection on validation seeds, numbers on the {ctx.s.n_main} evaluation seeds)"}
-    best = {}
-    for ctrl, r in restart.items():
-        b = ctx.batch(f"tuned (low start) {ctrl}/fixed",
-                      lambda r=r, ctrl=ctrl: (tuned_scenario(ctx, ctrl, r.gains_after), f"{ctrl}/fixed"))
-        vh, vl = _best_val(tuned[ctrl]), _best_val(r)
-        sel = "low" if vl < vh else "hand"
-        best[ctrl] = b if sel == "low" else tb[ctrl]
-        out[ctrl] = {"gains_start": gains_jsonable(r.gains_before), "gains_tuned": gains_jsonable(r.gains_after),
-                     "best_step": r.best_step, "wall_s": r.wall_s, "val_best_hand_start": vh,
-                     "val_best_low_start": vl, "selected": sel, "tuned": summarize(b),
-                     "low_minus_hand_start": {k: paired(b.m[k], tb[ctrl].m[k]) for k in CATEGORIES + ("contour_rms",)}}
-    out["smc_minus_pi"] = {k: paired(best["smc_tanh"].m[k], best["pi"].m[k]) for k in CATEGORIES + ("contour_rms",
-                                                                                                    "tracking_rms")}
-    out["verdicts"] = {k: verdict(out["smc_minus_pi"][k]) for k in CATEGORIES}
-    # PI = linearisation of the selected tuned SMC (K_p = k + K_s K_b, K_i = k K_s K_b), as for the hand gains.
-    g = restart["smc_tanh"].gains_after if out["smc_tanh"]["selected"] == "low" else tuned["smc_tanh"].gains_after
+def _pi_linearised(ctx: Context, tuned: dict, tb: dict) -> dict:
+    """The PI that is the linearisation of the tuned SMC (K_p = k + K_s K_b, K_i = k K_s K_b),
+    as for the hand gains: if the switching term vanished, SMC − PI compares parametrisations."""
+    g = tuned["smc_tanh"].gains_after
     k, Ks, Kb = (np.asarray(g[n], np.float64) for n in ("smc.k", "smc.Ks", "smc.Kb"))
     lin = {"pi.Kp": k + Ks * Kb, "pi.Ki": k * Ks * Kb}
     bl = ctx.batch("PI = linearised tuned SMC", lambda: (with_gains(ctx.scenario("pi/fixed"), lin), "pi/fixed"))
-    out["pi_linearised"] = {"gains": gains_jsonable(lin), **summarize(bl),
-                            "switching_vanished": bool(np.max(Ks * Kb) < 0.05 * float(np.min(k))),
-                            "smc_minus_pi_lin": {kk: paired(best["smc_tanh"].m[kk], bl.m[kk])
-                                                 for kk in CATEGORIES + ("contour_rms",)}}
-    return out
+    return {"gains": gains_jsonable(lin), **summarize(bl),
+            "switching_vanished": bool(np.max(Ks * Kb) < 0.05 * float(np.min(k))),
+            "smc_minus_pi_lin": {kk: paired(tb["smc_tanh"].m[kk], bl.m[kk]) for kk in CATEGORIES + ("contour_rms",)}}
 
 
 def _replicate_gains(sc: Scenario, names: Sequence[str]) -> Scenario:
@@ -164,13 +183,14 @@ def _cmaes(ctx: Context, figs: dict) -> dict:
         ctx.status("CMA-ES comparison")
         out = ctx.out / "cmaes"
         t0 = time.perf_counter()
-        res = _cmaes_study.run(str(out), quick=True, progress=ctx.progress, argv=("--depth", "fixed"))
+        res = _cmaes_study.run(str(out), quick=True, progress=ctx.progress)
         for f in res.get("figures", []):
             if f.endswith("tune_vs_cmaes.png"):
-                figs["cmaes"] = ctx.figure(f, "Gradient tuner vs CMA-ES on the same loss (fixed-depth SMC-tanh): "
-                                              "held-out loss against training rollouts and compute time "
+                figs["cmaes"] = ctx.figure(f, "Multi-start gradient tuner vs CMA-ES on the same loss (default "
+                                              "scenario): best held-out loss so far against compute time "
                                               "(experiments/tune_vs_cmaes.py, quick form).")
-        keep = {k: res[k] for k in ("gradient", "timing", "comparison", "dim", "gains", "wall_s") if k in res}
+        keep = {"settings": res["settings"], "wall_s": res["wall_s"],
+                "summary": {d: r.get("summary") for d, r in res["runs"].items()}}
         return {"status": "ok", "wall_s": time.perf_counter() - t0, "markdown": res.get("markdown", ""),
                 "result": keep, "out": os.path.relpath(out, ctx.out)}
     except Exception as exc:
@@ -188,12 +208,14 @@ def run(ctx: Context) -> StudyResult:
     if not tuned:
         return StudyResult({"status": "skipped", "note": f"gradient tuning is not run at level {ctx.s.level!r}",
                             "cmaes": _cmaes(ctx, figs)}, figs)
-    res = {"setup": f"tune(): Adam on log-gains, lr {ctx.s.tune_lr:g}, clip 1, {ctx.s.tune_steps} steps × {ctx.s.tune_seeds} fresh "
-                    f"training seeds per step, validation on {ctx.s.tune_val} seeds every "
-                    f"{max(1, ctx.s.tune_steps // 6)} steps (best kept), loss = mean lap-2 RMS contour error, fixed "
-                    f"depth, σ = 0.5 px, both controllers started from the hand gains (PI = linearised SMC) and given "
-                    f"the same seeds (tune seed {TUNE_SEED}); evaluated on {ctx.s.n_main} held-out seeds "
-                    f"(root {EVAL_SEED})"}
+    s = ctx.s
+    res = {"setup": f"tune(starts={s.tune_starts}): the hand gains and {s.tune_starts - 1} Sobol starts in "
+                    f"[1e-3, 10] × hand, Adam on log-gains per start (lr {s.tune_lr:g}, clip 1), {s.tune_steps} steps "
+                    f"× {s.tune_seeds} fresh training seeds per start and step, successive halving, validation on "
+                    f"{s.tune_val} seeds every {max(1, s.tune_steps // 6)} steps (best kept), loss = mean lap-2 RMS "
+                    f"contour + RMS tracking error (the tuner's default), fixed depth, σ = 0.5 px, both controllers "
+                    f"started from their hand gains (PI = linearised SMC) and given the same seeds (tune seed "
+                    f"{TUNE_SEED}); evaluated on {s.n_main} held-out seeds (root {EVAL_SEED})"}
     tb = {}
     for ctrl, r in tuned.items():
         b = ctx.batch(f"tuned {ctrl}/fixed", lambda r=r, ctrl=ctrl: (tuned_scenario(ctx, ctrl, r.gains_after),
@@ -203,6 +225,7 @@ def run(ctx: Context) -> StudyResult:
                      "best_step": r.best_step, "steps_done": r.steps_done, "wall_s": r.wall_s,
                      "tuner_test_before": ci95(r.before.contour_rms), "tuner_test_after": ci95(r.after.contour_rms),
                      "hand": summarize(hand[ctrl]), "tuned": summarize(b),
+                     "basins": basins(ctrl, r.starts) if r.starts else None,
                      "tuned_minus_hand": {k: paired(b.m[k], hand[ctrl].m[k]) for k in CATEGORIES + ("contour_rms",
                                                                                                     "tracking_rms")}}
     res["fair"] = {"smc_minus_pi_tuned": {k: paired(tb["smc_tanh"].m[k], tb["pi"].m[k])
@@ -212,12 +235,10 @@ def run(ctx: Context) -> StudyResult:
     cs, cp = corner_breakdown(sc, tb["smc_tanh"]), corner_breakdown(sc, tb["pi"])
     res["fair"]["corners_smc_minus_pi"] = {k: paired(cs[k], cp[k]) for k in ("contour_corner", "contour_straight")}
     res["fair"]["per_corner_smc_minus_pi"] = per_corner(sc, tb["smc_tanh"], tb["pi"])
-    ms = _multistart(ctx, tuned, tb)
-    if ms:
-        res["multistart"] = ms
-    tw = _tracking_weighted(ctx)
-    if tw:
-        res["tracking_weighted"] = tw
+    res["fair"]["pi_linearised"] = _pi_linearised(ctx, tuned, tb)
+    co = _contour_only(ctx)
+    if co:
+        res["contour_only"] = co
     ctx.status("tuning figures")
     with style():
         fig, ax = plt.subplots(figsize=(8, 3.8))
@@ -227,21 +248,25 @@ def run(ctx: Context) -> StudyResult:
             ax.plot(np.asarray(h["step"]) + 1, h["loss"], color=col, lw=0.8, alpha=0.5,
                     label=f"{'PI' if ctrl == 'pi' else 'SMC-tanh'}: training loss (fresh seeds)")
             ax.plot(h["val_step"], h["val_loss"], "o-", color=col, ms=4, lw=1.6,
-                    label=f"{'PI' if ctrl == 'pi' else 'SMC-tanh'}: validation loss (best at step {r.best_step})")
-        for ctrl, r in (ctx._batches.get("_tuned_restart") or {}).items():
-            h = r.history
-            ax.plot(h["val_step"], h["val_loss"], "s--", color=C[ctrl], ms=3.5, lw=1.3,
-                    label=f"{'PI' if ctrl == 'pi' else 'SMC-tanh'}: validation, start hand ÷ {ctx.s.tune_restart_div:g}")
-        if ctx._batches.get("_tuned_restart"):
-            import matplotlib.ticker as mticker
+                    label=f"{'PI' if ctrl == 'pi' else 'SMC-tanh'}: validation loss, best live start (best at step "
+                          f"{r.best_step})")
+            if r.starts:  # every start's validation loss while it was alive
+                sv, alive = np.asarray(h["start_val"], float), np.asarray(h["alive"], bool)
+                was = np.vstack([np.ones((1, sv.shape[1]), bool), alive[:-1]])
+                for j in range(sv.shape[1]):
+                    ax.plot(h["val_step"], np.where(was[:, j], sv[:, j], np.nan), color=col, lw=0.7, alpha=0.35,
+                            ls="--", label=(f"{'PI' if ctrl == 'pi' else 'SMC-tanh'}: each start until halving "
+                                            f"drops it") if j == 0 else None)
+        import matplotlib.ticker as mticker
 
-            ax.set_yscale("log")
-            ax.yaxis.set_major_locator(mticker.FixedLocator([0.1, 0.15, 0.2, 0.3, 0.5, 1, 2, 3, 5, 10]))
-            ax.yaxis.set_major_formatter(mticker.FormatStrFormatter("%g"))
-            ax.yaxis.set_minor_formatter(mticker.NullFormatter())
+        ax.set_yscale("log")
+        ax.yaxis.set_major_locator(mticker.FixedLocator([0.2, 0.3, 0.5, 0.7, 1, 1.5, 2, 3, 5, 10, 20, 50]))
+        ax.yaxis.set_major_formatter(mticker.FormatStrFormatter("%g"))
+        ax.yaxis.set_minor_formatter(mticker.NullFormatter())
         ax.set_xlabel("optimiser step")
-        ax.set_ylabel("mean lap-2 RMS contour error (px)")
-        ax.set_title("Gradient tuning of PI and SMC-tanh: same tuner, loss and seeds (fixed depth, σ = 0.5 px)")
+        ax.set_ylabel("lap-2 RMS contour + tracking error (px)")
+        ax.set_title(f"Multi-start gradient tuning of PI and SMC-tanh ({ctx.s.tune_starts} starts each): same tuner, "
+                     f"loss and seeds (fixed depth, σ = 0.5 px)", fontsize=9)
         ax.legend()
         fig.tight_layout()
         p = save(fig, ctx.fig_path("tuning_loss.png"))
@@ -269,14 +294,11 @@ def claims(tu: dict) -> list:
     tu = tu or {}
     for key, diff, cid, claim, cond in (
             ("fair", "smc_minus_pi_tuned", "smc_beats_pi_fair",
-             "SMC outperforms PI in all categories — when both are tuned by the same gradient tuner on the same "
-             "loss and seeds", "tuned gains, held-out seeds"),
-            ("multistart", "smc_minus_pi", "smc_beats_pi_fair_multistart",
-             "(the same, each controller tuned from two starts, the better kept on validation seeds)",
-             "tuned gains, best of 2 starts, held-out seeds"),
-            ("tracking_weighted", "smc_minus_pi", "smc_beats_pi_fair_tracking_loss",
-             "(the same, both tuned on contour + tracking error)",
-             "tuned gains (loss with a tracking term), held-out seeds")):
+             "SMC outperforms PI in all categories — when both are tuned by the same multi-start gradient tuner "
+             "on the same loss and seeds", "tuned gains, held-out seeds"),
+            ("contour_only", "smc_minus_pi", "smc_beats_pi_fair_contour_loss",
+             "(the same, both tuned on the contour error alone, which does not see lag along the path)",
+             "tuned gains (contour-only loss), held-out seeds")):
         if key in tu:
             v = tu[key]["verdicts"]
             out.append({"id": cid, "claim": claim, "condition": cond, "verdict": claim_verdict(v), "per_category": v,
@@ -311,48 +333,42 @@ def section(tu: dict, figs: dict) -> list:
         if fair.get("per_corner_smc_minus_pi"):
             L.append(per_corner_table(fair["per_corner_smc_minus_pi"], "PI (tuned)", "SMC-tanh (tuned)"))
         L.append(img(figs, "along_path_tuned"))
-        ms = tu.get("multistart")
-        if ms:
-            L.append("#### A second tuning start (is the hand-start optimum the best one?)\n")
-            L.append(f"Setup: {ms['setup']}.\n")
+        L.append("#### Which basin each start ended in\n")
+        L.append("Starts whose best gains lie within 0.5 RMS log-gain units of each other share a basin (a start "
+                 "dropped by successive halving counts where it was when dropped); basin 0 is the best.\n")
+        for ctrl, lab in (("pi", "PI"), ("smc_tanh", "SMC-tanh")):
+            bs = tu[ctrl].get("basins")
+            if not bs:
+                continue
+            rows = [[st["start"], fmt_gains(st["gains_start"]), fmt_gains(st["gains_end"]), f"{st['best_val']:.4f}",
+                     st["dropped_at"] if st["dropped_at"] is not None else "—", st["basin"], st["structure"]]
+                    for st in bs["starts"]]
+            L.append(f"{lab}: {len(bs['basins'])} basin(s) from {len(bs['starts'])} starts.\n")
+            L.append(table(rows, ["start", "start gains", "best gains", "best val loss", "dropped at step", "basin",
+                                  "control law"]))
+        pl = fair["pi_linearised"]
+        L.append(f"The PI that is the linearisation of the tuned SMC ({fmt_gains(pl['gains'])}): contour RMS "
+                 f"{fmt(pl['contour_rms'])}, tracking max {fmt(pl['tracking_max'])}; SMC − this PI, contour RMS: "
+                 f"{fmt_diff(pl['smc_minus_pi_lin']['contour_rms'])}."
+                 + (" The tuned SMC's switching term has (nearly) vanished (max K_s K_b < 5 % of k): its "
+                    "linearised PI is the same controller, so the SMC − PI verdict above measures which "
+                    "parametrisation the tuner takes to the better basin, not sliding mode vs PI."
+                    if pl.get("switching_vanished") else "") + "\n")
+        co = tu.get("contour_only")
+        if co:
+            L.append("#### Tuned on the contour error alone\n")
+            L.append(f"Setup: {co['setup']}.\n")
             rows = []
-            for ctrl, lab in (("pi", "PI"), ("smc_tanh", "SMC-tanh")):
-                t = ms[ctrl]
-                rows.append([lab, fmt_gains(t["gains_start"]), fmt_gains(t["gains_tuned"]),
-                             f"{t['val_best_hand_start']:.4f} / {t['val_best_low_start']:.4f}", t["selected"],
-                             fmt(t["tuned"]["contour_rms"]), fmt(t["tuned"]["tracking_max"]),
-                             fmt_diff(t["low_minus_hand_start"]["contour_rms"])])
-            L.append(table(rows, ["", "low start", "tuned from it", "best val loss: hand / low start",
-                                  "kept", "contour RMS (low start)", "tracking max (low start)",
-                                  "low − hand start, contour RMS"]))
-            L.append("Best of the two starts, SMC-tanh − PI (held-out seeds):\n")
-            L.append(table([[LABELS[k], fmt_diff(ms["smc_minus_pi"][k]), ms["verdicts"].get(k, "")]
-                            for k in CATEGORIES + ("contour_rms", "tracking_rms")], ["", "SMC − PI", "SMC is"]))
-            pl = ms["pi_linearised"]
-            L.append(f"The PI that is the linearisation of the kept SMC ({fmt_gains(pl['gains'])}): contour RMS "
-                     f"{fmt(pl['contour_rms'])}, tracking max {fmt(pl['tracking_max'])}; SMC − this PI, contour "
-                     f"RMS: {fmt_diff(pl['smc_minus_pi_lin']['contour_rms'])}."
-                     + (" The kept SMC's switching term has (nearly) vanished (max K_s K_b < 5 % of k): its "
-                        "linearised PI is the same controller, so the SMC − PI verdict above measures which "
-                        "parametrisation the gradient tuner takes to the better basin, not sliding mode vs PI."
-                        if pl.get("switching_vanished") else "") + "\n")
-        tw = tu.get("tracking_weighted")
-        if tw:
-            L.append("#### Tuned on contour + tracking error\n")
-            L.append(f"Setup: {tw['setup']}.\n")
-            rows = []
-            for key, t in tw["runs"].items():
-                ctrl, start = key.split("/")
-                rows.append([f"{'PI' if ctrl == 'pi' else 'SMC-tanh'}, {start} start", fmt_gains(t["gains_tuned"]),
-                             f"{t['val_best']:.4f}", fmt(t["loss"]), fmt(t["tuned"]["contour_rms"]),
-                             fmt(t["tuned"]["tracking_rms"]), fmt(t["tuned"]["tracking_max"])])
-            L.append(table(rows, ["", "tuned gains", "best val loss", "loss (held-out)", "contour RMS",
-                                  "tracking RMS", "tracking max"]))
-            L.append(f"SMC-tanh ({tw['smc_kept']} start, chosen on validation) − PI, both tuned on this loss:\n")
-            L.append(table([[LABELS[k], fmt_diff(tw["smc_minus_pi"][k]), tw["verdicts"].get(k, "")]
+            for ctrl, t in co["runs"].items():
+                rows.append(["PI" if ctrl == "pi" else "SMC-tanh", fmt_gains(t["gains_tuned"]), f"{t['val_best']:.4f}",
+                             fmt(t["tuned"]["contour_rms"]), fmt(t["tuned"]["tracking_rms"]),
+                             fmt(t["tuned"]["tracking_max"])])
+            L.append(table(rows, ["", "tuned gains", "best val loss", "contour RMS", "tracking RMS", "tracking max"]))
+            L.append("SMC-tanh − PI, both tuned on the contour error alone:\n")
+            L.append(table([[LABELS[k], fmt_diff(co["smc_minus_pi"][k]), co["verdicts"].get(k, "")]
                             for k in CATEGORIES + ("contour_rms", "tracking_rms")], ["", "SMC − PI", "SMC is"]))
     cm = tu.get("cmaes", {})
-    L.append("### Gradient tuner vs CMA-ES\n")
+    L.append("### Multi-start gradient tuner vs CMA-ES\n")
     L.append(f"Status: **{cm.get('status', 'n/a')}**" + (f" — {cm['note']}" if cm.get("note") else "") + ".\n")
     if cm.get("status") == "ok":
         L.append(img(figs, "cmaes"))
