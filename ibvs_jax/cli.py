@@ -139,9 +139,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "lag along the path), or the max contour error")
     t.add_argument("--starts", type=_int_at_least("--starts", 1, 4096), default=1, metavar="P",
                    help="multi-start: P starting gain sets in one program, successive halving (default 1)")
+    t.add_argument("--scale-gains", type=_positive_float("--scale-gains"), default=1.0, metavar="F",
+                   help="start from the scenario's tuned gains times F (e.g. 0.1: a poor start; default 1)")
     t.add_argument("--robust", action="store_true",
-                   help="train and score under a 5 %% focal-length calibration error per seed (tuning.ROBUST): "
-                        "gains that do not overfit the nominal camera model")
+                   help="train and score under a 5 %% focal-length calibration error per seed with CVaR risk "
+                        "(tuning.ROBUST): gains that do not overfit the nominal camera model")
     r = sub.add_parser("reproduce", help="regenerate every experiment, figure and the report")
     r.add_argument("--out", default="results", metavar="DIR", help="output directory (default results/)")
     r.add_argument("--quick", action="store_true", help="fewer seeds and shorter studies (~2 min)")

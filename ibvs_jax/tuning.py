@@ -1045,6 +1045,10 @@ def cli(args, scenario_fn, summary) -> int:
     if args.laps is not None:
         extra["laps"] = args.laps
     sc = scenario_fn(args, **extra)
+    scale = float(getattr(args, "scale_gains", 1.0))
+    if scale != 1.0:  # start elsewhere: every gain that will be tuned, times F
+        for n in default_gains(sc):
+            sc = set_path(sc, n, get_path(sc, n) * scale)
     out = args.out
     ckpt = os.path.join(out, "tune_checkpoint.npz") if out else None
     if args.resume and not out:

@@ -550,6 +550,7 @@ def test_nonpositive_gain_cannot_be_tuned_in_log_space(short):
     (["--resume"], r"--resume needs --out DIR"),
     (["--starts", "0"], r"--starts must be an integer in \[1, 4096\]; got '0'"),
     (["--loss", "lag"], r"invalid choice: 'lag'"),
+    (["--scale-gains", "0"], r"--scale-gains must be a finite number > 0; got '0'"),
 ])
 def test_cli_bad_arguments_exit_2_with_one_line(argv, match, capsys):
     try:
@@ -573,6 +574,27 @@ def test_cli_damaged_checkpoint_exits_2_with_one_line(tmp_path, capsys, monkeypa
     err = capsys.readouterr().err
     assert rc == 2 and len(err.strip().splitlines()) == 1, err
     assert "is unreadable" in err and "tune_checkpoint.npz" in err
+
+
+def test_cli_scale_gains_starts_from_scaled_gains(short, monkeypatch):
+    """--scale-gains F: tune() gets the scenario with every tuned gain times F (nothing else)."""
+    seen = {}
+
+    class Called(Exception):
+        pass
+
+    def fake_tune(sc, **kw):
+        seen.update(sc=sc, kw=kw)
+        raise Called
+
+    monkeypatch.setattr(T, "tune", fake_tune)
+    args = cli.build_parser().parse_args(["tune", "--scale-gains", "0.1", "--robust", "--starts", "3"])
+    with pytest.raises(Called):
+        T.cli(args, lambda a, **extra: short, summary=None)
+    for n in T.default_gains(short):
+        np.testing.assert_allclose(T.get_path(seen["sc"], n), 0.1 * np.asarray(T.get_path(short, n)), rtol=1e-6)
+    assert seen["sc"].replace(smc=short.smc) == short.replace(smc=short.smc)
+    assert seen["kw"]["robust"] is True and seen["kw"]["starts"] == 3 and seen["kw"]["loss"] == "contour+tracking"
 
 
 def test_cli_tune_end_to_end(tmp_path, capsys, monkeypatch, short):
