@@ -1070,6 +1070,9 @@ def cli(args, scenario_fn, summary) -> int:
         print(f"tune: {res.steps_done} steps, best at step {res.best_step}, {res.wall_s:.0f} s", file=sys.stderr)
         print(f"  held-out lap-2 RMS contour error: {b:.4f} -> {a:.4f} px ({100 * (1 - a / b):.1f} % lower)",
               file=sys.stderr)
+        tb, ta = d["before"]["tracking_rms"]["mean"], d["after"]["tracking_rms"]["mean"]
+        print(f"  held-out lap-2 RMS tracking error: {tb:.4f} -> {ta:.4f} px ({100 * (ta / tb - 1):+.1f} %)",
+              file=sys.stderr)
         for k, v in res.gains_after.items():
             print(f"  {k:12s} {np.asarray(res.gains_before[k]).round(5).tolist()} -> {np.asarray(v).round(5).tolist()}",
                   file=sys.stderr)

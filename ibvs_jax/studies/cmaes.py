@@ -205,6 +205,11 @@ def _cma_run(cma, jax, jnp, np, T, ev, pop_loss, sc, names, args, rep, budget_s,
     # termination callback only every few iterations).
     popsize = 4 + int(3 * math.log(x0.size))
     stops = []
+    bar = None
+    if getattr(args, "progress", True):
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=round(budget_s), desc=f"CMA-ES rep {rep}", unit="s")
     while compute_s() < budget_s:
         es = cma.CMAEvolutionStrategy(list(x0), args.cma_sigma,
                                       {"popsize": popsize, "seed": 1000 * (rep + 1) + len(stops), "verbose": -9})
@@ -212,9 +217,15 @@ def _cma_run(cma, jax, jnp, np, T, ev, pop_loss, sc, names, args, rep, budget_s,
             X = es.ask()
             es.tell(X, objective(X))
             after_generation(es)
+            if bar is not None:
+                bar.n = min(round(compute_s()), bar.total)
+                bar.set_postfix(best_val=f"{st['best'][0]:.4g}", popsize=popsize)
+                bar.refresh()
         if es.stop():
             stops.append({k: str(v) for k, v in dict(es.stop()).items()})
             popsize *= 2
+    if bar is not None:
+        bar.close()
     pops = sorted(set(p for p in curve["popsize"] if p))
     test = np.asarray(ev(unflat(st["best"][1]), kt, ut)[1].contour_rms)
     m_tr = np.asarray(ev(unflat(st["best"][1]), kt, ut)[1].tracking_rms)
