@@ -198,7 +198,6 @@ def plot(runs, bode, res, out):
 
     os.makedirs(out, exist_ok=True)
     fig, ax = plt.subplots(3, 2, figsize=(12, 10), constrained_layout=True)
-    colors = {"ideal": "C0", "quant": "C3"}
     for joint in (0, 1):
         a_v, a_t = ax[0, joint], ax[1, joint]
         other = 1 - joint
