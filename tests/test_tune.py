@@ -527,8 +527,8 @@ def test_comparison_summary_counts_levels_and_ratios():
     r0, r1 = sm["rows"]
     assert (r0["multistart_time_s"], r0["cma_time_s"], r0["time_ratio"]) == (20, 100, 5.0)
     assert r1["time_ratio"] is None and r1["time_ratio_at_least"] == 6.0  # CMA-ES never got there in 120 s
-    # fixed depth: the level is CMA-ES's best test loss of any repetition
-    assert cmaes._summary({"multistart": [ms], "cma": [cm]}, "fixed", np)["level_px"] == 0.146
+    # fixed depth: the level is 2 % above the best test loss of any run, either method
+    assert cmaes._summary({"multistart": [ms], "cma": [cm]}, "fixed", np)["level_px"] == pytest.approx(1.02 * 0.14)
 
 
 def test_nonpositive_gain_cannot_be_tuned_in_log_space(short):

@@ -53,6 +53,8 @@ from .. import runtime as _runtime
 #: Level the default scenario's comparison is scored against: the basin one CMA-ES run
 #: in four found before (0.1430 px test; issue 14's goal ≤ 0.145 px).
 TARGET_PX = {"observer": 0.145}
+#: Elsewhere the level is this factor × the best test loss of any run (either method).
+LEVEL_MARGIN = 1.02
 
 
 def _parse(argv=None):
@@ -278,6 +280,9 @@ def _run(args) -> dict:
             return np.concatenate([np.ravel(np.asarray(theta[n], np.float64)) for n in names])
 
         runs = result["runs"].setdefault(depth, {"multistart": [], "cma": [], "compile_s": {}})
+        if len(runs["multistart"]) >= args.reps and len(runs["cma"]) >= args.reps:  # --resume of a finished part
+            runs["summary"] = _summary(runs, depth, np)
+            continue
         print(f"[tune_vs_cmaes] {depth}: {len(names)} gain names, {sum(sizes.values())} log-gains, "
               f"{len(jax.devices())} devices, {jnp.dtype(dtype).name}", file=sys.stderr)
         # Compile both methods' programs before any clock starts.
@@ -331,8 +336,8 @@ def _summary(runs, depth, np) -> dict:
     """Target level, who reached it (test of the returned gains ≤ level), and the
     compute-time ratio CMA-ES / multi-start to reach it (validation curves)."""
     ms, cm = runs["multistart"], runs["cma"]
-    # fixed depth has no level from earlier work: CMA-ES's best held-out (test) loss in any repetition
-    level = TARGET_PX.get(depth, min(c["test_after"] for c in cm))
+    # fixed depth has no level from earlier work: within 2 % of the best test loss any run reached
+    level = TARGET_PX.get(depth, LEVEL_MARGIN * min(r["test_after"] for r in ms + cm))
     rows = []
     for m, c in zip(ms, cm):
         tm = _first_reach(m["curve"]["time_s"], m["curve"]["val_loss"], level)
@@ -344,8 +349,8 @@ def _summary(runs, depth, np) -> dict:
                      # CMA-ES never got there: the ratio is at least its budget over the multi-start time
                      "time_ratio": (tc / tm) if (tm and tc) else None,
                      "time_ratio_at_least": (c["budget_s"] / tm) if (tm and not tc) else None})
-    return {"level_px": level, "level_source": "issue 14 (the CMA-ES basin, 0.1430 px)" if depth in TARGET_PX
-            else "best CMA-ES test loss of any repetition", "rows": rows,
+    return {"level_px": level, "level_source": "issue 14: the CMA-ES basin, 0.1430 px" if depth in TARGET_PX
+            else f"within {100 * (LEVEL_MARGIN - 1):.0f} % of the best test loss of any run", "rows": rows,
             "multistart_reached": sum(r["multistart_reached"] for r in rows),
             "cma_reached": sum(r["cma_reached"] for r in rows), "reps": len(rows)}
 
