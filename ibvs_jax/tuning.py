@@ -175,8 +175,10 @@ LOSSES = ("contour", "contour+tracking", "corners")
 
 
 #: Default ``(lo, hi)`` factors around the given gains within which multi-start :func:`tune`
-#: draws its other starts: three decades below, one above (see ``start_bounds``).
-START_BOUNDS = (1e-3, 10.0)
+#: draws its other starts: three decades below, 3× above (see ``start_bounds``). Measured
+#: (experiments/tune_vs_cmaes.py, default scenario): with hi = 10 half of 16 starts diverge
+#: (validation loss 400-900 px) and are only dropped at the first halving.
+START_BOUNDS = (1e-3, 3.0)
 
 #: The calibration uncertainty of ``tune(robust=True)`` (which also sets ``risk="cvar"``):
 #: per-seed relative std of the model's focal length (``sim.Uncertainty.mu_scale``). 5 % puts
@@ -519,9 +521,9 @@ def tune(
         live start gets ``starts × n_seeds / live`` training seeds). The result is the
         best start's best-by-validation gains; ``TuneResult.starts`` lists every start.
       start_bounds: ``(lo, hi)`` factors around the given gains, ``0 < lo ≤ 1 ≤ hi``;
-        the default reaches 3 decades below the hand gains and one above: the good
-        basins of this loop lie far below (the SMC switching term off: K_s → 1e-3 of
-        the hand value), and gains far above the hand ones go unstable.
+        the default (:data:`START_BOUNDS`) reaches 3 decades below the given gains and
+        3× above: the good basins of this loop lie far below (the SMC switching term
+        off: K_s → 1e-3 of the hand value), and gains far above the hand ones go unstable.
       loss: the per-seed training loss, one of :data:`LOSSES` (``"contour+tracking"``,
         the default: RMS contour + RMS tracking error; ``"contour"``: the RMS contour
         error alone, which rewards lag; ``"corners"``: the max contour error along the path).

@@ -210,7 +210,7 @@ def run(ctx: Context) -> StudyResult:
                             "cmaes": _cmaes(ctx, figs)}, figs)
     s = ctx.s
     res = {"setup": f"tune(starts={s.tune_starts}): the hand gains and {s.tune_starts - 1} Sobol starts in "
-                    f"[1e-3, 10] × hand, Adam on log-gains per start (lr {s.tune_lr:g}, clip 1), {s.tune_steps} steps "
+                    f"[{_tune.START_BOUNDS[0]:g}, {_tune.START_BOUNDS[1]:g}] × hand, Adam on log-gains per start (lr {s.tune_lr:g}, clip 1), {s.tune_steps} steps "
                     f"× {s.tune_seeds} fresh training seeds per start and step, successive halving, validation on "
                     f"{s.tune_val} seeds every {max(1, s.tune_steps // 6)} steps (best kept), loss = mean lap-2 RMS "
                     f"contour + RMS tracking error (the tuner's default), fixed depth, σ = 0.5 px, both controllers "
