@@ -46,6 +46,27 @@ from .sim import (  # noqa: F401
 )
 from .tuning import TuneResult, tune  # noqa: F401  (ij.tune is the function; the module is ibvs_jax.tuning)
 
+#: The public names (SPEC §4): what ``from ibvs_jax import *`` gives, what the API reference's
+#: top-level table lists, and what tests/test_docs.py requires a docstring for.
+__all__ = [
+    # components, importable on their own
+    "camera", "contour", "controllers", "feedrate", "interpolator", "metrics", "observer", "ph_spline", "robot",
+    "checks", "tuning",
+    # scenario
+    "DEFAULTS", "Calibration", "FeedRate", "Scenario", "default_scenario", "make_calibration", "make_scenario",
+    "CameraParams", "NoiseParams", "make_camera", "make_noise",
+    "CONTROLLERS", "PIGains", "SMCGains", "make_pi_gains", "make_smc_gains",
+    "ObserverGains", "make_observer_gains",
+    "RobotParams", "default_robot", "make_robot",
+    # running it
+    "Rollout", "simulate", "Metrics", "evaluate",
+    "loss", "monte_carlo", "seed_keys", "sharded_value_and_grad",
+    "TuneResult", "tune",
+    # checks
+    "NonFiniteError", "check_metrics", "check_rollout", "check_scenario",
+    "evaluate_checked", "monte_carlo_checked", "simulate_checked",
+]
+
 # The checked runners live with the batch runner: checks, which the loop itself calls, imports no
 # runner (tests/test_imports.py). They keep their documented names in checks (docs/errors.md §3).
 checks.simulate_checked = simulate_checked

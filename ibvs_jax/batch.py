@@ -33,7 +33,15 @@ from .sim import Scenario
 
 
 def seed_keys(seed: int, n: int) -> jax.Array:
-    """``n`` independent PRNG keys derived from the integer ``seed``."""
+    """``n`` independent PRNG keys derived from the integer ``seed``.
+
+    Args:
+      seed: integer root seed.
+      n: number of keys (≥ 1).
+    Returns:
+      (n,) typed PRNG keys, ``jax.random.split(jax.random.key(seed), n)``: key i is
+      the noise of seed i in :func:`monte_carlo`, :func:`loss` and the tuner.
+    """
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
         raise TypeError(f"seed must be an integer; got {seed!r}.")
     _check_count("n_seeds", n)
@@ -236,7 +244,16 @@ def monte_carlo(
 
 def simulate_checked(sc: Scenario, key: jax.Array, *, names=None):
     """:func:`ibvs_jax.simulate` with every check: :func:`~ibvs_jax.checks.check_scenario`,
-    :func:`~ibvs_jax.checks.check_key`, then :func:`~ibvs_jax.checks.check_rollout` on the result."""
+    :func:`~ibvs_jax.checks.check_key`, then :func:`~ibvs_jax.checks.check_rollout` on the result.
+
+    Args:
+      sc: the scenario.  key: one PRNG key.
+      names: check only these Rollout signals (default: all).
+    Returns:
+      the :class:`~ibvs_jax.sim.Rollout` (time axis T = ``sc.n_steps``).
+    Raises:
+      NonFiniteError: naming the first non-finite signal, its time and step.
+    """
     _checks.check_scenario(sc)
     _checks.check_key(key)
     roll = _sim.simulate(sc, key)
@@ -247,7 +264,13 @@ def simulate_checked(sc: Scenario, key: jax.Array, *, names=None):
 def evaluate_checked(sc: Scenario, roll):
     """:func:`ibvs_jax.evaluate` with :func:`~ibvs_jax.checks.check_rollout_matches`,
     :func:`~ibvs_jax.checks.check_rollout` (names the first non-finite signal and time) and
-    :func:`~ibvs_jax.checks.check_metrics`."""
+    :func:`~ibvs_jax.checks.check_metrics`.
+
+    Args:
+      sc: the scenario.  roll: a :class:`~ibvs_jax.sim.Rollout` of ``sc``.
+    Returns:
+      the lap-2 :class:`~ibvs_jax.metrics.Metrics` (scalars, px unless stated).
+    """
     _checks.check_scenario(sc, workspace=False)
     _checks.check_rollout_matches(sc, roll)
     _checks.check_rollout(roll)
@@ -259,7 +282,14 @@ def evaluate_checked(sc: Scenario, roll):
 def monte_carlo_checked(sc: Scenario, n_seeds: int = 256, seed: int = 0, **kwargs) -> Metrics:
     """:func:`monte_carlo` with :func:`~ibvs_jax.checks.check_scenario` before and
     :func:`~ibvs_jax.checks.check_metrics` after (the error names the first bad seed index ``i``;
-    ``simulate_checked(sc, keys[i])`` then gives the signal and time)."""
+    ``simulate_checked(sc, keys[i])`` then gives the signal and time).
+
+    Args:
+      sc: the scenario.  n_seeds, seed: as in :func:`monte_carlo`.
+      **kwargs: the other options of :func:`monte_carlo`.
+    Returns:
+      Metrics with a leading seed axis of length ``n_seeds``.
+    """
     _checks.check_scenario(sc)
     if kwargs.get("keys") is not None:
         _checks.check_keys(kwargs["keys"])
@@ -320,6 +350,14 @@ def sharded_value_and_grad(sc: Scenario, keys: jax.Array, devices=None):
     in-program all-reduce can wait on a device that never gets a thread and
     abort the process after 40 s (seen with ``jax.checkpoint`` on 2 cores).
     Same numbers as ``jax.value_and_grad(loss)`` up to summation order.
+
+    Args:
+      sc: scenario (validated here).
+      keys: (n,) PRNG keys, ``n`` a multiple of the device count.
+      devices: devices to shard over (default ``jax.devices()``).
+    Returns:
+      ``(loss, grad)``: the () loss in px and a Scenario-shaped gradient (each leaf
+      in px per unit of that leaf).
     """
     _sim.validate_scenario(sc)
     n = _checks.check_keys(keys)

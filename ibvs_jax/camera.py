@@ -88,7 +88,19 @@ def make_camera(
     width: int = DEFAULT_WIDTH,
     height: int = DEFAULT_HEIGHT,
 ) -> CameraParams:
-    """Validated :class:`CameraParams` (raises ``ValueError`` naming the field)."""
+    """Validated :class:`CameraParams` (raises ``ValueError`` naming the field).
+
+    Args:
+      mu: () focal length, px (default 16 mm / 9.6 µm = 1666.7 px).
+      u0, v0: () principal point, px (default the image centre, (W−1)/2, (H−1)/2).
+      R_wc: (3, 3) rotation, camera axes (columns) in the world frame (default:
+        looking straight down at the robot's plane, :func:`look_down_rotation`).
+      t_wc: (3,) optical centre in the world frame, m (default (0, 0, 1)).
+      width, height: image size, px (integers ≥ 16; default 640 × 512).
+    Returns:
+      :class:`CameraParams`. The scenario's default camera (tilted 15°, 1.0 m from
+      (0.35, 0, 0) m) is :func:`default_camera`.
+    """
     for name, val in (("width", width), ("height", height)):
         if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < 16:
             raise ValueError(f"camera.{name} must be an integer >= 16 px; got {val!r}.")
@@ -269,7 +281,18 @@ def make_noise(
     *, sigma_px: float = 0.5, drop_prob: float = 0.0, outlier_prob: float = 0.0,
     outlier_px: float = 20.0, delay_steps: int = 1,
 ) -> NoiseParams:
-    """Validated :class:`NoiseParams`."""
+    """Validated :class:`NoiseParams`: the image-measurement model.
+
+    Args:
+      sigma_px: () std of the Gaussian pixel noise on each coordinate, px (≥ 0).
+      drop_prob: () probability in [0, 1) that a frame is dropped (the last
+        measurement is held).
+      outlier_prob: () probability in [0, 1) that a detection is an outlier.
+      outlier_px: () std of an outlier's extra displacement, px (≥ 0).
+      delay_steps: measurement delay, visual steps of 20 ms (integer 0–50, static).
+    Returns:
+      :class:`NoiseParams` (``Scenario.noise``).
+    """
     check_nonnegative("noise.sigma_px", sigma_px, "px")
     check_nonnegative("noise.outlier_px", outlier_px, "px")
     for name, p in (("noise.drop_prob", drop_prob), ("noise.outlier_prob", outlier_prob)):

@@ -427,6 +427,10 @@ def check_rollout(roll, *, names: Iterable[str] | None = None) -> None:
     the ``finite`` flag (state after the step), and reports the earliest step;
     for a batched rollout (leading seed axes) also the first seed that shows it.
 
+    Args:
+      roll: a :class:`~ibvs_jax.sim.Rollout`, signals (T, ...) or batched (B, T, ...).
+      names: check only these signals (default: all).
+
     Raises:
       NonFiniteError: "non-finite value in rollout.qd at t = 3.420 s (step 171)".
       ValueError: an unknown name in ``names``.
@@ -486,6 +490,11 @@ def check_rollout(roll, *, names: Iterable[str] | None = None) -> None:
 def check_metrics(m, *, require_all_finite: bool = True) -> None:
     """Raise :class:`NonFiniteError` if any metric is NaN/inf (naming the first
     metric and, with a seed axis, the first seed), or if ``all_finite`` is False.
+
+    Args:
+      m: :class:`~ibvs_jax.metrics.Metrics`, scalars or with a leading seed axis (n,).
+      require_all_finite: also fail when the loop flagged a non-finite state
+        (``m.all_finite`` False) even if every metric is finite.
     """
     fields = type(m)._fields
     for name in fields:

@@ -22,6 +22,8 @@ import jax.numpy as jnp
 from . import camera as _camera
 from ._pytree import as_float, check_nonnegative, check_positive, pytree_dataclass
 
+#: The visual-loop laws, the values of ``Scenario.controller`` (static): ``"p"`` (eq. 5–7),
+#: ``"pi"`` (the paper's baseline), ``"smc_sign"`` (eq. 17–25), ``"smc_tanh"`` (eq. 26–27, the default).
 CONTROLLERS = ("p", "pi", "smc_sign", "smc_tanh")
 
 
@@ -55,6 +57,13 @@ def make_smc_gains(k=8.0, Ks=(30.0, 30.0), Kb=(0.5, 0.5)) -> SMCGains:
     image noise), switching gain ``K_s = 30 px/s`` (half the feed rate: over three
     times the 9 px/s feed-forward deficit a 15 % depth error causes at 60 px/s),
     ``k = 8 /s`` (sliding-surface time constant 125 ms).
+
+    Args:
+      k: () sliding-surface integral weight and equivalent-control gain, 1/s.
+      Ks: (2,) switching gain (diagonal of K_s), px/s.
+      Kb: (2,) tanh slope (diagonal of K_b), 1/px.
+    Returns:
+      :class:`SMCGains` (``Scenario.smc``).
     """
     return SMCGains(
         k=as_float(check_positive("smc.k", k, "1/s")),

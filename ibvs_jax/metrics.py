@@ -29,16 +29,24 @@ from .ph_spline import PHSpline
 class Metrics(NamedTuple):
     """Lap-2 metrics (scalars; a leading seed axis under ``monte_carlo``).
 
-    tracking_mean/rms/max, contour_mean/rms/max: px.
-    depth_err_mean/max: relative |Ẑ − Z|/Z (fraction) over lap 2; depth_err_final: at the end of lap 2.
-    tau_peak: N·m, max |τ| over both joints and the whole run.
-    chatter: N·m, mean |Δτ| per joint step (summed over joints), lap 2.
-    n_dropped, n_outliers, n_out_of_view, n_near_singular: visual steps in the whole run;
-    n_saturated: joint steps with a saturated torque; all_finite: bool; lap2_steps: visual steps in lap 2.
-    n_contour_far: lap-2 steps whose closest contour point was not inside the ±``window`` knots searched
-      around the command's ξ (tip far from the command). :func:`evaluate` and ``monte_carlo`` then
-      recompute that rollout's contour errors with a global search (exact); inside a traced loss the
-      windowed value is kept (an upper bound of the distance) — the count says how often.
+    Every field is () for one rollout and (n,) with a leading seed axis.
+
+    Attributes:
+      tracking_mean, tracking_rms, tracking_max: tracking error ‖f − f*‖ over lap 2, px.
+      contour_mean, contour_rms, contour_max: contour error min_s ‖f − r(s)‖ over lap 2, px.
+      depth_err_mean, depth_err_max: relative |Ẑ − Z|/Z (fraction) over lap 2.
+      depth_err_final: the same at the end of lap 2.
+      tau_peak: N·m, max |τ| over both joints and the whole run.
+      chatter: N·m, mean |Δτ| per joint step (summed over joints), lap 2.
+      n_dropped, n_outliers, n_out_of_view, n_near_singular: visual steps in the whole run.
+      n_saturated: joint steps with a saturated torque.
+      all_finite: bool, every state of the run finite.
+      lap2_steps: visual steps in lap 2.
+      n_contour_far: lap-2 steps whose closest contour point was not inside the ±``window`` knots
+        searched around the command's ξ (tip far from the command). :func:`evaluate` and
+        ``monte_carlo`` then recompute that rollout's contour errors with a global search (exact);
+        inside a traced loss the windowed value is kept (an upper bound of the distance) — the
+        count says how often.
     """
 
     tracking_mean: jax.Array

@@ -79,7 +79,16 @@ class ObserverGains:
 
 
 def make_observer_gains(k1: float = DEFAULT_K1, k2: float = DEFAULT_K2, k3: float = DEFAULT_K3) -> ObserverGains:
-    """Validated :class:`ObserverGains` (each > 0 and finite; raises ``ValueError`` naming the field)."""
+    """Validated :class:`ObserverGains` (each > 0 and finite; raises ``ValueError`` naming the field).
+
+    Args:
+      k1: () feature-error gain on ū, 1/s (default 10).
+      k2: () feature-error gain on v̄, 1/s (default 10).
+      k3: () inverse-depth gain, 1/(px² m²) (default 3e-3; docs/camera_observer.md
+        has the sweep that chose it).
+    Returns:
+      :class:`ObserverGains` (``Scenario.observer``).
+    """
     k1 = check_positive("observer.k1", k1, "1/s", shape=())
     k2 = check_positive("observer.k2", k2, "1/s", shape=())
     k3 = check_positive("observer.k3", k3, "1/(px^2 m^2)", shape=())

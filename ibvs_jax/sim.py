@@ -108,7 +108,16 @@ class Calibration:
 
 
 def make_calibration(mu_scale=1.0, cam_rot=(0.0, 0.0, 0.0), cam_pos=(0.0, 0.0, 0.0), l_scale=(1.0, 1.0)) -> Calibration:
-    """Validated :class:`Calibration` (scales > 0, angles and offsets finite)."""
+    """Validated :class:`Calibration` (scales > 0, angles and offsets finite).
+
+    Args:
+      mu_scale: () model focal length / true focal length (1: exact).
+      cam_rot: (3,) rotation-vector error of the model camera, rad (camera frame).
+      cam_pos: (3,) position error of the model camera centre, m (world frame).
+      l_scale: (2,) model link lengths / true link lengths.
+    Returns:
+      :class:`Calibration` (``Scenario.calib``).
+    """
     rot = check_finite("calib.cam_rot", cam_rot)
     pos = check_finite("calib.cam_pos", cam_pos)
     if rot.shape != (3,):
@@ -196,7 +205,12 @@ class Scenario:
 
 # --------------------------------------------------------------------------- defaults
 
-#: The default scenario's numbers (SPEC §3), in one place. Units in the keys' comments.
+#: The default scenario's numbers (SPEC §3), in one place (``default_scenario`` reads them;
+#: the arm's are ``robot.DEFAULTS``, the gains' each factory's defaults): ``feed_rate`` 60 px/s,
+#: ``feed_acc`` 300 px/s², ``feed_jerk`` 3000 px/s³, ``laps`` 2 (metrics on lap 2), ``sigma_px``
+#: 0.5 px, ``delay_steps`` 1 visual step, ``tilt_deg`` 15° (camera about the image x axis),
+#: ``distance`` 1.0 m (camera to target), ``fixed_depth_factor`` 0.85 (fixed depth = 0.85 ×
+#: nominal), ``Tv`` 0.02 s (50 Hz visual loop), ``Tj`` 0.001 s (1 kHz joint loop).
 DEFAULTS = dict(
     feed_rate=60.0,  # px/s, paper
     feed_acc=300.0,  # px/s², assumed (0.2 s to full feed rate)
@@ -283,6 +297,64 @@ def make_scenario(
     plus ``settle_s`` seconds at rest; an explicit ``n_steps`` may be shorter
     (a truncated run, e.g. for short-horizon gradient checks; ``truncated`` is
     then set and the lap-2 metrics cover only what was simulated).
+    Every argument is keyword-only; ``None`` means the default of SPEC §3
+    (:data:`DEFAULTS` and each component's factory).
+
+    Args:
+      path: the desired contour, a :class:`~ibvs_jax.ph_spline.PHSpline` in pixels
+        (default: the built-in object's). Give ``path`` or ``image``, not both.
+      image: (H, W) or (H, W, 3) 8-bit image, or an image file path: its contour
+        is extracted (:func:`~ibvs_jax.contour.from_image`), checked against the
+        image and the arm's reach, and fitted.
+      robot: the true arm, :class:`~ibvs_jax.robot.RobotParams` (default
+        :func:`~ibvs_jax.robot.default_robot`).
+      camera: the true camera, :class:`~ibvs_jax.camera.CameraParams` (default: 1.0 m
+        from (0.35, 0, 0) m, tilted 15°).
+      calib: the controller model's errors, :class:`Calibration` (default: none).
+      smc: SMC gains (default :func:`~ibvs_jax.controllers.make_smc_gains`).
+      pi: PI gains (default :func:`~ibvs_jax.controllers.make_pi_gains`).
+      p_gain: () λ of the P law, 1/s.
+      observer: depth-observer gains (default
+        :func:`~ibvs_jax.observer.make_observer_gains`).
+      fixed_depth: () depth used with ``depth_mode="fixed"``, m (default 0.85 × the
+        nominal depth at the image centre: a 15 % calibration error).
+      observer_z0: () the observer's initial depth, m (default ``fixed_depth``).
+      noise: the image-measurement model, :class:`~ibvs_jax.camera.NoiseParams`.
+      sigma_px: () shortcut for the Gaussian image noise, px (overrides
+        ``noise.sigma_px``).
+      feed_rate: () V, px/s (default 60).  feed_acc: () A, px/s² (300).
+      feed_jerk: () J, px/s³ (3000; S-curve only).
+      profile: feed-rate profile, ``"scurve"`` or ``"trapezoid"``.
+      laps: laps of the contour, 1–20 (default 2; the metrics score lap 2).
+      init_offset_px: (2,) initial tip offset from the first contour point, px.
+      e_int_limit: () clamp of the visual integrator ∫e, px·s (inf: no clamp).
+      dls_w0: () manipulability below which damped least squares starts, m².
+      dls_lambda: () the damping λ_max at the singularity, m.
+      controller: one of :data:`~ibvs_jax.controllers.CONTROLLERS`.
+      depth_mode: ``"fixed"``, ``"observer"`` (eq. 12–16) or ``"true"`` (the exact
+        depth, a reference).
+      observer_input: the observer's output y: ``"command"`` (f*, paper eq. 16)
+        or ``"measured"`` (the noisy, delayed measurement).
+      interp_method: interpolator, one of ``interpolator.METHODS``.
+      integrator: joint-level dynamics integrator, ``"euler"`` (semi-implicit) or ``"rk4"``.
+      quantize_encoders: round the encoder readings to whole counts
+        (straight-through gradient); off for finite-difference checks.
+      compare_delayed: compare the measurement of frame k − d with the command of
+        the same instant (True) or with the current command.
+      p_feedforward: add ḟ* to the P law.
+      elbow: inverse-kinematics branch of the start pose, ``"up"`` or ``"down"``.
+      Tv: visual period, s (0.02).  Tj: joint period, s (0.001); Tv/Tj an integer.
+      settle_s: time simulated at rest after the profile ends, s.
+      n_steps: visual steps to simulate (default: the profile plus ``settle_s``).
+      joint_substeps: dynamics substeps per joint step, 1–100.
+      observer_substeps: observer substeps per visual step, 1–100.
+      loss_w_tracking: weight of the RMS tracking error in :func:`~ibvs_jax.batch.loss`.
+      loss_w_chatter: weight of the chattering index in :func:`~ibvs_jax.batch.loss`.
+    Returns:
+      The validated :class:`Scenario`.
+    Raises:
+      ValueError: a value out of range (the message names the field, the value
+        and what is allowed); TypeError: a wrong type.
     """
     check_choice("controller", controller, CONTROLLERS)
     check_choice("depth_mode", depth_mode, DEPTH_MODES)

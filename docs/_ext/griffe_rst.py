@@ -1,5 +1,7 @@
 """Griffe extension for the API reference: the docstrings' reST bits, in Markdown.
 
+Module constants are documented the Sphinx way, by ``#:`` comment lines just above
+the assignment, which griffe does not read: they become the attribute's docstring.
 The docstrings are Google style with a few reST constructs that Markdown does
 not know: ``:func:`name``` roles, ``.. math::`` blocks and the ``::`` that
 introduces a literal block. Left alone they render as stray colons; rewritten
@@ -70,6 +72,19 @@ def _resolve(collection, context, name: str):
     return None
 
 
+def _comment_doc(attr) -> str | None:
+    """The ``#:`` comment block right above a module or class attribute, if any."""
+    lines = attr.module.lines
+    if not attr.lineno or not lines:
+        return None
+    block = []
+    i = attr.lineno - 2  # the line above the assignment (lineno counts from 1)
+    while i >= 0 and lines[i].lstrip().startswith("#:"):
+        block.insert(0, lines[i].lstrip()[2:].strip())
+        i -= 1
+    return "\n".join(block) or None
+
+
 def _math(match: re.Match) -> str:
     body = textwrap.dedent(match.group(3)).strip("\n")
     return f"{match.group(1)}$$\n{body}\n$$\n\n"
@@ -80,6 +95,11 @@ class RstToMarkdown(griffe.Extension):
 
     def on_package(self, *, pkg, loader, **kwargs) -> None:  # noqa: ARG002
         collection = loader.modules_collection
+        for obj in _walk(pkg):
+            if obj.is_attribute and obj.docstring is None:
+                text = _comment_doc(obj)
+                if text:
+                    obj.docstring = griffe.Docstring(text, parent=obj, lineno=obj.lineno)
         for obj in _walk(pkg):
             doc = obj.docstring
             if doc is None:
