@@ -332,6 +332,12 @@ def loss(sc: Scenario, keys: jax.Array) -> jax.Array:
     where the tip is far from the command; ``Metrics.n_contour_far`` counts
     those steps). With ``controller="smc_sign"`` the value is right but the
     gradient is not (``d sign/dS = 0``): tune ``"smc_tanh"`` instead.
+
+    Args:
+      sc: the scenario (its leaves are what ``jax.grad`` differentiates).
+      keys: (n,) PRNG keys, one rollout each (:func:`seed_keys`).
+    Returns:
+      () loss, px.
     """
     _sim.validate_scenario(sc)
     _checks.check_keys(keys)

@@ -80,6 +80,12 @@ def make_pi_gains(Kp=(23.0, 23.0), Ki=(120.0, 120.0)) -> PIGains:
     ``K_p = k + K_s K_b`` and ``K_i = k K_s K_b``. With these gains PI and
     SMC-tanh respond identically to small errors, so a comparison between them
     isolates the one thing SMC adds — the bounded (saturating) switching term.
+
+    Args:
+      Kp: (2,) proportional gains (diagonal of K_p), 1/s.
+      Ki: (2,) integral gains (diagonal of K_i), 1/s².
+    Returns:
+      :class:`PIGains` (``Scenario.pi``).
     """
     kp = check_positive("pi.Kp", Kp, "1/s", shape=(2,))
     ki = check_nonnegative("pi.Ki", Ki, "1/s²", shape=(2,))

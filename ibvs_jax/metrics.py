@@ -411,6 +411,12 @@ def evaluate(sc, roll) -> Metrics:
     missed the closest point (``n_contour_far > 0``: the tip far from the
     command), they are recomputed with a global search over all knots.
 
+    Args:
+      sc: the scenario the rollout was simulated with.
+      roll: its :class:`~ibvs_jax.sim.Rollout` (time axis T = ``sc.n_steps``, one seed).
+    Returns:
+      :class:`Metrics`, every field a scalar (errors in px, depth errors as
+      fractions, torques in N·m, counts in steps).
     Raises:
       TypeError / ValueError: ``roll`` is not a Rollout of ``sc`` (wrong length).
     """

@@ -244,7 +244,15 @@ def default_path() -> _ph.PHSpline:
 def default_scenario(**overrides) -> Scenario:
     """The default scenario of SPEC §3 (see :data:`DEFAULTS` and the factories
     ``robot.default_robot``, ``camera.default_camera``, ``controllers.make_*``,
-    ``observer.make_observer_gains``). Keyword overrides go to :func:`make_scenario`."""
+    ``observer.make_observer_gains``). Keyword overrides go to :func:`make_scenario`.
+
+    Args:
+      **overrides: any argument of :func:`make_scenario` (``controller="pi"``,
+        ``depth_mode="fixed"``, ``feed_rate=120.0`` px/s, ``sigma_px=1.0`` px, ...).
+    Returns:
+      The validated :class:`Scenario`: SMC-tanh with the depth observer, σ = 0.5 px,
+      60 px/s, 2 laps, 50 Hz / 1 kHz (1,774 visual steps).
+    """
     return make_scenario(**overrides)
 
 
