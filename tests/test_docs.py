@@ -5,6 +5,7 @@
   exactly like tests/test_readme.py's: literal sizes (seeds, optimiser steps)
   are replaced by small ones textually, and every replacement must match, so
   the table cannot rot. A tutorial that stops working fails CI.
+* The python blocks of the other pages run too (but those of ``UNRUN_PAGES``).
 * Every name in ``ibvs_jax.__all__`` has a docstring of its own, naming each of
   its arguments; the API reference's table lists every one of them.
 * ``mkdocs build --strict`` succeeds (no broken link, anchor or reference) and
@@ -39,6 +40,15 @@ SIZE_KNOBS = {
     "tuning.md": {"steps=40": "steps=2", "n_seeds=16": "n_seeds=2", "val_seeds=32": "val_seeds=2",
                   "test_seeds=64": "test_seeds=2"},
     "monte_carlo.md": {"N_SEEDS = 64": "N_SEEDS = 2"},
+}
+
+#: Reference pages whose python blocks are not run here, with the reason. Every other page's
+#: blocks run as written, in order, in one namespace per page (they are small).
+UNRUN_PAGES = {
+    "index.md": "the README's quick start, which tests/test_readme.py runs",
+    "monte_carlo.md": "the calls of the README's quick start (monte_carlo, seed_keys, value_and_grad(loss))",
+    "errors.md": "the README's checked-mode block, which tests/test_readme.py runs",
+    "tuning.md": "tune(steps=100): the README's quick start runs the same call at 2 steps",
 }
 
 #: Arguments a public callable may leave undocumented, with the reason. Keep it empty.
@@ -95,6 +105,23 @@ def test_tutorial_runs(page, tmp_path, monkeypatch):
     shown = re.findall(r"!\[[^\]]*\]\(\.\./img/tutorials/([^)]+)\)", (TUTORIAL_DIR / page).read_text())
     missing = [f for f in shown if f not in figures]
     assert not missing, f"{page} shows figures its code did not write: {missing}"
+
+
+def _pages_with_blocks() -> list[str]:
+    return sorted(p.name for p in (ROOT / "docs").glob("*.md") if python_blocks(p.read_text()))
+
+
+def test_unrun_pages_have_blocks():
+    stale = sorted(set(UNRUN_PAGES) - set(_pages_with_blocks()))
+    assert not stale, f"UNRUN_PAGES lists pages without python blocks (remove them): {stale}"
+
+
+@pytest.mark.parametrize("page", [p for p in _pages_with_blocks() if p not in UNRUN_PAGES])
+def test_reference_page_blocks_run(page, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    ns = {"__name__": f"docs_{pathlib.Path(page).stem}"}
+    for line, code in python_blocks((ROOT / "docs" / page).read_text()):
+        exec(compile(code, f"docs/{page}:{line}", "exec"), ns)  # noqa: S102
 
 
 # --------------------------------------------------------------------------- docstrings
