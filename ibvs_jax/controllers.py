@@ -44,7 +44,12 @@ class SMCGains:
 
 @pytree_dataclass
 class PIGains:
-    """Visual PI gains (diagonals). Kp: (2,) 1/s. Ki: (2,) 1/s²."""
+    """Visual PI gains (diagonals of K_p, K_i).
+
+    Attributes:
+      Kp: (2,) proportional gains, 1/s.
+      Ki: (2,) integral gains, 1/s².
+    """
 
     Kp: jax.Array
     Ki: jax.Array

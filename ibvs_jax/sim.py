@@ -75,8 +75,11 @@ class FeedRate:
     """Feed-rate limits along the image path (SPEC §2.3).
 
     Attributes:
-      v: () feed rate, px/s (paper: 60).  a: () px/s².  j: () px/s³ (S-curve only).
-      profile: "scurve" or "trapezoid" (static).  laps: laps of the contour (static).
+      v: () feed rate, px/s (paper: 60).
+      a: () acceleration limit, px/s².
+      j: () jerk limit, px/s³ (S-curve only).
+      profile: "scurve" or "trapezoid" (static).
+      laps: laps of the contour (static).
     """
 
     v: jax.Array

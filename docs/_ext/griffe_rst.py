@@ -24,6 +24,10 @@ API_DIR = pathlib.Path(__file__).resolve().parents[1] / "api"
 DOCUMENTED = {m for page in API_DIR.glob("*.md") for m in re.findall(r"^::: *(\S+)", page.read_text(), re.M)}
 
 ROLE = re.compile(r":(?:py:)?(func|class|data|mod|meth|attr|obj|exc|const):`([^`]+)`")
+#: "k: (…) segment index.  t: (…) local parameter." — the code's compact style puts several
+#: Args / Attributes entries on one line, two spaces after a full stop; one entry per line renders.
+ENTRY = re.compile(r"^(\s+)([A-Za-z_][\w, ]*: .*)$")
+NEXT_ENTRY = re.compile(r"(?<=\.)  (?=[A-Za-z_][\w, ]*: )")
 MATH = re.compile(r"^( *)\.\. math::[ \t]*\n((?:[ \t]*\n)*)((?:\1[ \t]+\S.*\n|[ \t]*\n)+)", re.M)
 
 
@@ -85,13 +89,24 @@ def _comment_doc(attr) -> str | None:
     return "\n".join(block) or None
 
 
+def _split_entries(text: str) -> str:
+    out = []
+    for line in text.split("\n"):
+        m = ENTRY.match(line)
+        if m and NEXT_ENTRY.search(m.group(2)):
+            out.extend(m.group(1) + part for part in NEXT_ENTRY.split(m.group(2)))
+        else:
+            out.append(line)
+    return "\n".join(out)
+
+
 def _math(match: re.Match) -> str:
     body = textwrap.dedent(match.group(3)).strip("\n")
     return f"{match.group(1)}$$\n{body}\n$$\n\n"
 
 
 class RstToMarkdown(griffe.Extension):
-    """Rewrite reST roles, math blocks and ``::`` in every docstring of the package."""
+    """Rewrite reST roles, math blocks, ``::`` and one-line entry lists in every docstring."""
 
     def on_package(self, *, pkg, loader, **kwargs) -> None:  # noqa: ARG002
         collection = loader.modules_collection
@@ -112,7 +127,7 @@ class RstToMarkdown(griffe.Extension):
                 found = _resolve(collection, scope, target.lstrip("~"))
                 return f"[`{shown}`][{found.path}]" if found is not None else f"`{shown}`"
 
-            text = MATH.sub(_math, doc.value)
+            text = _split_entries(MATH.sub(_math, doc.value))
             text = ROLE.sub(role, text)
             text = re.sub(r"(\S)::$", r"\1:", text, flags=re.M)  # "is::" + indented block = a code block
             doc.value = text
