@@ -503,6 +503,8 @@ def tune(
       checkpoint_path: ``.npz`` written atomically every ``checkpoint_every`` steps,
         at the end, and on Ctrl-C (the last finished step).
       resume: continue from ``checkpoint_path`` if it exists (else start fresh).
+      progress: a tqdm bar per step (the training loss, the latest and the best
+        validation loss; with ``starts > 1`` the best live start's and the number alive).
       devices: devices to shard the seed axis over (default ``jax.devices()``).
       stop_after: stop (as if interrupted) after this many steps — for tests.
       grad_mode: "reverse" (``jax.value_and_grad``, checkpointed), "forward" (one

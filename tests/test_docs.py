@@ -52,11 +52,7 @@ UNRUN_PAGES = {
 }
 
 #: Arguments a public callable may leave undocumented, with the reason. Keep it empty.
-UNDOCUMENTED_ARGS = {
-    # ibvs_jax/tuning.py is being rewritten with issue 14 (multi-start, CMA-ES, robust tuning);
-    # its docstring gets the argument there. It is the tqdm bar, as in monte_carlo(progress=...).
-    "tune": {"progress"},
-}
+UNDOCUMENTED_ARGS: dict = {}  # name -> arguments allowed without a mention in its docstring (none today)
 
 
 def tutorial_blocks(page: str) -> list[tuple[int, str]]:

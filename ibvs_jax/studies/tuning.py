@@ -260,7 +260,8 @@ def run(ctx: Context) -> StudyResult:
         import matplotlib.ticker as mticker
 
         ax.set_yscale("log")
-        ax.yaxis.set_major_locator(mticker.FixedLocator([0.2, 0.3, 0.5, 0.7, 1, 1.5, 2, 3, 5, 10, 20, 50]))
+        ax.yaxis.set_major_locator(mticker.FixedLocator([0.2, 0.5, 1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000,
+                                                         5000]))
         ax.yaxis.set_major_formatter(mticker.FormatStrFormatter("%g"))
         ax.yaxis.set_minor_formatter(mticker.NullFormatter())
         ax.set_xlabel("optimiser step")
