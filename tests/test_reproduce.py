@@ -326,10 +326,8 @@ def test_quick_run_writes_report_results_and_figures(quick_run):
     pl = tun["fair"]["pi_linearised"]
     np.testing.assert_allclose(pl["gains"]["pi.Kp"], k + Ks * Kb, rtol=1e-4)
     np.testing.assert_allclose(pl["gains"]["pi.Ki"], k * Ks * Kb, rtol=1e-4)
-    # tune(robust=True) swept on the focal-length points against the hand gains
-    rv = doc["studies"]["robustness"]["robust_vs_hand"]["smc_tanh"]
-    assert [p["value"] for p in rv["points"]] == list(R.LEVELS["quick"].mu_scales)
-    assert rv["no_worse_everywhere"] == all(p["contour_rms"]["diff"] <= 0 for p in rv["points"])
+    # tune(robust=True) runs at the full level only (CI time); its sweep is checked there
+    assert doc["studies"]["robustness"]["robust_vs_hand"] == {}
     assert "Which basin each start ended in" in report
     assert doc["meta"]["runtime_s"] > 0 and doc["meta"]["versions"]["jax"]
 

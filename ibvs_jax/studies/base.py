@@ -107,11 +107,11 @@ LEVELS = {
     ),
     "quick": Settings(
         level="quick", chunk=32, n_main=64, n_sweep=32,
-        noise_px=(0.0, 0.5, 1.0, 2.0), mu_scales=(0.9, 1.0, 1.1),
+        noise_px=(0.0, 1.0, 2.0), mu_scales=(0.9, 1.0, 1.1),
         delays=(1, 3), delay_controllers=("smc_tanh",), outlier_probs=(0.0, 0.02),
-        tune_steps=8, tune_seeds=4, tune_val=8, tune_lr=0.1,
+        tune_steps=6, tune_seeds=4, tune_val=8, tune_lr=0.1,
         sr50_crossover_hz=(8.0, 12.5), sr50_gain_scale=(0.75, 1.0), sr1k_latency_steps=(),
-        gif_step_s=0.25, cmaes=False, tune_starts=2, tune_robust=("smc_tanh",),
+        gif_step_s=1.0, cmaes=False, tune_starts=2,
     ),
     "smoke": Settings(
         level="smoke", chunk=4, n_main=4, n_sweep=4,
