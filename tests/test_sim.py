@@ -143,6 +143,7 @@ def test_same_key_identical_and_vmap_equals_loop():
             np.testing.assert_allclose(np.asarray(a), np.asarray(b)[i], rtol=1e-9, atol=1e-9, err_msg=name)
 
 
+@pytest.mark.long  # ~14 s; deselected in CI for its 7-minute budget: pytest -m long tests/test_sim.py
 def test_float32_matches_float64_within_one_percent():
     sc = ij.default_scenario()
     keys = KEYS
@@ -172,6 +173,7 @@ def test_no_retrace_on_second_call():
     assert log.of("jit(_simulate)") == 1, log
 
 
+@pytest.mark.long  # ~18 s; deselected in CI for its 7-minute budget: pytest -m long tests/test_sim.py
 def test_default_integrator_within_one_percent_of_rk4_at_tenth_step():
     base = ij.default_scenario()
     ref = dataclasses.replace(base, integrator="rk4", joint_substeps=10)
