@@ -156,7 +156,7 @@ def _multistart_run(T, np, sc, args, rep):
             "starts": [{"best_val": s["best_val"], "eliminated_at": s["eliminated_at"]} for s in res.starts]}
 
 
-def _cma_run(cma, jax, jnp, np, T, ev, pop_loss, sc, names, args, rep, budget_s, flat, unflat):
+def _cma_run(cma, jnp, np, T, ev, pop_loss, sc, names, args, rep, budget_s, flat, unflat):
     """One CMA-ES run with IPOP restarts until ``budget_s`` of compute is spent."""
     held = T.heldout_seeds(rep, args.val_seeds, args.test_seeds)
     (kv, uv), (kt, ut) = held["val"], held["test"]
@@ -311,7 +311,7 @@ def _run(args) -> dict:
                 _io.write_json(path, result)
             if rep >= len(runs["cma"]):
                 budget = args.cma_budget * runs["multistart"][rep]["compute_s"]
-                c = _cma_run(cma, jax, jnp, np, T, ev, pop_loss, sc, names, args, rep, budget, flat, unflat)
+                c = _cma_run(cma, jnp, np, T, ev, pop_loss, sc, names, args, rep, budget, flat, unflat)
                 runs["cma"].append(c)
                 print(f"[cma-es] {depth} rep {rep}: {c['compute_s']:.0f} s, {c['generations']} generations, "
                       f"populations {c['popsizes']}, best val {c['best_val']:.4f}, test {c['test_after']:.4f} px",
