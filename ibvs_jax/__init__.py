@@ -19,7 +19,7 @@ Components are importable on their own: ``ibvs_jax.contour``,
 __version__ = "0.1.0"
 
 from . import camera, contour, controllers, feedrate, interpolator, metrics, observer, ph_spline, robot  # noqa: F401
-from . import checks, tuning  # noqa: F401
+from . import checks, schedules, tuning  # noqa: F401
 from .batch import evaluate_checked, monte_carlo_checked, simulate_checked  # noqa: F401
 from .batch import loss, monte_carlo, seed_keys, sharded_value_and_grad  # noqa: F401
 from .camera import CameraParams, NoiseParams, make_camera, make_noise  # noqa: F401
@@ -51,7 +51,7 @@ from .tuning import TuneResult, tune  # noqa: F401  (ij.tune is the function; th
 __all__ = [
     # components, importable on their own
     "camera", "contour", "controllers", "feedrate", "interpolator", "metrics", "observer", "ph_spline", "robot",
-    "checks", "tuning",
+    "checks", "schedules", "tuning",
     # scenario
     "DEFAULTS", "Calibration", "FeedRate", "Scenario", "default_scenario", "make_calibration", "make_scenario",
     "CameraParams", "NoiseParams", "make_camera", "make_noise",

@@ -49,7 +49,7 @@ def flatten_carry(c, d: int, measured_obs: bool) -> tuple:
 
 def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool):
     """``step(flat, xs) -> (flat, signals)`` for ``lax.scan``; ``xs`` =
-    ``(f_star, f_star_dot, f_ref, draws)`` of one visual step, as in the
+    ``(f_star, f_star_dot, f_ref, draws[, gain multipliers])`` of one visual step, as in the
     readable loop; ``signals``: the dict of ``sim._SIGNAL_SIZES`` (two-component
     signals as pairs of scalars; ``sim._pack`` packs them)."""
     dtype = sc.fixed_depth.dtype
@@ -74,19 +74,25 @@ def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool):
         x = q / r
         return r * (x + jax.lax.stop_gradient(jnp.floor(x + 0.5) - x))
 
-    def control(e, ei, fsd, j):
+    def control(e, ei, fsd, j, g):
+        # g: this step's curvature-schedule multipliers (issue 15), {} without a gain schedule.
+        def gain(x, name):
+            return x * g[name] if name in g else x
+
         if kind == "p":
             v = -sc.p_gain * e
             return v + fsd if sc.p_feedforward else v
         if kind == "pi":
-            return fsd - sc.pi.Kp[j] * e - sc.pi.Ki[j] * ei
-        S = e + sc.smc.k * ei  # eq. 17
+            return fsd - gain(sc.pi.Kp[j], "Kp") * e - gain(sc.pi.Ki[j], "Ki") * ei
+        k = gain(sc.smc.k, "k")
+        S = e + k * ei  # eq. 17
         if kind == "smc_sign":
-            return fsd - sc.smc.k * e - sc.smc.Ks[j] * jnp.sign(S)  # eq. 25
-        return fsd - sc.smc.k * e - sc.smc.Ks[j] * jnp.tanh(sc.smc.Kb[j] * S)  # eq. 27
+            return fsd - k * e - gain(sc.smc.Ks[j], "Ks") * jnp.sign(S)  # eq. 25
+        return fsd - k * e - gain(sc.smc.Ks[j], "Ks") * jnp.tanh(gain(sc.smc.Kb[j], "Kb") * S)  # eq. 27
 
     def step(c, xs):
-        f_star, f_star_dot, f_ref, draw = xs
+        f_star, f_star_dot, f_ref, draw = xs[:4]
+        g = xs[4] if len(xs) > 4 else {}
         # A 1.0 that XLA cannot fold (see _fusion.stage), from this step's noise draw: the
         # scenario may be a compile-time constant (the tuner closes over it), the draws never are.
         one = runtime_one(draw.drop_u + 1.0).astype(dtype) if STAGES else None
@@ -129,7 +135,7 @@ def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool):
         e1, e2 = uu - f_ref[0], uv - f_ref[1]
         vi1 = jnp.clip(vi1 + e1 * Tv, -lim, lim)
         vi2 = jnp.clip(vi2 + e2 * Tv, -lim, lim)
-        vc1, vc2 = control(e1, vi1, f_star_dot[0], 0), control(e2, vi2, f_star_dot[1], 1)
+        vc1, vc2 = control(e1, vi1, f_star_dot[0], 0, g), control(e2, vi2, f_star_dot[1], 1, g)
         if STAGES:
             uu, uv, mu_, mv_, vi1, vi2, vc1, vc2 = _stage((uu, uv, mu_, mv_, vi1, vi2, vc1, vc2), one)
         if sc.depth_mode == "observer":

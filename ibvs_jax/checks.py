@@ -159,6 +159,8 @@ _RULES: dict[str, tuple[str, str]] = {
     "calib.mu_scale": ("pos", ""), "calib.cam_rot": ("finite", "rad"), "calib.cam_pos": ("finite", "m"),
     "calib.l_scale": ("pos", ""),
     "smc.k": ("pos", "1/s"), "smc.Ks": ("pos", "px/s"), "smc.Kb": ("pos", "1/px"),
+    **{f"schedule.{n}": ("pos", "(multiplier exp(w))") for n in ("k", "Ks", "Kb", "Kp", "Ki", "feed")},
+    "schedule.kappa": ("nonneg", "1/px"), "schedule.eps": ("pos", "1/px"),
     "pi.Kp": ("pos", "1/s"), "pi.Ki": ("nonneg", "1/s²"), "p_gain": ("pos", "1/s"),
     "observer.k1": ("pos", "1/s"), "observer.k2": ("pos", "1/s"), "observer.k3": ("pos", "1/(px² m²)"),
     "fixed_depth": ("pos", "m"), "observer_z0": ("pos", "m"),
@@ -179,6 +181,14 @@ _SHAPES: dict[str, tuple] = {
 def _path_shapes(n: int) -> dict[str, tuple]:
     return {"path.knots": (n, 2), "path.z": (n, 2), "path.coef": (n, 6, 2), "path.speed_coef": (n, 5),
             "path.arc_coef": (n, 6), "path.cum_length": (n + 1,)}
+
+
+def _schedule_shapes(sch) -> dict[str, tuple]:
+    if sch is None or not hasattr(sch, "n_basis"):
+        return {}
+    nb = (sch.n_basis,)
+    return {**{f"schedule.{n}": nb for n in ("k", "Ks", "Kb", "Kp", "Ki", "feed")},
+            "schedule.kappa": (int(np.shape(sch.kappa)[0]),)}
 
 
 def _leaf_name(kp) -> str:
@@ -347,7 +357,7 @@ def check_scenario(sc, *, workspace: bool = True, batch_ndim: int = 0):
     leaves = jax.tree_util.tree_leaves_with_path(sc)
     if any(_is_tracer(x) for _, x in leaves):
         return sc
-    shapes = {**_SHAPES, **_path_shapes(sc.path.n_segments)}
+    shapes = {**_SHAPES, **_path_shapes(sc.path.n_segments), **_schedule_shapes(getattr(sc, "schedule", None))}
     float_dtype = None
     batch = None
     for kp, x in leaves:

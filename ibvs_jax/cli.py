@@ -134,9 +134,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="gradient by reverse mode, forward mode (one jvp per scalar gain) or auto (default: forward "
                         "when scalar gains x seeds <= 512)")
     # (= tuning.LOSSES, restated: importing tuning here would start JAX before --devices is applied)
-    t.add_argument("--loss", choices=("contour", "contour+tracking", "corners"), default="contour+tracking",
+    t.add_argument("--loss", choices=("contour", "contour+tracking", "corners", "max+rms"), default="contour+tracking",
                    help="training loss: RMS contour + RMS tracking error (default), RMS contour error alone (rewards "
-                        "lag along the path), or the max contour error")
+                        "lag along the path), the max contour error, or max + RMS contour error")
+    t.add_argument("--schedule", choices=("gains", "feed", "both"), default=None,
+                   help="also tune curvature schedules (ibvs_jax.schedules): of the visual gains, of the feed rate "
+                        "(same mean speed), or both")
+    t.add_argument("--max-contour-error", type=_positive_float("--max-contour-error"), default=None, metavar="PX",
+                   help="minimise the lap time (the feed rate is tuned too) subject to the lap-2 max contour error "
+                        "<= PX (a penalty; see ij.tune(max_contour_error=...))")
     t.add_argument("--starts", type=_int_at_least("--starts", 1, 4096), default=1, metavar="P",
                    help="multi-start: P starting gain sets in one program, successive halving (default 1)")
     t.add_argument("--scale-gains", type=_positive_float("--scale-gains"), default=1.0, metavar="F",

@@ -21,7 +21,7 @@ reference of the lean one (``ibvs_jax._lean``), about a third is docstrings.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -36,6 +36,7 @@ from . import interpolator as _interp
 from . import observer as _observer
 from . import ph_spline as _ph
 from . import robot as _robot
+from . import schedules as _schedules
 from ._pytree import (
     as_float,
     check_choice,
@@ -150,7 +151,10 @@ class Scenario:
       contour, a :class:`~ibvs_jax.ph_spline.PHSpline` in pixels),
       init_offset_px (2,) initial tip offset from the first contour point, px,
       e_int_limit () visual integrator clamp, px·s (inf: off),
-      dls_w0 () manipulability below which DLS damping starts, m²; dls_lambda () m.
+      dls_w0 () manipulability below which DLS damping starts, m²; dls_lambda () m;
+      schedule: None (the paper: constant gains, constant feed) or a
+      :class:`~ibvs_jax.schedules.Schedule` (curvature-scheduled gains and/or feed
+      rate; attach it with :func:`ibvs_jax.schedules.apply`).
 
     Static:
       controller ∈ CONTROLLERS, depth_mode ∈ DEPTH_MODES, observer_input ∈
@@ -179,6 +183,7 @@ class Scenario:
     e_int_limit: jax.Array
     dls_w0: jax.Array
     dls_lambda: jax.Array
+    schedule: Any = None
     controller: str = static_field(default="smc_tanh")
     depth_mode: str = static_field(default="observer")
     observer_input: str = static_field(default="command")
@@ -503,6 +508,8 @@ def validate_scenario(sc: Scenario) -> Scenario:
         raise TypeError(f"expected a Scenario; got {type(sc).__name__}.")
     from . import checks as _checks  # late import: checks imports this module
 
+    if sc.schedule is not None and not isinstance(sc.schedule, _schedules.Schedule):
+        raise TypeError(f"schedule must be None or a Schedule (ibvs_jax.schedules.apply); got {type(sc.schedule).__name__}.")
     _checks.check_scenario(sc)  # signs, ranges, shapes, dtypes, horizon, contour in view and reach
     check_choice("controller", sc.controller, CONTROLLERS)
     check_choice("depth_mode", sc.depth_mode, DEPTH_MODES)
@@ -517,11 +524,14 @@ def validate_scenario(sc: Scenario) -> Scenario:
         arr = np.asarray(x)
         if arr.dtype.kind == "f" and not np.all(np.isfinite(arr) | np.isposinf(arr)):
             raise ValueError(f"scenario{jax.tree_util.keystr(kp)} must be finite; got {arr!r}.")
-    duration = float(_profile(sc.feed, sc.path).duration)
+    prof = profile(sc)
+    duration = float(prof.duration)
+    if isinstance(prof, _schedules.WarpedProfile) and float(prof.s[-1]) < float(prof.total) * (1 - 1e-6):
+        duration = math.inf  # the warped command does not reach the end within n_steps
     if sc.n_steps * sc.Tv < duration and not sc.truncated:
         raise ValueError(
             f"n_steps = {sc.n_steps} visual steps ({sc.n_steps * sc.Tv:.2f} s) is shorter than the feed-rate profile "
-            f"({duration:.2f} s); rebuild the scenario with make_scenario(...) after changing the feed rate, or pass n_steps=... to "
+            f"({duration:.2f} s); rebuild (with a feed schedule: ibvs_jax.schedules.apply) the scenario with make_scenario(...) after changing the feed rate, or pass n_steps=... to "
             f"make_scenario for a deliberately truncated run."
         )
     return sc
@@ -538,7 +548,11 @@ def _profile(feed: FeedRate, path: _ph.PHSpline):
 
 
 def profile(sc: Scenario):
-    """The scenario's feed-rate profile over ``laps`` laps of the path."""
+    """The scenario's feed-rate profile over ``laps`` laps of the path: the S-curve or
+    trapezoid of ``sc.feed``, or with a feed schedule its time warp
+    (:func:`ibvs_jax.schedules.warped_profile`, sampled on the ``n_steps`` + 1 visual grid points)."""
+    if sc.schedule is not None and sc.schedule.on_feed:
+        return _schedules.warped_profile(sc)
     return _profile(sc.feed, sc.path)
 
 
@@ -630,6 +644,16 @@ def command_trajectory(sc: Scenario) -> _interp.InterpolatedPath:
     return _interp.interpolate(sc.path, profile(sc), sc.Tv, sc.n_steps, sc.interp_method)
 
 
+def _scheduled_gains(sc: Scenario, g: dict) -> tuple:
+    """(smc, pi) with this step's schedule multipliers ``g`` (name → ()) applied."""
+    smc, pi = sc.smc, sc.pi
+    if not g:
+        return smc, pi
+    if sc.controller == "pi":
+        return smc, pi.replace(Kp=pi.Kp * g["Kp"], Ki=pi.Ki * g["Ki"])
+    return smc.replace(**{n: getattr(smc, n) * g[n] for n in g}), pi
+
+
 def initial_joint_angles(sc: Scenario) -> jax.Array:
     """IK of the world point under the first contour pixel (+ ``init_offset_px``)."""
     start_px = sc.path.point(jnp.zeros((), sc.init_offset_px.dtype)) + sc.init_offset_px
@@ -658,7 +682,10 @@ def _loop(sc: Scenario, key: jax.Array) -> _Loop:
     T = sc.n_steps
     n_sub = sc.joint_steps_per_visual
     d = sc.noise.delay_steps
-    cmd = command_trajectory(sc)
+    prof = profile(sc)
+    cmd = _interp.interpolate(sc.path, prof, sc.Tv, T, sc.interp_method)
+    # Curvature-scheduled gains at the command's arc length (issue 15): per-step multipliers, data of the scan.
+    gmul = _schedules.gain_multipliers(sc, prof.distance(jnp.arange(T, dtype=dtype) * sc.Tv))
     draws = _camera.draw_measurement(key, T, dtype)
     f_ref_all = cmd.f_star
     if sc.compare_delayed and d > 0:
@@ -703,7 +730,8 @@ def _loop(sc: Scenario, key: jax.Array) -> _Loop:
         inner = jax.checkpoint(inner)
 
     def outer(c: _Carry, xs):
-        f_star, f_star_dot, f_ref, draw = xs
+        f_star, f_star_dot, f_ref, draw = xs[:4]
+        smc, pi = _scheduled_gains(sc, xs[4] if len(xs) > 4 else {})
         js = c.joint
         q_m = _robot.quantize(sc.robot, js.q) if sc.quantize_encoders else js.q
         p_tip = _robot.forward_kinematics(sc.robot, js.q)
@@ -719,7 +747,7 @@ def _loop(sc: Scenario, key: jax.Array) -> _Loop:
         e = f_used - f_ref
         e_int = jnp.clip(c.e_int + e * sc.Tv, -sc.e_int_limit, sc.e_int_limit)
         v_c = _ctrl.visual_control(
-            sc.controller, e, e_int, f_star_dot, smc=sc.smc, pi=sc.pi, p_gain=sc.p_gain,
+            sc.controller, e, e_int, f_star_dot, smc=smc, pi=pi, p_gain=sc.p_gain,
             feedforward=sc.p_feedforward,
         )
         if sc.depth_mode == "observer":
@@ -761,7 +789,7 @@ def _loop(sc: Scenario, key: jax.Array) -> _Loop:
                      vc_buf=vc_buf)
         return new, out
 
-    xs = (cmd.f_star, cmd.f_star_dot, f_ref_all, draws)
+    xs = (cmd.f_star, cmd.f_star_dot, f_ref_all, draws) + ((gmul,) if gmul else ())
     if LEAN_STEP and sc.integrator == "euler" and sc.joint_substeps == 1 and FUSED_JOINT_LOOP:
         # The same step on per-component scalars (ibvs_jax._lean; equal to round-off).
         step = _lean.make_step(sc, cam_m, rob_m, n_sub, d, measured_obs)

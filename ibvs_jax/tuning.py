@@ -61,6 +61,7 @@ from jax.flatten_util import ravel_pytree
 from . import _io
 from . import batch as _batch
 from . import metrics as _metrics
+from . import schedules as _schedules
 from . import sim as _sim
 from ._pytree import is_tracer
 from .metrics import Metrics
@@ -71,7 +72,17 @@ GAINS = {
     "smc.k": "1/s", "smc.Ks": "px/s", "smc.Kb": "1/px",
     "pi.Kp": "1/s", "pi.Ki": "1/s²", "p_gain": "1/s",
     "observer.k1": "1/s", "observer.k2": "1/s", "observer.k3": "(see observer)",
+    # Curvature schedules (ibvs_jax.schedules; need a scenario with a schedule attached): each
+    # leaf holds exp(w_j) per basis function, so the tuner's log-parametrisation trains w itself.
+    "schedule.k": "exp(w)", "schedule.Ks": "exp(w)", "schedule.Kb": "exp(w)", "schedule.Kp": "exp(w)",
+    "schedule.Ki": "exp(w)", "schedule.feed": "exp(c)",
+    # The feed rate: tuned only with max_contour_error (minimum lap time under an error bound).
+    "feed.v": "px/s",
 }
+
+#: Weight of the error-bound penalty of ``tune(max_contour_error=ε)``: per seed,
+#: ``lap_time / lap_time_start + CONSTRAINT_WEIGHT · relu(contour_max / ε − 1)²``.
+CONSTRAINT_WEIGHT = 100.0
 
 
 _USED_GAINS = {"smc_tanh": ("smc.k", "smc.Ks", "smc.Kb"), "smc_sign": ("smc.k", "smc.Ks"),
@@ -80,11 +91,12 @@ _USED_GAINS = {"smc_tanh": ("smc.k", "smc.Ks", "smc.Kb"), "smc_sign": ("smc.k", 
 
 def default_gains(sc: Scenario) -> tuple[str, ...]:
     """Gains tuned by default: the visual controller's, plus the observer's
-    when ``depth_mode == "observer"``."""
+    when ``depth_mode == "observer"``, plus the weights of an attached curvature
+    schedule (:func:`ibvs_jax.schedules.schedule_names`)."""
     names = _USED_GAINS[sc.controller]
     if sc.depth_mode == "observer":
         names += ("observer.k1", "observer.k2", "observer.k3")
-    return names
+    return names + _schedules.schedule_names(sc)
 
 
 def get_path(tree, path: str):
@@ -171,7 +183,8 @@ def _check_int(name, v, lo):
 #: scenario (16 starts, 120 steps, docs/tuning.md): ``"contour"`` reaches 0.115 px contour
 #: RMS but raises the tracking error 0.59 -> 0.92 px (+55 %), ``"corners"`` the same
 #: (0.117 / 0.91 px); ``"contour+tracking"`` lowers both, 0.41 -> 0.17 px and 0.59 -> 0.23 px.
-LOSSES = ("contour", "contour+tracking", "corners")
+#: ``"max+rms"``: the max plus the RMS contour error (the schedules study's objective (a)).
+LOSSES = ("contour", "contour+tracking", "corners", "max+rms")
 
 
 #: Default ``(lo, hi)`` factors around the given gains within which multi-start :func:`tune`
@@ -196,6 +209,8 @@ def _per_seed_loss(sc: Scenario, m: Metrics, loss: str = "contour") -> jax.Array
         L = m.contour_rms + m.tracking_rms
     elif loss == "corners":
         L = m.contour_max
+    elif loss == "max+rms":
+        L = m.contour_max + m.contour_rms
     else:
         L = m.contour_rms
     if sc.loss_w_tracking:
@@ -234,7 +249,8 @@ def _aggregate(per_seed: jax.Array, risk: str, cvar_alpha: float) -> jax.Array:
 
 
 def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, risk: str, cvar_alpha: float,
-                   devices=None, window: int | None = 10, grad_mode: str = "reverse", loss: str = "contour"):
+                   devices=None, window: int | None = 10, grad_mode: str = "reverse", loss: str = "contour",
+                   max_contour_error: float | None = None, lap_time_ref: float | None = None):
     """``(value_and_grad, evaluate)`` of the tuning objective.
 
     ``value_and_grad(theta, keys, ukeys) -> (loss, grad, per-seed metrics)`` and
@@ -251,6 +267,11 @@ def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, 
     which can starve on a busy machine (see :func:`batch.sharded_value_and_grad`).
     ``evaluate`` stays traceable: called under an outer ``jit``/``vmap`` it
     aggregates in the traced program instead.
+
+    With a feed schedule, :func:`ibvs_jax.schedules.penalty` (acceleration and jerk
+    beyond the S-curve's limits) is added to every seed's loss; with
+    ``max_contour_error`` ε the per-seed loss is ``lap_time / lap_time_ref +
+    CONSTRAINT_WEIGHT · relu(contour_max / ε − 1)²`` instead of ``loss``.
     """
 
     def one_seed(theta, key, ukey):
@@ -260,7 +281,14 @@ def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, 
         for name in names:
             sc_i = set_path(sc_i, name, jnp.exp(theta[name]).astype(get_path(sc_i, name).dtype))
         m = _batch.rollout_metrics(sc_i, key, window)
-        return _per_seed_loss(sc, m, loss), m
+        if max_contour_error is None:
+            L = _per_seed_loss(sc, m, loss)
+        else:
+            over = jax.nn.relu(m.contour_max / max_contour_error - 1.0)
+            L = _schedules.lap_time(sc_i) / lap_time_ref + CONSTRAINT_WEIGHT * over * over
+        if sc.schedule is not None and sc.schedule.on_feed:
+            L = L + _schedules.penalty(sc_i)
+        return L, m
 
     if grad_mode == "forward":
         vg_one = functools.partial(_forward_value_and_grad, one_seed)
@@ -349,7 +377,7 @@ def _unit_gains(sc: Scenario, names: Sequence[str]) -> Scenario:
 
 def cached_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None = None, risk: str = "mean",
                      cvar_alpha: float = 0.25, devices=None, window: int | None = 10, grad_mode: str = "reverse",
-                     loss: str = "contour"):
+                     loss: str = "contour", max_contour_error: float | None = None, lap_time_ref: float | None = None):
     """:func:`make_objective`, memoised (LRU, a few entries) on the scenario
     with its tuned gains normalised, the gain names, the uncertainty, the risk
     measure and the devices: calls that differ only in the starting gains
@@ -357,12 +385,13 @@ def cached_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None
     names = tuple(names)
     devs = tuple(d.id for d in (jax.devices() if devices is None else devices))
     key = (_io.fingerprint(_unit_gains(sc, names)), names, None if unc is None else _io.fingerprint(unc), risk,
-           float(cvar_alpha), devs, bool(jax.config.jax_enable_x64), window, grad_mode, loss)
+           float(cvar_alpha), devs, bool(jax.config.jax_enable_x64), window, grad_mode, loss, max_contour_error,
+           lap_time_ref)
     if key in _OBJECTIVES:
         _OBJECTIVES.move_to_end(key)
     else:
         _OBJECTIVES[key] = make_objective(_unit_gains(sc, names), names, unc, risk, cvar_alpha, devices, window,
-                                          grad_mode, loss)
+                                          grad_mode, loss, max_contour_error, lap_time_ref)
         while len(_OBJECTIVES) > _OBJECTIVE_CACHE_SIZE:
             _OBJECTIVES.popitem(last=False)
     return _OBJECTIVES[key]
@@ -479,6 +508,7 @@ def tune(
     start_bounds: tuple = START_BOUNDS,
     loss: str = "contour+tracking",
     robust: bool = False,
+    max_contour_error: float | None = None,
 ) -> TuneResult:
     """Tune gains by gradient descent on the closed-loop loss.
 
@@ -536,6 +566,16 @@ def tune(
         ``uncertainty=robust_uncertainty(), risk="cvar"``. Measured (fixed-depth SMC,
         64 seeds, docs/tuning.md): the mean over that uncertainty is not enough (the
         tuned gains still lose to the hand gains at μ̂/μ = 1.1); CVaR_0.25 is.
+      max_contour_error: ε, px: minimise the lap time subject to the lap-2 max contour error
+        ≤ ε instead of ``loss`` — per seed ``lap_time / lap_time_start + CONSTRAINT_WEIGHT ·
+        relu(contour_max / ε − 1)²`` (a quadratic penalty on every seed above ε, so the mean
+        ends below it). ``feed.v`` is tuned too (added to the default ``gains``); the
+        scenario's horizon must leave room for a slower lap (the run only gets faster when
+        the bound allows). With a curvature schedule attached
+        (:func:`ibvs_jax.schedules.apply`), its weights are tuned by default, and with a feed
+        schedule the S-curve limit penalty (:func:`ibvs_jax.schedules.penalty`) is added to
+        every loss. Multi-start draws only the gains; schedule weights and ``feed.v`` start
+        where they are.
     Returns:
       :class:`TuneResult`.
     Raises:
@@ -581,7 +621,14 @@ def tune(
         gains = (gains,)
     if gains is not None and (not isinstance(gains, Sequence) or not all(isinstance(n, str) for n in gains)):
         raise TypeError(f"gains must be a sequence of gain names (str); got {gains!r}.")
-    names = tuple(default_gains(sc) if gains is None else gains)
+    if max_contour_error is not None:
+        if isinstance(max_contour_error, bool) or not isinstance(max_contour_error, (int, float, np.integer,
+                                                                                     np.floating)) or not (
+                np.isfinite(max_contour_error) and max_contour_error > 0):
+            raise ValueError(f"max_contour_error must be a finite number > 0 px; got {max_contour_error!r}.")
+        max_contour_error = float(max_contour_error)
+    names = tuple(default_gains(sc) + (("feed.v",) if max_contour_error is not None else ())
+                  if gains is None else gains)
     if not names:
         raise ValueError("gains must name at least one gain.")
     unknown = [n for n in names if n not in GAINS]
@@ -589,8 +636,12 @@ def tune(
         raise ValueError(f"unknown gain name(s) {unknown}; valid: {', '.join(GAINS)}.")
     if len(set(names)) != len(names):
         raise ValueError(f"gains must not repeat names; got {list(names)}.")
+    if "feed.v" in names and max_contour_error is None:
+        raise ValueError("gain 'feed.v' is tuned only with max_contour_error=... (minimum lap time under an error "
+                         "bound); any contour loss alone would just slow the feed down.")
     unused = [n for n in names if n not in _USED_GAINS[sc.controller] and not (
-        n.startswith("observer.") and sc.depth_mode == "observer")]
+        n.startswith("observer.") and sc.depth_mode == "observer") and n not in _schedules.schedule_names(sc)
+        and n != "feed.v"]
     if unused:
         raise ValueError(f"gain(s) {unused} have no effect with controller={sc.controller!r}, "
                          f"depth_mode={sc.depth_mode!r} (their gradient is zero); tunable here: "
@@ -622,7 +673,9 @@ def tune(
     opt = optax.chain(optax.clip_by_global_norm(clip_norm), optimizer or optax.adam(lr))
     theta0 = {n: jnp.log(get_path(sc, n)) for n in names}
     mode = resolve_grad_mode(grad_mode, n_scalar_params(sc, names), n_seeds * starts)
-    vg, ev = cached_objective(sc, names, uncertainty, risk, cvar_alpha, devices, grad_mode=mode, loss=loss)
+    lap_ref = None if max_contour_error is None else float(_schedules.lap_time(sc))
+    vg, ev = cached_objective(sc, names, uncertainty, risk, cvar_alpha, devices, grad_mode=mode, loss=loss,
+                              max_contour_error=max_contour_error, lap_time_ref=lap_ref)
 
     held = heldout_seeds(seed, val_seeds, test_seeds, devices)
     val_keys, u_val = held["val"]
@@ -638,10 +691,12 @@ def tune(
                 x64=bool(jax.config.jax_enable_x64), scenario=_io.fingerprint(sc), grad_mode=mode)
     if loss != "contour":  # (contour adds nothing: checkpoints of earlier versions stay valid)
         meta.update(loss=loss)
+    if max_contour_error is not None:
+        meta.update(max_contour_error=max_contour_error, lap_time_ref=lap_ref)
     if starts > 1:
         meta.update(starts=starts, start_bounds=[lo, hi])
         ms = _multistart_loop(
-            _draw_starts(theta0, starts, (lo, hi), seed), opt, vg, ev, seed, steps, n_seeds, fresh_seeds, devices,
+            _draw_starts(theta0, starts, (lo, hi), seed, fixed=_schedules.schedule_names(sc) + ("feed.v",)), opt, vg, ev, seed, steps, n_seeds, fresh_seeds, devices,
             risk, cvar_alpha, (val_keys, u_val), val_every, patience, checkpoint_path, checkpoint_every, resume,
             stop_after, progress, meta, t_start)
         return _result(sc, names, theta0, ms["best_theta"], ms["best_step"], ms["history"], ms["steps_done"],
@@ -776,14 +831,21 @@ def _result(sc, names, theta0, best_theta, best_step, history, steps_done, stopp
 # --------------------------------------------------------------------------- multi-start
 
 
-def _draw_starts(theta0: dict, n: int, bounds: tuple, seed: int) -> dict:
+def _draw_starts(theta0: dict, n: int, bounds: tuple, seed: int, fixed: Sequence[str] = ()) -> dict:
     """``theta0`` (log-gains) and ``n − 1`` starts drawn log-uniformly in
     ``[log lo, log hi]`` around it, per scalar, by a scrambled Sobol sequence
-    (``scipy.stats.qmc``, seeded with ``seed``): a dict of (n, …) arrays."""
+    (``scipy.stats.qmc``, seeded with ``seed``): a dict of (n, …) arrays. Names in
+    ``fixed`` (schedule weights, the feed rate) keep their value in every start."""
     import warnings
 
     from scipy.stats import qmc
 
+    keep = {k: v for k, v in theta0.items() if k in fixed}
+    if keep:
+        drawn = _draw_starts({k: v for k, v in theta0.items() if k not in fixed}, n, bounds, seed) if len(keep) < len(
+            theta0) else {}
+        tiled = {k: jnp.broadcast_to(v, (n,) + jnp.shape(v)) for k, v in keep.items()}
+        return {k: (drawn[k] if k in drawn else tiled[k]) for k in theta0}
     flat, unravel = ravel_pytree(theta0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "balance properties" warning when n − 1 is not a power of 2
@@ -1024,6 +1086,7 @@ def result_dict(res: TuneResult, sc: Scenario, summary) -> dict:
         "improvement_contour_rms": float(1 - np.mean(res.after.contour_rms) / np.mean(res.before.contour_rms)),
         "history": res.history, "best_step": res.best_step, "steps_done": res.steps_done,
         "stopped_early": res.stopped_early, "wall_s": res.wall_s,
+        "lap_time_s": {"before": float(_schedules.lap_time(sc)), "after": float(_schedules.lap_time(res.scenario))},
         "settings": scenario_settings(sc),
         "tune_settings": res.settings,
         # multi-start: every start's gains, best and final validation loss, and when halving dropped it
@@ -1049,10 +1112,13 @@ def cli(args, scenario_fn, summary) -> int:
     if args.laps is not None:
         extra["laps"] = args.laps
     sc = scenario_fn(args, **extra)
+    if getattr(args, "schedule", None):
+        sc = _schedules.apply(sc, kind=args.schedule)
     scale = float(getattr(args, "scale_gains", 1.0))
     if scale != 1.0:  # start elsewhere: every gain that will be tuned, times F
         for n in default_gains(sc):
-            sc = set_path(sc, n, get_path(sc, n) * scale)
+            if not n.startswith("schedule."):  # the schedules' multipliers stay 1 (constant)
+                sc = set_path(sc, n, get_path(sc, n) * scale)
     out = args.out
     ckpt = os.path.join(out, "tune_checkpoint.npz") if out else None
     if args.resume and not out:
@@ -1062,7 +1128,8 @@ def cli(args, scenario_fn, summary) -> int:
     res = tune(sc, steps=args.steps, n_seeds=args.seeds, lr=args.lr, val_seeds=args.val_seeds, seed=args.seed,
                checkpoint_path=ckpt, resume=args.resume, progress=not args.json,
                grad_mode=getattr(args, "grad_mode", "auto"), starts=getattr(args, "starts", 1),
-               loss=getattr(args, "loss", "contour+tracking"), robust=bool(getattr(args, "robust", False)))
+               loss=getattr(args, "loss", "contour+tracking"), robust=bool(getattr(args, "robust", False)),
+               max_contour_error=getattr(args, "max_contour_error", None))
     d = result_dict(res, sc, summary)
     if out:
         d["figure"] = loss_curve_figure(res, os.path.join(out, "tune_loss.png"))
@@ -1077,6 +1144,9 @@ def cli(args, scenario_fn, summary) -> int:
         tb, ta = d["before"]["tracking_rms"]["mean"], d["after"]["tracking_rms"]["mean"]
         print(f"  held-out lap-2 RMS tracking error: {tb:.4f} -> {ta:.4f} px ({100 * (ta / tb - 1):+.1f} %)",
               file=sys.stderr)
+        mb, ma = d["before"]["contour_max"]["mean"], d["after"]["contour_max"]["mean"]
+        print(f"  held-out lap-2 max contour error:  {mb:.4f} -> {ma:.4f} px; lap time {d['lap_time_s']['before']:.2f} "
+              f"-> {d['lap_time_s']['after']:.2f} s", file=sys.stderr)
         for k, v in res.gains_after.items():
             print(f"  {k:12s} {np.asarray(res.gains_before[k]).round(5).tolist()} -> {np.asarray(v).round(5).tolist()}",
                   file=sys.stderr)

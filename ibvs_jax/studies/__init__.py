@@ -18,6 +18,9 @@
 ``robustness``     Beyond the paper: image noise, measurement delay,
                    focal-length error and outliers, for PI, SMC and the tuned
                    gains.
+``schedules``      Beyond the paper: curvature-scheduled gains and feed rate
+                   trained through the loop — the lap time vs max contour error
+                   front, minimum lap time at a bound, transfer to other contours.
 =================  ==========================================================
 
 A study module has ``NAME``, ``run(ctx) -> StudyResult`` (its numbers and
@@ -32,10 +35,10 @@ Shared parts: :mod:`.base` (levels, seeds, batches, context), :mod:`.stats`,
 
 import argparse
 
-from . import camera_view, observer, pi_vs_smc, rates, robustness, tuning
+from . import camera_view, observer, pi_vs_smc, rates, robustness, schedules, tuning
 
 #: Study name → module, in the order ``reproduce`` runs them and the report shows them.
-MODULES = {m.NAME: m for m in (pi_vs_smc, observer, camera_view, tuning, rates, robustness)}
+MODULES = {m.NAME: m for m in (pi_vs_smc, observer, camera_view, tuning, rates, robustness, schedules)}
 STUDIES = tuple(MODULES)
 
 

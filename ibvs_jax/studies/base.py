@@ -69,6 +69,11 @@ class Settings:
       (the loss that rewards lag along the path).
     tune_robust: controllers also tuned with ``robust=True`` (calibration
       uncertainty + CVaR); the robustness study sweeps them.
+    sched_*: the schedules study — constant feed rates of the lap-time grid (px/s),
+      tuning steps / seeds per step / learning rate, starts of the constant-gain
+      tuning, held-out evaluation seeds, steps of the minimum-lap-time tuning (0:
+      skipped), transfer check on/off, all four variants (False: hand gains and the
+      gain + feed schedule only).
     """
 
     level: str
@@ -92,6 +97,15 @@ class Settings:
     tune_starts: int = 1
     tune_contour_only: bool = False
     tune_robust: tuple = ()
+    sched_feeds: tuple = (60.0,)
+    sched_steps: int = 0
+    sched_seeds: int = 4
+    sched_lr: float = 0.1
+    sched_starts: int = 1
+    sched_eval: int = 64
+    sched_min_time_steps: int = 0
+    sched_transfer: bool = False
+    sched_full: bool = False
 
 
 LEVELS = {
@@ -104,6 +118,8 @@ LEVELS = {
         sr1k_latency_steps=(1, 20),
         gif_step_s=0.2, cmaes=True, tune_starts=8, tune_contour_only=True,
         tune_robust=("smc_tanh", "pi"),
+        sched_feeds=(60.0, 90.0, 120.0), sched_steps=60, sched_seeds=8, sched_lr=0.1, sched_starts=4,
+        sched_eval=128, sched_min_time_steps=60, sched_transfer=True, sched_full=True,
     ),
     "quick": Settings(
         level="quick", chunk=32, n_main=64, n_sweep=32,
@@ -112,6 +128,7 @@ LEVELS = {
         tune_steps=6, tune_seeds=4, tune_val=8, tune_lr=0.1,
         sr50_crossover_hz=(8.0, 12.5), sr50_gain_scale=(0.75, 1.0), sr1k_latency_steps=(),
         gif_step_s=1.0, cmaes=False, tune_starts=2,
+        sched_feeds=(60.0,), sched_steps=1, sched_seeds=2, sched_eval=32,
     ),
     "smoke": Settings(
         level="smoke", chunk=4, n_main=4, n_sweep=4,

@@ -127,6 +127,8 @@ def render_report(doc: dict) -> str:
             detail += (f"; mean improvement: tracking {c['mean_improvement_pct']['tracking']:+.1f} %, contour "
                        f"{c['mean_improvement_pct']['contour']:+.1f} % (mainly in tracking: "
                        f"{'yes' if c['mainly_tracking'] else 'no'})")
+        elif "detail" in c:
+            detail = c["detail"]
         else:
             detail = "; ".join(f"{LABELS[k]}: {nums[k]['rel_pct']:+.1f} % ± {nums[k]['rel_ci95_pct']:.1f} %"
                                for k in CATEGORIES if nums.get(k) and nums[k]["rel_pct"] is not None)

@@ -1,0 +1,454 @@
+r"""Curvature-scheduled gains and feed rate (issue 15: beyond the paper).
+
+The paper runs one feed rate and one set of gains along the whole contour; its
+error plots peak at the corners. Here both may depend on the path curvature at
+the command point, and both are trained *through the closed loop*
+(:func:`ibvs_jax.tune`): the interpolator, the controller and the arm are
+differentiable.
+
+**Curvature feature.** On a uniform arc-length grid of ``M`` points per lap,
+``κ̄(s)`` is ``|κ|`` of the PH spline (analytic, :meth:`PHSpline.curvature
+<ibvs_jax.ph_spline.PHSpline.curvature>`) smoothed along the arc by a periodic
+Gaussian of ``smooth_px`` (so a corner is felt a few pixels before the tip gets
+there), and ``u(s) = log(ε + κ̄(s))`` clipped to ``[log(ε + κ_lo), log(ε + κ_hi)]``.
+The basis ``B_j(u)``, j = 1…n, is n uniform cubic B-splines over that range,
+normalised to sum to 1 (``n = 1``: the constant 1). The feature is data, like
+the path: no gradient flows into it.
+
+**Gain schedule.** Each scheduled gain ``g ∈ {k, K_s, K_b}`` (SMC) or
+``{K_p, K_i}`` (PI) becomes
+
+.. math::  g(s) = g_0 \, \exp\Big(\sum_j w_j B_j(u(s))\Big),
+
+evaluated at the command's arc length ``s`` every visual step; ``w = 0`` is
+today's constant gain exactly. The leaves stored in :class:`Schedule` are the
+multipliers ``exp(w_j)`` (so ``ij.tune``'s log-parametrisation makes its θ the
+weights ``w`` themselves; a leaf of 1 is a weight of 0).
+
+**Feed-rate schedule.** The command's arc-length speed becomes
+``ṡ = V · r(s)`` on the cruise, with the shape
+
+.. math::  r(s) = \frac{\rho(s)}{\bar\rho},\quad \rho(s) = \exp\Big(\sum_j c_j B_j(u(s))\Big),\quad
+           \bar\rho = \Big(\frac1L \oint \frac{ds}{\rho(s)}\Big)^{-1},
+
+normalised so that a lap at cruise takes exactly ``L / V``: ``V`` (the
+scenario's ``feed.v``) keeps its meaning, the lap time, and ``c`` only moves
+time from the straights to the corners. It is realised as a time warp of the
+S-curve: nominal time ``τ`` runs at ``dτ/dt = r(s_nom(τ))`` (RK4 per visual
+step), ``s(t) = s_nom(τ(t))``, where ``s_nom`` is the jerk-limited S-curve
+with limits ``(V, A/r₀², J/r₀³)`` and ``r₀ = r(0)`` (the start and end point of
+the contour), so the start and stop ramps keep the scenario's limits ``A``,
+``J``. Along the path the acceleration is ``s̈ = a_nom r² + v_nom² r r'(s)``;
+where ``|s̈| > (1 + ACCEL_TOL) A`` or the jerk (central difference of ``s̈`` on
+the visual grid) ``> (1 + ACCEL_TOL) J``, :func:`penalty` adds
+``PENALTY_WEIGHT ∫ (excess/limit)² dt`` to the tuning loss. ``c = 0`` gives
+today's S-curve exactly (``r ≡ 1``); without a feed schedule the scenario's
+S-curve is used as it always was.
+
+The lap time (the command's lap-2 duration, :func:`lap_time`) is a
+differentiable function of ``V`` and ``c``: objective (b) of the issue,
+``ij.tune(..., max_contour_error=ε)``, minimises it subject to the lap-2 max
+contour error ≤ ε (a quadratic penalty, :func:`ibvs_jax.tuning.tune`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._pytree import as_float, check_finite, check_positive, is_tracer, pytree_dataclass, static_field
+from . import feedrate as _feedrate
+
+__all__ = [
+    "GAIN_NAMES",
+    "KINDS",
+    "ACCEL_TOL",
+    "PENALTY_WEIGHT",
+    "Schedule",
+    "WarpedProfile",
+    "make_schedule",
+    "apply",
+    "basis",
+    "gain_multipliers",
+    "feed_shape",
+    "warped_profile",
+    "penalty",
+    "limit_ratios",
+    "lap_time",
+    "schedule_names",
+]
+
+#: Gains a schedule can scale, by controller (``Schedule`` leaf names).
+GAIN_NAMES = {"smc_tanh": ("k", "Ks", "Kb"), "smc_sign": ("k", "Ks"), "pi": ("Kp", "Ki")}
+#: What ``--schedule`` (and :func:`apply`'s ``kind``) switches on.
+KINDS = ("gains", "feed", "both")
+#: Relative tolerance on the S-curve's acceleration and jerk limits before :func:`penalty` counts.
+ACCEL_TOL = 0.10
+#: Weight of the limit penalty in the tuning loss, px per second of squared relative excess.
+PENALTY_WEIGHT = 100.0
+#: Default curvature range of the basis, 1/px (radius ∞ … 10 px) and ε, 1/px.
+KAPPA_RANGE = (0.0, 0.1)
+EPS = 1e-3
+#: Default Gaussian smoothing of |κ| along the arc, px, and grid points per lap.
+SMOOTH_PX = 8.0
+GRID = 2048
+
+
+@pytree_dataclass
+class Schedule:
+    """Curvature schedules of the gains and the feed rate (module docstring).
+
+    Leaves:
+      k, Ks, Kb, Kp, Ki: (n_basis,) multipliers ``exp(w_j)`` of each gain's schedule (1: constant gain).
+      feed: (n_basis,) multipliers ``exp(c_j)`` of the feed-rate shape ρ (1: constant feed).
+      kappa: (grid,) smoothed |κ| of the attached path on a uniform arc grid over one lap, 1/px (data).
+      u_lo, u_hi: () range of ``u = log(ε + κ̄)`` spanned by the basis.  eps: () ε, 1/px.
+
+    Static: ``n_basis``, ``on_gains``, ``on_feed`` (which schedules act), ``smooth_px``.
+    """
+
+    k: jax.Array
+    Ks: jax.Array
+    Kb: jax.Array
+    Kp: jax.Array
+    Ki: jax.Array
+    feed: jax.Array
+    kappa: jax.Array
+    u_lo: jax.Array
+    u_hi: jax.Array
+    eps: jax.Array
+    n_basis: int = static_field(default=6)
+    on_gains: bool = static_field(default=True)
+    on_feed: bool = static_field(default=False)
+    smooth_px: float = static_field(default=SMOOTH_PX)
+
+
+# --------------------------------------------------------------------------- construction
+
+
+def _smoothed_kappa(path, grid: int, smooth_px: float) -> np.ndarray:
+    """|κ| on ``grid`` points uniform in arc length over one lap, Gaussian-smoothed (periodic, FFT)."""
+    L = float(path.length)
+    s = np.arange(grid) * (L / grid)
+    dtype = path.coef.dtype
+    xi = path.parameter_at(jnp.asarray(s, dtype))
+    kap = np.abs(np.asarray(path.curvature(xi), dtype=np.float64))
+    if smooth_px > 0:
+        ds = L / grid
+        lag = np.minimum(np.arange(grid), grid - np.arange(grid)) * ds
+        ker = np.exp(-0.5 * (lag / smooth_px) ** 2)
+        ker /= ker.sum()
+        kap = np.real(np.fft.ifft(np.fft.fft(kap) * np.fft.fft(ker)))
+    return np.maximum(kap, 0.0)
+
+
+def _check_basis(n_basis) -> int:
+    if isinstance(n_basis, bool) or not isinstance(n_basis, (int, np.integer)) or not 1 <= n_basis <= 32:
+        raise ValueError(f"schedule n_basis must be an integer in [1, 32]; got {n_basis!r}.")
+    return int(n_basis)
+
+
+def _weights(name: str, w, n_basis: int) -> np.ndarray:
+    if w is None:
+        return np.zeros(n_basis)
+    arr = check_finite(f"schedule weights[{name!r}]", w)
+    if arr.ndim == 0:
+        arr = np.full(n_basis, float(arr))
+    if arr.shape != (n_basis,):
+        raise ValueError(f"schedule weights[{name!r}] must have shape ({n_basis},) (n_basis); got shape {arr.shape}.")
+    if np.any(np.abs(arr) > 30.0):
+        raise ValueError(f"schedule weights[{name!r}] must lie in [-30, 30] (exp(w) scales the gain); got {w!r}.")
+    return arr
+
+
+def make_schedule(path, *, kind: str = "gains", n_basis: int = 6, weights: dict | None = None,
+                  kappa_range=KAPPA_RANGE, eps: float = EPS, smooth_px: float = SMOOTH_PX,
+                  grid: int = GRID) -> Schedule:
+    """A validated :class:`Schedule` attached to ``path`` (every check runs here, before tracing).
+
+    Args:
+      path: the contour (:class:`~ibvs_jax.ph_spline.PHSpline`, px) whose curvature drives the schedule.
+      kind: which schedules act, one of :data:`KINDS`.
+      n_basis: number of basis functions, 1–32.
+      weights: optional name → (n_basis,) finite weights ``w`` (names: ``k, Ks, Kb, Kp, Ki,
+        feed``); missing names are 0 (constant gain / constant feed).
+      kappa_range: (κ_lo, κ_hi) curvature range spanned by the basis, 1/px, 0 ≤ κ_lo < κ_hi.
+      eps: () ε > 0 of ``u = log(ε + κ̄)``, 1/px.
+      smooth_px: Gaussian smoothing of |κ| along the arc, px (≥ 0; 0: none).
+      grid: arc-length grid points per lap, ≥ 64.
+    Returns:
+      :class:`Schedule`.
+    Raises:
+      ValueError: a value out of range (names the field, the value and what is allowed).
+    """
+    from .ph_spline import PHSpline
+
+    if not isinstance(path, PHSpline):
+        raise TypeError(f"schedule path must be a PHSpline; got {type(path).__name__}.")
+    if kind not in KINDS:
+        raise ValueError(f"schedule kind must be one of {', '.join(map(repr, KINDS))}; got {kind!r}.")
+    n_basis = _check_basis(n_basis)
+    eps = float(check_positive("schedule eps", eps, "1/px"))
+    rng = check_finite("schedule kappa_range", kappa_range)
+    if rng.shape != (2,) or not 0.0 <= rng[0] < rng[1]:
+        raise ValueError(f"schedule kappa_range must be (lo, hi) with 0 <= lo < hi, 1/px; got {kappa_range!r}.")
+    smooth_px = float(check_finite("schedule smooth_px", smooth_px))
+    if smooth_px < 0:
+        raise ValueError(f"schedule smooth_px must be >= 0 px; got {smooth_px!r}.")
+    if isinstance(grid, bool) or not isinstance(grid, (int, np.integer)) or grid < 64:
+        raise ValueError(f"schedule grid must be an integer >= 64; got {grid!r}.")
+    weights = dict(weights or {})
+    known = ("k", "Ks", "Kb", "Kp", "Ki", "feed")
+    for name in weights:
+        if name not in known:
+            raise ValueError(f"schedule weights: unknown name {name!r}; allowed: {', '.join(known)}.")
+    leaves = {n: as_float(np.exp(_weights(n, weights.get(n), n_basis))) for n in known}
+    kappa = _smoothed_kappa(path, int(grid), smooth_px)
+    return Schedule(
+        **leaves,
+        kappa=as_float(kappa),
+        u_lo=as_float(math.log(eps + rng[0])),
+        u_hi=as_float(math.log(eps + rng[1])),
+        eps=as_float(eps),
+        n_basis=n_basis,
+        on_gains=kind in ("gains", "both"),
+        on_feed=kind in ("feed", "both"),
+        smooth_px=smooth_px,
+    )
+
+
+def attach(schedule: Schedule, path, grid: int | None = None) -> Schedule:
+    """The same schedule (same weights, basis and ε) on another contour: recompute κ̄ for ``path``
+    (the transfer check: a schedule learned on one object, run on another without retuning)."""
+    g = int(schedule.kappa.shape[0]) if grid is None else grid
+    return schedule.replace(kappa=as_float(_smoothed_kappa(path, g, schedule.smooth_px)).astype(schedule.kappa.dtype))
+
+
+def apply(sc, schedule: Schedule | None = None, *, kind: str = "gains", settle_s: float = 0.5,
+          margin_s: float = 1.0, n_steps: int | None = None, **make_kwargs):
+    """``sc`` with a schedule attached (built by :func:`make_schedule` from ``sc.path`` when
+    ``schedule`` is None; re-attached to ``sc.path`` otherwise), ``n_steps`` re-derived from the
+    scheduled profile's duration + ``settle_s`` + ``margin_s`` (room for the duration to change
+    while the schedule is tuned), validated. An explicit ``n_steps`` keeps that horizon (a
+    truncated run when shorter than the profile, as in :func:`~ibvs_jax.sim.make_scenario`).
+
+    ``None`` as ``schedule`` with ``kind=None`` removes a schedule.
+    """
+    from . import sim as _sim
+
+    if schedule is None and kind is None:
+        return _sim.validate_scenario(sc.replace(schedule=None))
+    if schedule is None:
+        schedule = make_schedule(sc.path, kind=kind, **make_kwargs)
+    elif not isinstance(schedule, Schedule):
+        raise TypeError(f"schedule must be a Schedule (ibvs_jax.schedules.make_schedule); got {type(schedule).__name__}.")
+    else:
+        schedule = attach(schedule, sc.path)
+    if schedule.on_gains and sc.controller not in GAIN_NAMES:
+        raise ValueError(f"a gain schedule needs controller in {', '.join(map(repr, GAIN_NAMES))}; got {sc.controller!r}.")
+    if schedule.on_feed and sc.feed.profile != "scurve":
+        raise ValueError(f"a feed schedule warps the S-curve: needs profile='scurve'; got {sc.feed.profile!r}.")
+    from ._pytree import check_nonnegative
+
+    check_nonnegative("settle_s", settle_s, "s")
+    check_nonnegative("margin_s", margin_s, "s")
+    sc = sc.replace(schedule=schedule)
+    if n_steps is not None:
+        if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
+            raise ValueError(f"n_steps must be an integer >= 1 visual steps; got {n_steps!r}.")
+        sc = sc.replace(n_steps=int(n_steps), truncated=True)
+        full = _sim.profile(sc)
+        reached = float(full.s[-1]) >= float(full.total) * (1 - 1e-6) if schedule.on_feed else (
+            n_steps * sc.Tv >= float(full.duration))
+        return _sim.validate_scenario(sc.replace(truncated=not reached))
+    if schedule.on_feed:
+        # n_steps from the warped duration: integrate on a generous horizon first.
+        base = sc.replace(n_steps=int(math.ceil(3.0 * float(_sim._profile(sc.feed, sc.path).duration) / sc.Tv)) + 1,
+                          truncated=True)
+        dur = float(warped_profile(base).duration)
+        sc = sc.replace(n_steps=int(math.ceil((dur + settle_s + margin_s) / sc.Tv)) + 1, truncated=False)
+    return _sim.validate_scenario(sc)
+
+
+def schedule_names(sc) -> tuple[str, ...]:
+    """The tunable schedule leaves of ``sc`` (dotted paths for ``ij.tune``), () without a schedule."""
+    s = getattr(sc, "schedule", None)
+    if s is None:
+        return ()
+    names = tuple(f"schedule.{g}" for g in GAIN_NAMES.get(sc.controller, ())) if s.on_gains else ()
+    return names + (("schedule.feed",) if s.on_feed else ())
+
+
+# --------------------------------------------------------------------------- basis and schedules
+
+
+def _cubic_bspline(x: jax.Array) -> jax.Array:
+    """Cardinal cubic B-spline, support [−2, 2], peak 2/3 at 0."""
+    a = jnp.abs(x)
+    inner = 2.0 / 3.0 - a * a + 0.5 * a * a * a
+    outer = (2.0 - a) ** 3 / 6.0
+    return jnp.where(a < 1.0, inner, jnp.where(a < 2.0, outer, 0.0))
+
+
+def basis(schedule: Schedule, kappa: jax.Array) -> jax.Array:
+    """``B_j(u(κ))``: (…) curvature, 1/px → (…, n_basis), rows summing to 1."""
+    n = schedule.n_basis
+    u = jnp.clip(jnp.log(schedule.eps + jnp.abs(kappa)), schedule.u_lo, schedule.u_hi)
+    if n == 1:
+        return jnp.ones(u.shape + (1,), u.dtype)
+    h = (schedule.u_hi - schedule.u_lo) / (n - 1)
+    centres = schedule.u_lo + h * jnp.arange(n, dtype=u.dtype)
+    B = _cubic_bspline((u[..., None] - centres) / h)
+    return B / jnp.sum(B, axis=-1, keepdims=True)
+
+
+def _grid_basis(schedule: Schedule) -> jax.Array:
+    return basis(schedule, jax.lax.stop_gradient(schedule.kappa))
+
+
+def _on_grid(schedule: Schedule, log_mult: jax.Array, s: jax.Array, L: jax.Array) -> jax.Array:
+    """``Σ_j w_j B_j(u(κ̄(s)))`` at arc lengths ``s`` (periodic in L), by linear interpolation on the grid."""
+    g = schedule.kappa.shape[0]
+    phi = _grid_basis(schedule) @ log_mult
+    sg = jnp.arange(g, dtype=phi.dtype) * (L / g)
+    return jnp.interp(s, sg, phi, period=L)
+
+
+def gain_multipliers(sc, s: jax.Array) -> dict:
+    """``exp(Σ_j w_j B_j(u(s)))`` for each scheduled gain of ``sc.controller`` at the command
+    arc lengths ``s`` (T,) px: name → (T,). Empty without a gain schedule."""
+    sch = sc.schedule
+    if sch is None or not sch.on_gains:
+        return {}
+    L = jax.lax.stop_gradient(sc.path.length)
+    return {g: jnp.exp(_on_grid(sch, jnp.log(getattr(sch, g)), s, L)) for g in GAIN_NAMES[sc.controller]}
+
+
+def feed_shape(sc):
+    """``r(s)`` of the feed schedule as a function of arc length (module docstring), and ``r₀ = r(0)``."""
+    sch = sc.schedule
+    L = jax.lax.stop_gradient(sc.path.length)
+    g = sch.kappa.shape[0]
+    logrho = _grid_basis(sch) @ jnp.log(sch.feed)
+    logrho = logrho - jnp.max(jax.lax.stop_gradient(logrho))  # exp stays ≤ 1 (scale-free: r is normalised)
+    rho = jnp.exp(logrho)
+    rbar = 1.0 / jnp.mean(1.0 / rho)
+    r_grid = rho / rbar
+    sg = jnp.arange(g, dtype=r_grid.dtype) * (L / g)
+
+    def r(s):
+        return jnp.interp(s, sg, r_grid, period=L)
+
+    return r, r(jnp.zeros((), r_grid.dtype))
+
+
+class WarpedProfile(NamedTuple):
+    """A feed-rate profile sampled on the visual grid ``t_k = k·dt``, k = 0…T (duck-types
+    :class:`~ibvs_jax.feedrate.Profile` for the interpolator and the lap masks; exact at the
+    grid points, linear in between).
+
+    s, v, a: (T+1,) distance px, speed px/s, acceleration px/s².  dt: () s.
+    duration: () s, when the command reaches the end.  total: () px.  nominal: the S-curve warped.
+    """
+
+    s: jax.Array
+    v: jax.Array
+    a: jax.Array
+    dt: jax.Array
+    duration: jax.Array
+    total: jax.Array
+    nominal: Any
+
+    def _at(self, x, t):
+        tg = jnp.arange(x.shape[0], dtype=x.dtype) * self.dt
+        return jnp.interp(jnp.asarray(t, x.dtype), tg, x)
+
+    def distance(self, t):
+        return self._at(self.s, t)
+
+    def velocity(self, t):
+        return self._at(self.v, t)
+
+    def acceleration(self, t):
+        return self._at(self.a, t)
+
+
+def warped_profile(sc) -> WarpedProfile:
+    """The scheduled feed of ``sc`` (``sc.schedule.on_feed``) on its ``n_steps`` + 1 visual grid points."""
+    r, r0 = feed_shape(sc)
+    f = sc.feed
+    total = f.laps * jax.lax.stop_gradient(sc.path.length)
+    nom = _feedrate.scurve(total, f.v, f.a / r0**2, f.j / r0**3)
+    dtype = r0.dtype
+    dt = jnp.asarray(sc.Tv, dtype)
+
+    def rate(tau):
+        return r(nom.distance(tau))
+
+    def body(tau, _):
+        k1 = rate(tau)
+        k2 = rate(tau + 0.5 * dt * k1)
+        k3 = rate(tau + 0.5 * dt * k2)
+        k4 = rate(tau + dt * k3)
+        nxt = tau + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        return nxt, tau
+
+    last, taus = jax.lax.scan(body, jnp.zeros((), dtype), None, length=sc.n_steps)
+    tau = jnp.concatenate([taus, last[None]])
+    s = nom.distance(tau)
+    rs = r(s)
+    dr = jax.vmap(lambda x: jax.jvp(r, (x,), (jnp.ones_like(x),))[1])(s)
+    vn = nom.velocity(tau)
+    v = vn * rs
+    a = nom.acceleration(tau) * rs * rs + vn * vn * rs * dr
+    t = jnp.arange(tau.shape[0], dtype=dtype) * dt
+    duration = jnp.interp(nom.duration, tau, t)
+    return WarpedProfile(s=s, v=v, a=a, dt=dt, duration=duration, total=total, nominal=nom)
+
+
+def limit_ratios(sc) -> tuple[jax.Array, jax.Array]:
+    """Per visual step ``|s̈|/A`` and ``|s⃛|/J`` of the scheduled feed (jerk by central differences),
+    (T+1,) each; the constant S-curve gives ≤ 1."""
+    p = warped_profile(sc)
+    j = jnp.concatenate([p.a[1:2] - p.a[:1], (p.a[2:] - p.a[:-2]) * 0.5, p.a[-1:] - p.a[-2:-1]]) / p.dt
+    return jnp.abs(p.a) / sc.feed.a, jnp.abs(j) / sc.feed.j
+
+
+def penalty(sc) -> jax.Array:
+    """``PENALTY_WEIGHT · Σ_k dt [relu(|s̈|/A − 1 − tol)² + relu(|s⃛|/J − 1 − tol)²]`` (px), 0 without a
+    feed schedule."""
+    sch = getattr(sc, "schedule", None)
+    if sch is None or not sch.on_feed:
+        return jnp.zeros((), sc.fixed_depth.dtype)
+    ra, rj = limit_ratios(sc)
+    ex = jnp.square(jax.nn.relu(ra - 1.0 - ACCEL_TOL)) + jnp.square(jax.nn.relu(rj - 1.0 - ACCEL_TOL))
+    return PENALTY_WEIGHT * sc.Tv * jnp.sum(ex)
+
+
+def lap_time(sc, lap: int = 2) -> jax.Array:
+    """Duration of lap ``lap`` of the command, s (differentiable in the feed rate and the feed schedule).
+
+    Without a feed schedule: the S-curve's time from ``D = (lap−1) L`` to ``lap·L``.
+    """
+    from . import sim as _sim
+
+    prof = _sim.profile(sc)
+    L = jax.lax.stop_gradient(sc.path.length)
+    laps = sc.feed.laps
+    lap = min(lap, laps)  # the metrics' lap: 2, or 1 on a one-lap run
+    if isinstance(prof, WarpedProfile):
+        t = jnp.arange(prof.s.shape[0], dtype=prof.s.dtype) * prof.dt
+        # s is flat after the end: search only the moving part (s strictly below the total).
+        s_key = jnp.where(t <= prof.duration, prof.s, prof.total + t)
+        t_at = lambda x: jnp.interp(x, s_key, t)  # noqa: E731
+    else:
+        tt = jnp.linspace(0.0, prof.duration, 20001, dtype=L.dtype)
+        D = prof.distance(tt)
+        t_at = lambda x: jnp.interp(x, D + tt * 1e-9, tt)  # noqa: E731
+    start = t_at((lap - 1) * L)
+    end = prof.duration if lap >= laps else t_at(lap * L)
+    return end - start

@@ -1,0 +1,408 @@
+"""Study ``schedules`` (issue 15, beyond the paper): curvature-scheduled gains and feed rate,
+trained end to end through the closed loop (:mod:`ibvs_jax.schedules`).
+
+For each lap time of the grid (the constant feed rates ``Settings.sched_feeds``; the
+paper's is 60 px/s) four variants of SMC-tanh with the depth observer, all scored on the
+same held-out seeds:
+
+1. constant feed + hand gains;
+2. constant feed + tuned constant gains (multi-start, loss ``"max+rms"``: lap-2 max +
+   RMS contour error);
+3. a tuned gain schedule (k, K_s, K_b as functions of the curvature; starts from 2);
+4. a tuned gain + feed schedule (the feed rate as a function of the curvature at the same
+   mean speed, i.e. the same lap time; starts from 3).
+
+Then objective (b): from 4 at 60 px/s, the minimum lap time subject to the lap-2 max
+contour error of 2 at 60 px/s (``tune(max_contour_error=...)``); and the transfer check:
+the schedules learned at 60 px/s on the built-in object, run without retuning on two
+generated contours with sharper and rounder corners.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+
+from .. import _io
+from .. import contour as _contour
+from .. import schedules as _sch
+from .. import sim as _sim
+from .. import tuning as _tune
+from .base import EVAL_SEED, TUNE_SEED, Context, StudyResult, gains_jsonable
+from .corners import path_info
+from .figures import colors, pyplot, save, style
+from .stats import ci95, paired
+from .tables import fmt, img, table
+
+NAME = "schedules"
+
+VARIANTS = ("hand", "tuned constant", "gain schedule", "gain + feed schedule")
+#: Generated contours of the transfer check: rounded plates ("belt around pulleys", m,
+#: relative to the built-in object's centre) with sharper and rounder corners than the built-in one.
+TRANSFER_SHAPES = {
+    "sharp corners (r = 4 mm)": ((0.085, -0.045, 0.004), (0.085, 0.05, 0.004), (-0.095, 0.05, 0.004),
+                                 (-0.095, -0.045, 0.004)),
+    "round corners (r = 25 mm)": ((0.075, -0.04, 0.025), (0.01, 0.065, 0.025), (-0.085, -0.04, 0.025)),
+}
+
+
+def transfer_image(name: str, camera) -> np.ndarray:
+    """The camera image of a :data:`TRANSFER_SHAPES` plate (rendered like the built-in object)."""
+    pts, _ = _contour.arc_outline(TRANSFER_SHAPES[name], 4096)
+    pts = pts + np.asarray(_contour.DEFAULT_OBJECT_CENTRE)
+    return _contour.render_polygon(_contour._project_np(camera, pts), int(camera.width), int(camera.height))
+
+
+def _fit(ctx: Context, sc, *, starts: int = 1, steps: int | None = None, **kw):
+    s = ctx.s
+    return _tune.tune(sc, steps=steps or s.sched_steps, n_seeds=s.sched_seeds, starts=starts, loss="max+rms",
+                      lr=s.sched_lr, val_seeds=s.tune_val, test_seeds=s.tune_val, val_every=5, seed=TUNE_SEED,
+                      progress=False, **kw)
+
+
+def _carry_gain_schedule(src, dst):
+    """``dst`` (a schedule of another kind) with the gain weights of ``src``."""
+    return dst.replace(**{g: getattr(src, g) for g in ("k", "Ks", "Kb", "Kp", "Ki")})
+
+
+def _point(variant: str, V: float, sc, b) -> dict:
+    st_max, st_rms = ci95(b.m["contour_max"]), ci95(b.m["contour_rms"])
+    return {"variant": variant, "feed_rate": V, "lap_time_s": float(_sch.lap_time(sc)),
+            "contour_max_px": st_max["mean"], "contour_rms_px": st_rms["mean"],
+            "ci95": {"contour_max_px": st_max["ci95"], "contour_rms_px": st_rms["ci95"]},
+            "tracking_rms_px": ci95(b.m["tracking_rms"])["mean"], "n_seeds": b.n,
+            "n_nonfinite": st_max["n_nonfinite"]}
+
+
+def _limits(sc) -> dict:
+    if sc.schedule is None or not sc.schedule.on_feed:
+        return {}
+    ra, rj = (float(x.max()) for x in _sch.limit_ratios(sc))
+    return {"max_accel_ratio": ra, "max_jerk_ratio": rj, "penalty": float(_sch.penalty(sc)), "tolerance": _sch.ACCEL_TOL}
+
+
+def _schedule_json(sc) -> dict:
+    s = sc.schedule
+    if s is None:
+        return {}
+    out = {"n_basis": s.n_basis, "kappa_range_per_px": [float(np.exp(s.u_lo) - s.eps), float(np.exp(s.u_hi) - s.eps)],
+           "eps_per_px": float(s.eps), "smooth_px": s.smooth_px}
+    names = _sch.GAIN_NAMES[sc.controller] if s.on_gains else ()
+    out["weights"] = {g: np.log(np.asarray(getattr(s, g), np.float64)).round(4).tolist() for g in names}
+    if s.on_feed:
+        out["weights"]["feed"] = np.log(np.asarray(s.feed, np.float64)).round(4).tolist()
+    return out
+
+
+def run(ctx: Context) -> StudyResult:
+    s = ctx.s
+    figs: dict = {}
+    n_eval = s.sched_eval
+    base = _sim.default_scenario()
+    res: dict = {"setup": (
+        f"SMC-tanh with the depth observer, σ = 0.5 px, float32. Lap times from the constant feed rates "
+        f"{', '.join(f'{v:g}' for v in s.sched_feeds)} px/s (the paper's: 60). Tuning: loss = lap-2 max + RMS contour "
+        f"error, {s.sched_steps} Adam steps of {s.sched_seeds} fresh seeds (lr {s.sched_lr}), best of "
+        f"{s.tune_val} validation seeds; constant gains from {s.sched_starts} starts. Schedules: {_sch.GRID}-point "
+        f"arc grid, |κ| smoothed over {_sch.SMOOTH_PX:g} px, 6 cubic B-splines in log(ε + κ), ε = {_sch.EPS:g}/px, "
+        f"κ ∈ [0, {_sch.KAPPA_RANGE[1]:g}]/px. Scores: mean over {n_eval} held-out seeds (95 % CI)."),
+        "pareto": []}
+    runs: dict = {}
+    for V in s.sched_feeds:
+        ctx.status(f"schedules: {V:g} px/s")
+        sc1 = base if V == _sim.DEFAULTS["feed_rate"] else _sim.default_scenario(feed_rate=V)
+        variants = {VARIANTS[0]: sc1}
+        wall = {}
+        if s.sched_full:
+            r2 = _fit(ctx, sc1, starts=s.sched_starts)
+            r3 = _fit(ctx, _sch.apply(r2.scenario, kind="gains"))
+            sc3 = r3.scenario
+            both0 = _sch.apply(sc3, _carry_gain_schedule(sc3.schedule, _sch.make_schedule(sc3.path, kind="both")))
+            # Fair budget: the constant gains get as many steps in all as the schedules (which start from them).
+            r2b = _fit(ctx, r2.scenario, steps=2 * s.sched_steps)
+            variants.update({VARIANTS[1]: r2b.scenario, VARIANTS[2]: sc3})
+            wall.update(constant=r2.wall_s + r2b.wall_s, gain_schedule=r3.wall_s)
+        else:  # quick: the gain + feed schedule straight from the hand gains (CI covers the code path)
+            both0 = _sch.apply(sc1, kind="both")
+        r4 = _fit(ctx, both0)
+        variants[VARIANTS[3]] = r4.scenario
+        wall["gain_feed_schedule"] = r4.wall_s
+        row = {}
+        for name, sc in variants.items():
+            b = ctx.evaluate(sc, f"{name} {V:g} px/s", n=n_eval, seed=EVAL_SEED)
+            pt = _point(name, V, sc, b)
+            pt.update(_limits(sc))
+            res["pareto"].append(pt)
+            row[name] = (sc, b)
+        runs[V] = row
+        res.setdefault("tuned", {})[f"{V:g}"] = {
+            **({"constant_gains": gains_jsonable(_tune.gains_of(variants[VARIANTS[1]], _tune.default_gains(sc1))),
+                "gain_schedule": _schedule_json(variants[VARIANTS[2]])} if s.sched_full else {}),
+            "gain_feed_schedule": _schedule_json(r4.scenario),
+            "gain_feed_schedule_constant_part": gains_jsonable({k: v for k, v in r4.gains_after.items()
+                                                                if not k.startswith("schedule.")}),
+            "wall_s": wall}
+    V0 = _sim.DEFAULTS["feed_rate"] if _sim.DEFAULTS["feed_rate"] in runs else s.sched_feeds[0]
+    if not s.sched_full:
+        res["note"] = (f"level {s.level!r}: hand gains and a gain + feed schedule tuned for {s.sched_steps} step(s) "
+                       f"only (the comparison with tuned constant gains, the minimum lap time and the transfer check "
+                       f"run at the full level)")
+        ctx.status("schedules: figures")
+        figs.update(_figures(ctx, res, runs, V0))
+        ctx.out.mkdir(parents=True, exist_ok=True)
+        _io.write_json(str(ctx.out / "schedules.json"), {**res, "figures": figs})
+        return StudyResult(res, figs)
+    row0 = runs[V0]
+    (sc2_0, b2_0), (sc4_0, b4_0) = row0["tuned constant"], row0["gain + feed schedule"]
+    eps = float(np.mean(b2_0.m["contour_max"]))
+    res["at_paper_feed"] = {
+        "feed_rate": V0,
+        "schedule_minus_constant": {k: paired(b4_0.m[k], b2_0.m[k]) for k in ("contour_max", "contour_rms",
+                                                                                "tracking_rms")},
+        "gain_schedule_minus_constant": {k: paired(row0["gain schedule"][1].m[k], b2_0.m[k])
+                                         for k in ("contour_max", "contour_rms")},
+    }
+    # Objective (b): minimum lap time with the lap-2 max contour error <= that of tuned constant gains at V0.
+    if s.sched_min_time_steps:
+        ctx.status("schedules: minimum lap time")
+        sc_b0 = _sch.apply(sc4_0, sc4_0.schedule, kind="both")
+        rb = _tune.tune(sc_b0, steps=s.sched_min_time_steps, n_seeds=s.sched_seeds, max_contour_error=eps,
+                        lr=s.sched_lr, val_seeds=s.tune_val, test_seeds=s.tune_val, val_every=5, seed=TUNE_SEED,
+                        progress=False)
+        bb = ctx.evaluate(rb.scenario, "minimum lap time", n=n_eval, seed=EVAL_SEED)
+        pt = _point("min lap time @ ε", float(rb.scenario.feed.v), rb.scenario, bb)
+        pt.update(_limits(rb.scenario))
+        res["min_lap_time"] = {**pt, "epsilon_px": eps, "speedup_vs_constant": float(_sch.lap_time(sc2_0)) /
+                               pt["lap_time_s"], "feed_rate_px_s": float(rb.scenario.feed.v),
+                               "schedule": _schedule_json(rb.scenario), "wall_s": rb.wall_s}
+    res["equal_error_speedup"] = _equal_error(res["pareto"], eps, float(_sch.lap_time(sc2_0)))
+    # Transfer: the schedules of V0 on other contours, not retuned.
+    if s.sched_transfer:
+        tr = []
+        for shape in TRANSFER_SHAPES:
+            ctx.status(f"schedules: transfer, {shape}")
+            img_ = transfer_image(shape, base.camera)
+            hand = _sim.make_scenario(image=img_)
+            path = hand.path
+            const = hand.replace(smc=sc2_0.smc, observer=sc2_0.observer)
+            sched = _sch.apply(hand.replace(smc=sc4_0.smc, observer=sc4_0.observer), sc4_0.schedule)
+            entry = {"shape": shape, "lap_length_px": float(path.length),
+                     "max_curvature_per_px": float(np.max(path_info(path).kappa))}
+            bs = {}
+            for name, sc in (("hand", hand), ("tuned constant", const), ("gain + feed schedule", sched)):
+                b = ctx.evaluate(sc, f"transfer {shape} {name}", n=n_eval, seed=EVAL_SEED, series=False)
+                bs[name] = b
+                entry[name] = {**_point(name, V0, sc, b), **_limits(sc)}
+            entry["schedule_minus_constant"] = {k: paired(bs["gain + feed schedule"].m[k], bs["tuned constant"].m[k])
+                                                for k in ("contour_max", "contour_rms")}
+            tr.append(entry)
+        res["transfer"] = tr
+    ctx.status("schedules: figures")
+    figs.update(_figures(ctx, res, runs, V0))
+    ctx.out.mkdir(parents=True, exist_ok=True)
+    _io.write_json(str(ctx.out / "schedules.json"), {**res, "figures": figs})
+    return StudyResult(res, figs)
+
+
+def _equal_error(pareto: list, eps: float, t_const: float) -> dict:
+    """Lap time of the gain + feed schedule at the error ``eps`` (linear interpolation along its
+    front, lap time against max error), and the speed-up over ``t_const``."""
+    pts = sorted((p["lap_time_s"], p["contour_max_px"]) for p in pareto if p["variant"] == VARIANTS[3]
+                 and p["contour_max_px"] is not None)
+    out = {"epsilon_px": eps, "constant_lap_time_s": t_const}
+    if len(pts) < 2:
+        return {**out, "lap_time_s": None, "speedup": None, "note": "one lap time only"}
+    T = np.array([p[0] for p in pts])
+    E = np.array([p[1] for p in pts])
+    if E.min() > eps:
+        return {**out, "lap_time_s": None, "speedup": None, "note": "the schedule is above ε at every lap time"}
+    ok = np.flatnonzero(E <= eps)
+    i = ok.min()  # the fastest grid point at or below ε
+    if i == 0:
+        return {**out, "lap_time_s": float(T[0]), "speedup": t_const / float(T[0]),
+                "note": "at or below ε at the fastest lap time of the grid (a lower bound on the speed-up)"}
+    t = float(np.interp(eps, [E[i], E[i - 1]], [T[i], T[i - 1]]))
+    return {**out, "lap_time_s": t, "speedup": t_const / t, "note": "interpolated between grid points"}
+
+
+# --------------------------------------------------------------------------- figures
+
+
+def _figures(ctx: Context, res: dict, runs: dict, V0: float) -> dict:
+    plt = pyplot()
+    C = colors()
+    cols = {VARIANTS[0]: C.get("pi", "#d95f02"), VARIANTS[1]: "#7570b3", VARIANTS[2]: "#1b9e77",
+            VARIANTS[3]: "#e7298a"}
+    figs = {}
+    with style():
+        fig, ax = plt.subplots(figsize=(6.4, 4.2))
+        for v in VARIANTS:
+            pts = sorted((p for p in res["pareto"] if p["variant"] == v), key=lambda p: p["lap_time_s"])
+            if not pts:
+                continue
+            ax.errorbar([p["lap_time_s"] for p in pts], [p["contour_max_px"] for p in pts],
+                        yerr=[p["ci95"]["contour_max_px"] for p in pts], color=cols[v], marker="o", ms=4, lw=1.3,
+                        capsize=2.5, label=v)
+        mt = res.get("min_lap_time")
+        if mt:
+            ax.errorbar([mt["lap_time_s"]], [mt["contour_max_px"]], yerr=[mt["ci95"]["contour_max_px"]], color="k",
+                        marker="*", ms=10, ls="none", capsize=2.5,
+                        label=f"minimum lap time at ε = {mt['epsilon_px']:.3f} px ({mt['speedup_vs_constant']:.2f}×)")
+            ax.axhline(mt["epsilon_px"], color="k", lw=0.6, ls=":")
+        ax.set_xlabel("lap-2 time of the command (s)")
+        ax.set_ylabel("lap-2 max contour error (px)")
+        ax.set_title(f"Lap time vs precision (mean of {res['pareto'][0]['n_seeds']} held-out seeds, 95 % CI)")
+        ax.legend(loc="best")
+        fig.tight_layout()
+        figs["pareto"] = ctx.figure(save(fig, ctx.fig_path("schedules_pareto.png")),
+                                    "Pareto front: lap time against the lap-2 max contour error.")
+    sc4, b4 = runs[V0][VARIANTS[3]]
+    sch = sc4.schedule
+    learned = [(lab, runs[V0][v][0].schedule, cols[v]) for v, lab in ((VARIANTS[2], "gain schedule"),
+                                                                       (VARIANTS[3], "gain + feed")) if v in runs[V0]]
+    with style():
+        fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.6))
+        k = np.geomspace(1e-4, 0.2, 300)
+        B = np.asarray(_sch.basis(sch, jnp.asarray(k, sch.kappa.dtype)), np.float64)
+        for g, ls in zip(_sch.GAIN_NAMES[sc4.controller], ("-", "--", ":")):
+            for lab, s_, c in learned:
+                w = np.log(np.asarray(getattr(s_, g), np.float64))
+                ax1.semilogx(k, np.exp(B @ w), color=c, ls=ls, lw=1.3, label=f"{g} ({lab})")
+        ax1.axhline(1.0, color="k", lw=0.6)
+        ax1.set_xlabel("smoothed |curvature| κ̄ (1/px)")
+        ax1.set_ylabel("gain / tuned constant gain")
+        ax1.set_title("Learned gain schedules g(κ)/g₀")
+        ax1.legend(ncol=2, fontsize=7)
+        r, _ = _sch.feed_shape(sc4)
+        L = float(sc4.path.length)
+        sg = np.arange(sch.kappa.shape[0]) * (L / sch.kappa.shape[0])
+        rv = np.asarray(r(jnp.asarray(sg, sch.kappa.dtype)), np.float64)
+        kap = np.asarray(sch.kappa, np.float64)
+        ax2.plot(sg, float(sc4.feed.v) * rv, color=cols[VARIANTS[3]], lw=1.3, label="learned feed rate V(s)")
+        ax2.axhline(float(sc4.feed.v), color=cols[VARIANTS[1]], lw=1.0, ls="--", label="constant feed (same lap time)")
+        ax2.set_xlabel("arc length along the contour (px)")
+        ax2.set_ylabel("feed rate (px/s)")
+        ax2b = ax2.twinx()
+        ax2b.plot(sg, kap, color="0.45", lw=0.8, ls=":")
+        ax2b.set_ylabel("smoothed |κ| (1/px, dotted)", color="0.4")
+        ax2b.grid(False)
+        ax2b.spines["right"].set_visible(True)
+        ax2.set_title(f"Learned feed rate along the contour ({V0:g} px/s lap time)")
+        ax2.legend(loc="lower left", fontsize=7)
+        fig.tight_layout()
+        figs["learned"] = ctx.figure(save(fig, ctx.fig_path("schedules_learned.png")),
+                                     "The learned schedules against curvature and along the contour.")
+    info = path_info(sc4.path)
+    N = sc4.path.n_segments
+    with style():
+        fig, ax = plt.subplots(figsize=(11, 3.8))
+        for v in [v for v in VARIANTS if v in runs[V0]]:
+            sc, b = runs[V0][v]
+            lap = np.flatnonzero((b.xi >= N) & (b.xi < 2 * N))
+            arc = info.arc[info.index(b.xi[lap])]
+            o = np.argsort(arc, kind="stable")
+            ax.plot(arc[o], b.cont[:, lap].mean(axis=0)[o], color=cols[v], lw=1.1, label=f"{v} (mean of {b.n} seeds)")
+        ax.set_xlabel("arc length along the contour (px), lap 2")
+        ax.set_ylabel("contour error (px)")
+        axk = ax.twinx()
+        axk.plot(info.arc, info.kappa, color="0.45", lw=0.8, ls=":")
+        axk.set_ylabel("|curvature| (1/px, dotted)", color="0.4")
+        axk.grid(False)
+        axk.spines["right"].set_visible(True)
+        ax.set_xlim(0, info.length)
+        ax.set_title(f"Lap-2 contour error along the path at the {V0:g} px/s lap time")
+        ax.legend(loc="upper left", ncol=3)
+        fig.tight_layout()
+        figs["along"] = ctx.figure(save(fig, ctx.fig_path("schedules_along_path.png")),
+                                   "Contour error along the path beside the curvature.")
+    if res.get("transfer"):
+        with style():
+            tr = res["transfer"]
+            fig, ax = plt.subplots(figsize=(7.2, 3.6))
+            names = ["built-in object"] + [t["shape"] for t in tr]
+            groups = [VARIANTS[0], VARIANTS[1], VARIANTS[3]]
+            base_pts = {p["variant"]: p for p in res["pareto"] if p["feed_rate"] == V0}
+            for j, v in enumerate(groups):
+                ys = [base_pts[v]["contour_max_px"]] + [t[v]["contour_max_px"] for t in tr]
+                es = [base_pts[v]["ci95"]["contour_max_px"]] + [t[v]["ci95"]["contour_max_px"] for t in tr]
+                ax.bar(np.arange(len(names)) + (j - 1) * 0.27, ys, 0.27, yerr=es, color=cols[v], capsize=2, label=v)
+            ax.set_xticks(range(len(names)), names)
+            ax.set_ylabel("lap-2 max contour error (px)")
+            ax.set_title(f"Transfer: schedules learned on the built-in object, not retuned ({V0:g} px/s)")
+            ax.legend()
+            fig.tight_layout()
+            figs["transfer"] = ctx.figure(save(fig, ctx.fig_path("schedules_transfer.png")),
+                                          "Transfer of the learned schedules to other contours.")
+    return figs
+
+
+# --------------------------------------------------------------------------- report
+
+
+def claims(r: dict) -> list:
+    """The issue's goals as verdict rows (``detail`` carries the numbers)."""
+    rows = []
+    if not r or "pareto" not in r:
+        return rows
+    at = r.get("at_paper_feed", {}).get("schedule_minus_constant", {}).get("contour_max", {})
+    V0 = r.get("at_paper_feed", {}).get("feed_rate")
+    if at.get("rel_pct") is not None:
+        rows.append({"id": "schedule_precision", "claim": "a gain + feed schedule trained through the loop has ≥ 30 % "
+                     "lower lap-2 max contour error than tuned constant gains at the same lap time",
+                     "condition": f"{V0:g} px/s lap time, held-out seeds", "numbers": {},
+                     "verdict": "holds" if at["rel_pct"] <= -30.0 else "does not hold",
+                     "detail": f"schedule − constant: {at['rel_pct']:+.1f} % ± {at['rel_ci95_pct']:.1f} %"})
+    mt, eq = r.get("min_lap_time"), r.get("equal_error_speedup", {})
+    if mt and mt["contour_max_px"] is not None and mt["contour_max_px"] <= mt["epsilon_px"]:
+        sp, how = mt["speedup_vs_constant"], "minimum-lap-time tuning"
+    else:
+        sp, how = eq.get("speedup"), "interpolated along the front"
+    if sp is not None:
+        rows.append({"id": "schedule_speed", "claim": "at equal lap-2 max contour error the schedule finishes the lap "
+                     "≥ 1.5× faster", "condition": f"ε = max error of tuned constant gains at {V0:g} px/s",
+                     "numbers": {}, "verdict": "holds" if sp >= 1.5 else "does not hold",
+                     "detail": f"{sp:.2f}× ({how})"})
+    for t in r.get("transfer", []):
+        d = t["schedule_minus_constant"]["contour_max"]
+        if d.get("diff") is not None:
+            rows.append({"id": "schedule_transfer", "claim": f"the schedule transfers to {t['shape']} without "
+                         "retuning: no worse than tuned constant gains", "condition": "lap-2 max contour error",
+                         "numbers": {}, "verdict": "holds" if d["diff"] - d["ci95"] <= 0.0 else "does not hold",
+                         "detail": f"schedule − constant: {d['rel_pct']:+.1f} % ± {d['rel_ci95_pct']:.1f} %"})
+    return rows
+
+
+def section(r: dict, figs: dict) -> list:
+    L = ["## Beyond the paper: curvature-scheduled gains and feed rate, trained end to end\n", f"{r['setup']}\n"]
+    L.append(img(figs, "pareto") + "\n" + img(figs, "learned") + "\n" + img(figs, "along") + "\n")
+    rows = []
+    for p in r["pareto"]:
+        rows.append([f"{p['feed_rate']:g}", p["variant"], f"{p['lap_time_s']:.2f}",
+                     fmt({"mean": p["contour_max_px"], "ci95": p["ci95"]["contour_max_px"]}),
+                     fmt({"mean": p["contour_rms_px"], "ci95": p["ci95"]["contour_rms_px"]}),
+                     f"{p['tracking_rms_px']:.3f}",
+                     f"{p['max_accel_ratio']:.2f} / {p['max_jerk_ratio']:.2f}" if "max_accel_ratio" in p else "—"])
+    L.append(table(rows, ["feed (px/s)", "variant", "lap 2 (s)", "contour max (px)", "contour RMS (px)",
+                          "tracking RMS (px)", "max |s̈|/A, |s⃛|/J"]))
+    mt = r.get("min_lap_time")
+    if mt:
+        L.append(f"Minimum lap time at ε = {mt['epsilon_px']:.3f} px (the tuned constant gains' max at "
+                 f"{r['at_paper_feed']['feed_rate']:g} px/s): {mt['lap_time_s']:.2f} s (feed {mt['feed_rate_px_s']:.1f} "
+                 f"px/s), {mt['speedup_vs_constant']:.2f}× faster, max contour error "
+                 f"{fmt({'mean': mt['contour_max_px'], 'ci95': mt['ci95']['contour_max_px']})} px.\n")
+    eq = r.get("equal_error_speedup", {})
+    if eq.get("speedup") is not None:
+        L.append(f"Along the front: the gain + feed schedule reaches ε at a {eq['lap_time_s']:.2f} s lap, "
+                 f"{eq['speedup']:.2f}× faster ({eq['note']}).\n")
+    if r.get("transfer"):
+        L.append(img(figs, "transfer") + "\n")
+        rows = [[t["shape"], f"{t['max_curvature_per_px']:.3f}"] + [fmt({"mean": t[v]["contour_max_px"],
+                                                                         "ci95": t[v]["ci95"]["contour_max_px"]})
+                                                                    for v in ("hand", "tuned constant",
+                                                                              "gain + feed schedule")]
+                for t in r["transfer"]]
+        L.append(table(rows, ["contour", "max |κ| (1/px)", "hand", "tuned constant", "gain + feed schedule"]))
+    L.append("\n")
+    return L

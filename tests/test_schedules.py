@@ -1,0 +1,217 @@
+"""Curvature-scheduled gains and feed rate (ibvs_jax.schedules, issue 15).
+
+References: scipy's B-spline basis element (the basis), the constant S-curve (zero
+weights), central finite differences in float64 (gradients w.r.t. the schedule
+weights, the warped profile's speed and acceleration), a direct numpy evaluation of
+the gain schedule's formula, the S-curve's point symmetry (lap time).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.interpolate import BSpline
+
+import ibvs_jax as ij
+from ibvs_jax import schedules as S
+from ibvs_jax import sim, tuning
+
+
+@pytest.fixture(scope="module")
+def sc():
+    return ij.default_scenario(quantize_encoders=False)
+
+
+def test_basis_is_scipy_cubic_bspline_normalised(sc):
+    sch = S.make_schedule(sc.path, n_basis=6)
+    kap = np.geomspace(1e-5, 0.5, 400)
+    B = np.asarray(S.basis(sch, jnp.asarray(kap)))
+    np.testing.assert_allclose(B.sum(-1), 1.0, atol=1e-12)
+    # Reference: scipy's cardinal cubic B-spline on knots −2…2, centres spaced h in u = log(ε + κ), clipped.
+    u = np.clip(np.log(sch.eps + kap), float(sch.u_lo), float(sch.u_hi))
+    h = (float(sch.u_hi) - float(sch.u_lo)) / 5
+    el = BSpline.basis_element(np.arange(-2.0, 3.0), extrapolate=False)
+    raw = np.nan_to_num(np.stack([el((u - (float(sch.u_lo) + j * h)) / h) for j in range(6)], -1))
+    np.testing.assert_allclose(B, raw / raw.sum(-1, keepdims=True), rtol=1e-10, atol=1e-12)
+    one = S.make_schedule(sc.path, n_basis=1)
+    np.testing.assert_array_equal(np.asarray(S.basis(one, jnp.asarray(kap))), 1.0)
+
+
+def test_gain_multipliers_follow_the_formula(sc):
+    w = np.array([0.4, -0.2, 0.1, 0.3, -0.5, 0.2])
+    s2 = S.apply(sc, kind="gains", weights={"Ks": w}, n_steps=50)
+    L = float(sc.path.length)
+    s = np.linspace(0.0, 2.5 * L, 37)
+    got = np.asarray(S.gain_multipliers(s2, jnp.asarray(s))["Ks"])
+    # numpy: κ̄ on the arc grid, periodic linear interpolation, basis, exp.
+    kap_grid = np.asarray(s2.schedule.kappa)
+    g = kap_grid.shape[0]
+    phi_grid = np.asarray(S.basis(s2.schedule, jnp.asarray(kap_grid))) @ w
+    want = np.exp(np.interp(s % L, np.arange(g) * (L / g), phi_grid, period=L))
+    np.testing.assert_allclose(got, want, rtol=1e-10)
+    # the smoothed curvature is |κ| of the spline convolved with a unit-mass Gaussian: same mean
+    xi = sc.path.parameter_at(jnp.asarray(np.arange(g) * (L / g)))
+    raw = np.abs(np.asarray(sc.path.curvature(xi)))
+    np.testing.assert_allclose(kap_grid.mean(), raw.mean(), rtol=1e-9)
+    assert kap_grid.max() < raw.max()
+
+
+def test_zero_weights_are_todays_loop_exactly(sc):
+    key = jax.random.key(4)
+    short = sc.replace(n_steps=80, truncated=True)
+    r0 = sim.simulate(short, key)
+    r1 = sim.simulate(S.apply(short, kind="gains", n_steps=80), key)
+    for f in ("f", "q", "v_c", "tau"):
+        np.testing.assert_array_equal(np.asarray(getattr(r1, f)), np.asarray(getattr(r0, f)), err_msg=f)
+    # zero feed weights: the warped profile is the S-curve (r ≡ 1, τ = t).
+    s3 = S.apply(sc, kind="feed")
+    p = jax.jit(S.warped_profile)(s3)
+    nom = sim._profile(sc.feed, sc.path)
+    t = np.arange(p.s.shape[0]) * sc.Tv
+    np.testing.assert_allclose(np.asarray(p.s), np.asarray(nom.distance(t)), rtol=1e-11, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(p.v), np.asarray(nom.velocity(t)), rtol=1e-10, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(p.a), np.asarray(nom.acceleration(t)), rtol=1e-9, atol=1e-8)
+    assert abs(float(p.duration) - float(nom.duration)) < 1e-9
+    assert float(S.penalty(s3)) == 0.0
+    # lap 2 of the symmetric 2-lap S-curve is its second half
+    np.testing.assert_allclose(float(S.lap_time(sc)), 0.5 * float(nom.duration), rtol=1e-6)
+    np.testing.assert_allclose(float(S.lap_time(s3)), float(S.lap_time(sc)), rtol=1e-6)
+
+
+def test_feed_schedule_keeps_the_lap_time_and_integrates_consistently(sc):
+    w = np.array([0.3, 0.1, -0.2, -0.6, -0.9, -1.0])  # slower where the curvature is large
+    s2 = S.apply(sc, kind="feed", weights={"feed": w})
+    r, r0 = S.feed_shape(s2)
+    L = float(sc.path.length)
+    grid = np.arange(4096) * (L / 4096)
+    rv = np.asarray(r(jnp.asarray(grid)))
+    np.testing.assert_allclose(np.mean(1.0 / rv), 1.0, rtol=2e-4)  # a cruise lap takes L / V
+    assert rv.max() / rv.min() > 2.0
+    p = S.warped_profile(s2)
+    s, v, a = (np.asarray(x) for x in (p.s, p.v, p.a))
+    dt = sc.Tv
+    moving = slice(5, int(float(p.duration) / dt) - 5)
+    np.testing.assert_allclose(((s[2:] - s[:-2]) / (2 * dt))[moving], v[1:-1][moving], rtol=1e-2, atol=0.1)
+    fd_a, a_mid = ((v[2:] - v[:-2]) / (2 * dt))[moving], a[1:-1][moving]
+    close = np.abs(fd_a - a_mid) <= 6.0 + 0.05 * np.abs(a_mid)
+    assert close.mean() > 0.995, np.flatnonzero(~close)  # (the S-curve's phase switches are kinks)
+    # the lap time changes only through the ramps (the cruise part is L / V exactly)
+    assert abs(float(S.lap_time(s2)) - float(S.lap_time(sc))) < 0.3
+    # slower at the sharpest corner than on the straightest stretch
+    kap = np.asarray(s2.schedule.kappa)
+    assert rv[np.argmax(kap) * 2] < rv[np.argmin(kap) * 2]
+    ra, rj = S.limit_ratios(s2)
+    assert float(ra.max()) > 1.0  # such a schedule breaks the acceleration limit: the penalty counts it
+    assert float(S.penalty(s2)) > 0.0
+
+
+def test_gradients_wrt_schedule_weights_match_central_differences(sc):
+    """float64, encoder quantisation off, a short run: d(loss)/d(log-multiplier) = d/dw."""
+    base = ij.default_scenario(quantize_encoders=False, feed_rate=150.0)
+    w = {"k": np.linspace(-0.3, 0.3, 6), "Ks": np.linspace(0.2, -0.2, 6), "feed": np.linspace(-0.4, 0.4, 6)}
+    s2 = S.apply(base, kind="both", weights=w, n_steps=60)
+    key = jax.random.key(3)
+    names = ("schedule.k", "schedule.Ks", "schedule.feed")
+
+    def f(theta):
+        x = s2
+        for n in names:
+            x = tuning.set_path(x, n, jnp.exp(theta[n]))
+        roll = sim._simulate(x, key)
+        err = roll.f - roll.f_star
+        return jnp.mean(jnp.sum(err * err, -1)) + S.penalty(x)
+
+    th = {n: jnp.log(tuning.get_path(s2, n)) for n in names}
+    g = jax.jit(jax.grad(f))(th)
+    fj = jax.jit(f)
+    h = 1e-5
+    for n in names:
+        for j in (1, 4):
+            e = jnp.zeros(6).at[j].set(h)
+            fd = (fj({**th, n: th[n] + e}) - fj({**th, n: th[n] - e})) / (2 * h)
+            np.testing.assert_allclose(float(g[n][j]), float(fd), rtol=1e-5, atol=1e-9, err_msg=f"{n}[{j}]")
+        assert float(jnp.max(jnp.abs(g[n]))) > 0, n
+
+
+def test_lap_time_gradient_matches_central_differences(sc):
+    s2 = S.apply(sc, kind="feed", weights={"feed": np.linspace(-0.5, 0.5, 6)})
+
+    def lap(logv, c):
+        x = s2.replace(feed=s2.feed.replace(v=jnp.exp(logv)), schedule=s2.schedule.replace(feed=jnp.exp(c)))
+        return S.lap_time(x)
+
+    lv, c = jnp.log(s2.feed.v), jnp.log(s2.schedule.feed)
+    gv, gc = jax.jit(jax.grad(lap, argnums=(0, 1)))(lv, c)
+    lap = jax.jit(lap)
+    # The lap time interpolates the 50 Hz samples: piecewise smooth, so the differences wobble at
+    # the 1e-4 level with the step (measured: h = 1e-3 … 1e-6 gives −17.23 … −17.14 for −17.141).
+    h = 1e-5
+    np.testing.assert_allclose(float(gv), float((lap(lv + h, c) - lap(lv - h, c)) / (2 * h)), rtol=1e-3)
+    np.testing.assert_allclose(float(gv), -float(S.lap_time(s2)), rtol=0.02)  # T ∝ 1/V (ramps aside)
+    e = jnp.zeros(6).at[3].set(h)
+    np.testing.assert_allclose(float(gc[3]), float((lap(lv, c + e) - lap(lv, c - e)) / (2 * h)), rtol=1e-2,
+                               atol=1e-4)
+
+
+def test_tune_names_and_starts_of_schedule_weights():
+    # (tuning a schedule by name runs in the schedules study's quick level, tests/test_reproduce.py)
+    s2 = S.apply(ij.default_scenario(feed_rate=150.0), kind="both", n_steps=120)
+    assert tuning.default_gains(s2)[-4:] == ("schedule.k", "schedule.Ks", "schedule.Kb", "schedule.feed")
+    assert S.schedule_names(ij.default_scenario(controller="pi").replace(schedule=s2.schedule)) == (
+        "schedule.Kp", "schedule.Ki", "schedule.feed")
+    # multi-start draws the gains only: the schedule weights start at their value in every start
+    th = tuning._draw_starts({"smc.k": jnp.zeros(()), "schedule.k": jnp.zeros(6)}, 4, (1e-3, 3.0), 0,
+                             fixed=("schedule.k",))
+    assert np.all(np.asarray(th["schedule.k"]) == 0) and np.ptp(np.asarray(th["smc.k"])) > 0
+
+
+@pytest.mark.parametrize("kwargs, what", [
+    (dict(n_basis=0), "n_basis must be an integer in [1, 32]; got 0"),
+    (dict(weights={"k": [np.nan] * 6}), "schedule weights['k'] must be finite"),
+    (dict(weights={"k": [0.0] * 5}), "must have shape (6,)"),
+    (dict(weights={"gain": [0.0] * 6}), "unknown name 'gain'"),
+    (dict(eps=0.0), "schedule eps must be > 0 1/px; got 0.0"),
+    (dict(kappa_range=(0.1, 0.05)), "kappa_range must be (lo, hi) with 0 <= lo < hi"),
+    (dict(smooth_px=-1.0), "smooth_px must be >= 0 px"),
+    (dict(kind="speed"), "kind must be one of 'gains', 'feed', 'both'; got 'speed'"),
+])
+def test_bad_schedule_input_names_the_field(sc, kwargs, what):
+    with pytest.raises(ValueError) as e:
+        S.make_schedule(sc.path, **kwargs)
+    assert what in str(e.value)
+
+
+def test_bad_use_is_refused_before_tracing(sc):
+    with pytest.raises(ValueError, match="needs controller in"):
+        S.apply(ij.default_scenario(controller="p"), kind="gains")
+    with pytest.raises(ValueError, match="needs profile='scurve'"):
+        S.apply(ij.default_scenario(profile="trapezoid"), kind="feed")
+    with pytest.raises(TypeError, match="schedule must be None or a Schedule"):
+        sim.validate_scenario(sc.replace(schedule="fast"))
+    with pytest.raises(ValueError, match="max_contour_error must be a finite number > 0 px; got -1"):
+        ij.tune(sc, steps=1, max_contour_error=-1)
+    with pytest.raises(ValueError, match="'feed.v' is tuned only with max_contour_error"):
+        ij.tune(sc, steps=1, gains=("smc.k", "feed.v"))
+    with pytest.raises(ValueError, match="have no effect"):
+        ij.tune(sc, steps=1, gains=("schedule.k",))  # no schedule attached
+    # a feed schedule whose command cannot finish in the horizon
+    s2 = S.apply(sc, kind="feed")
+    with pytest.raises(ValueError, match="shorter than the feed-rate profile"):
+        sim.validate_scenario(s2.replace(feed=s2.feed.replace(v=s2.feed.v * 0.5)))
+
+
+@pytest.mark.parametrize("argv, what", [
+    (["--schedule", "speed"], "argument --schedule: invalid choice: 'speed'"),
+    (["--max-contour-error", "0"], "--max-contour-error"),
+])
+def test_cli_tune_schedule_options_bad_input(argv, what):
+    p = subprocess.run([sys.executable, "-m", "ibvs_jax.cli", "tune", *argv], capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and what in lines[0] and "Traceback" not in p.stderr, p.stderr
