@@ -41,6 +41,7 @@ nav:
   - Using it:
       - Gradients, Monte Carlo and devices: monte_carlo.md
       - Gain tuning: tuning.md
+      - Curvature schedules: schedules.md
       - Errors and faults: errors.md
       - Command line: cli.md
       - Speed: speed.md
@@ -62,6 +63,7 @@ nav:
       - ibvs_jax.robot: api/robot.md
       - ibvs_jax.checks: api/checks.md
       - ibvs_jax.tuning: api/tuning.md
+      - ibvs_jax.schedules: api/schedules.md
       - ibvs_jax.plots: api/plots.md
       - ibvs_jax.camera_view: api/camera_view.md
       - ibvs_jax.runtime: api/runtime.md

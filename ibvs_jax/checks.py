@@ -160,7 +160,8 @@ _RULES: dict[str, tuple[str, str]] = {
     "calib.l_scale": ("pos", ""),
     "smc.k": ("pos", "1/s"), "smc.Ks": ("pos", "px/s"), "smc.Kb": ("pos", "1/px"),
     **{f"schedule.{n}": ("pos", "(multiplier exp(w))") for n in ("k", "Ks", "Kb", "Kp", "Ki", "feed")},
-    "schedule.kappa": ("nonneg", "1/px"), "schedule.eps": ("pos", "1/px"),
+    "schedule.kappa": ("nonneg", "1/px"), "schedule.kappa_behind": ("nonneg", "1/px"),
+    "schedule.eps": ("pos", "1/px"),
     "pi.Kp": ("pos", "1/s"), "pi.Ki": ("nonneg", "1/s²"), "p_gain": ("pos", "1/s"),
     "observer.k1": ("pos", "1/s"), "observer.k2": ("pos", "1/s"), "observer.k3": ("pos", "1/(px² m²)"),
     "fixed_depth": ("pos", "m"), "observer_z0": ("pos", "m"),
@@ -186,9 +187,10 @@ def _path_shapes(n: int) -> dict[str, tuple]:
 def _schedule_shapes(sch) -> dict[str, tuple]:
     if sch is None or not hasattr(sch, "n_basis"):
         return {}
-    nb = (sch.n_basis,)
+    nb = (sch.n_weights,)
+    g = (int(np.shape(sch.kappa)[0]),)
     return {**{f"schedule.{n}": nb for n in ("k", "Ks", "Kb", "Kp", "Ki", "feed")},
-            "schedule.kappa": (int(np.shape(sch.kappa)[0]),)}
+            "schedule.kappa": g, "schedule.kappa_behind": g}
 
 
 def _leaf_name(kp) -> str:

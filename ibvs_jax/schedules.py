@@ -106,9 +106,14 @@ class Schedule:
       k, Ks, Kb, Kp, Ki: (n_basis,) multipliers ``exp(w_j)`` of each gain's schedule (1: constant gain).
       feed: (n_basis,) multipliers ``exp(c_j)`` of the feed-rate shape ρ (1: constant feed).
       kappa: (grid,) smoothed |κ| of the attached path on a uniform arc grid over one lap, 1/px (data).
+      kappa_behind: (grid,) |κ| of the path the command has just passed (causal exponential
+        window of ``behind_px``), 1/px (data; unused when ``behind_px == 0``).
       u_lo, u_hi: () range of ``u = log(ε + κ̄)`` spanned by the basis.  eps: () ε, 1/px.
 
-    Static: ``n_basis``, ``on_gains``, ``on_feed`` (which schedules act), ``smooth_px``.
+    Static: ``n_basis``, ``on_gains``, ``on_feed`` (which schedules act), ``smooth_px``,
+    ``behind_px`` (> 0: a second set of ``n_basis`` weights on the curvature behind, so the
+    schedule can act on the transient after a corner; each weight leaf then has ``2 n_basis``
+    entries, local first).
     """
 
     k: jax.Array
@@ -118,6 +123,7 @@ class Schedule:
     Ki: jax.Array
     feed: jax.Array
     kappa: jax.Array
+    kappa_behind: jax.Array
     u_lo: jax.Array
     u_hi: jax.Array
     eps: jax.Array
@@ -125,6 +131,12 @@ class Schedule:
     on_gains: bool = static_field(default=True)
     on_feed: bool = static_field(default=False)
     smooth_px: float = static_field(default=SMOOTH_PX)
+    behind_px: float = static_field(default=0.0)
+
+    @property
+    def n_weights(self) -> int:
+        """Entries of each weight leaf: ``n_basis`` (local curvature), twice that with ``behind_px``."""
+        return self.n_basis * (2 if self.behind_px > 0 else 1)
 
 
 # --------------------------------------------------------------------------- construction
@@ -146,6 +158,17 @@ def _smoothed_kappa(path, grid: int, smooth_px: float) -> np.ndarray:
     return np.maximum(kap, 0.0)
 
 
+def _behind_kappa(kap: np.ndarray, L: float, behind_px: float) -> np.ndarray:
+    """``∫₀^∞ κ̄(s − x) e^{−x/λ}/λ dx`` on the periodic grid (FFT), λ = ``behind_px``."""
+    g = kap.shape[0]
+    if behind_px <= 0:
+        return kap.copy()
+    x = np.arange(g) * (L / g)  # distance behind (periodic: the kernel wraps round the lap)
+    ker = np.exp(-x / behind_px)
+    ker /= ker.sum()
+    return np.maximum(np.real(np.fft.ifft(np.fft.fft(kap) * np.fft.fft(ker))), 0.0)
+
+
 def _check_basis(n_basis) -> int:
     if isinstance(n_basis, bool) or not isinstance(n_basis, (int, np.integer)) or not 1 <= n_basis <= 32:
         raise ValueError(f"schedule n_basis must be an integer in [1, 32]; got {n_basis!r}.")
@@ -159,7 +182,8 @@ def _weights(name: str, w, n_basis: int) -> np.ndarray:
     if arr.ndim == 0:
         arr = np.full(n_basis, float(arr))
     if arr.shape != (n_basis,):
-        raise ValueError(f"schedule weights[{name!r}] must have shape ({n_basis},) (n_basis); got shape {arr.shape}.")
+        raise ValueError(f"schedule weights[{name!r}] must have shape ({n_basis},) (n_basis, twice that with "
+                         f"behind_px); got shape {arr.shape}.")
     if np.any(np.abs(arr) > 30.0):
         raise ValueError(f"schedule weights[{name!r}] must lie in [-30, 30] (exp(w) scales the gain); got {w!r}.")
     return arr
@@ -167,7 +191,7 @@ def _weights(name: str, w, n_basis: int) -> np.ndarray:
 
 def make_schedule(path, *, kind: str = "gains", n_basis: int = 6, weights: dict | None = None,
                   kappa_range=KAPPA_RANGE, eps: float = EPS, smooth_px: float = SMOOTH_PX,
-                  grid: int = GRID) -> Schedule:
+                  grid: int = GRID, behind_px: float = 0.0) -> Schedule:
     """A validated :class:`Schedule` attached to ``path`` (every check runs here, before tracing).
 
     Args:
@@ -180,6 +204,8 @@ def make_schedule(path, *, kind: str = "gains", n_basis: int = 6, weights: dict 
       eps: () ε > 0 of ``u = log(ε + κ̄)``, 1/px.
       smooth_px: Gaussian smoothing of |κ| along the arc, px (≥ 0; 0: none).
       grid: arc-length grid points per lap, ≥ 64.
+      behind_px: > 0 adds weights on the curvature behind the command (causal exponential
+        window of this length, px); then each weight vector has 2 n_basis entries.
     Returns:
       :class:`Schedule`.
     Raises:
@@ -201,16 +227,21 @@ def make_schedule(path, *, kind: str = "gains", n_basis: int = 6, weights: dict 
         raise ValueError(f"schedule smooth_px must be >= 0 px; got {smooth_px!r}.")
     if isinstance(grid, bool) or not isinstance(grid, (int, np.integer)) or grid < 64:
         raise ValueError(f"schedule grid must be an integer >= 64; got {grid!r}.")
+    behind_px = float(check_finite("schedule behind_px", behind_px))
+    if behind_px < 0:
+        raise ValueError(f"schedule behind_px must be >= 0 px; got {behind_px!r}.")
+    n_w = n_basis * (2 if behind_px > 0 else 1)
     weights = dict(weights or {})
     known = ("k", "Ks", "Kb", "Kp", "Ki", "feed")
     for name in weights:
         if name not in known:
             raise ValueError(f"schedule weights: unknown name {name!r}; allowed: {', '.join(known)}.")
-    leaves = {n: as_float(np.exp(_weights(n, weights.get(n), n_basis))) for n in known}
+    leaves = {n: as_float(np.exp(_weights(n, weights.get(n), n_w))) for n in known}
     kappa = _smoothed_kappa(path, int(grid), smooth_px)
     return Schedule(
         **leaves,
         kappa=as_float(kappa),
+        kappa_behind=as_float(_behind_kappa(kappa, float(path.length), behind_px)),
         u_lo=as_float(math.log(eps + rng[0])),
         u_hi=as_float(math.log(eps + rng[1])),
         eps=as_float(eps),
@@ -218,6 +249,7 @@ def make_schedule(path, *, kind: str = "gains", n_basis: int = 6, weights: dict 
         on_gains=kind in ("gains", "both"),
         on_feed=kind in ("feed", "both"),
         smooth_px=smooth_px,
+        behind_px=behind_px,
     )
 
 
@@ -225,7 +257,10 @@ def attach(schedule: Schedule, path, grid: int | None = None) -> Schedule:
     """The same schedule (same weights, basis and ε) on another contour: recompute κ̄ for ``path``
     (the transfer check: a schedule learned on one object, run on another without retuning)."""
     g = int(schedule.kappa.shape[0]) if grid is None else grid
-    return schedule.replace(kappa=as_float(_smoothed_kappa(path, g, schedule.smooth_px)).astype(schedule.kappa.dtype))
+    kap = _smoothed_kappa(path, g, schedule.smooth_px)
+    dt = schedule.kappa.dtype
+    return schedule.replace(kappa=as_float(kap).astype(dt),
+                            kappa_behind=as_float(_behind_kappa(kap, float(path.length), schedule.behind_px)).astype(dt))
 
 
 def apply(sc, schedule: Schedule | None = None, *, kind: str = "gains", settle_s: float = 0.5,
@@ -307,7 +342,11 @@ def basis(schedule: Schedule, kappa: jax.Array) -> jax.Array:
 
 
 def _grid_basis(schedule: Schedule) -> jax.Array:
-    return basis(schedule, jax.lax.stop_gradient(schedule.kappa))
+    """(grid, n_weights): the basis at every grid point (local curvature, then the curvature behind)."""
+    B = basis(schedule, jax.lax.stop_gradient(schedule.kappa))
+    if schedule.behind_px > 0:
+        B = jnp.concatenate([B, basis(schedule, jax.lax.stop_gradient(schedule.kappa_behind))], axis=-1)
+    return B
 
 
 def _on_grid(schedule: Schedule, log_mult: jax.Array, s: jax.Array, L: jax.Array) -> jax.Array:

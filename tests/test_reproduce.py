@@ -330,6 +330,15 @@ def test_quick_run_writes_report_results_and_figures(quick_run):
     assert doc["studies"]["robustness"]["robust_vs_hand"] == {}
     assert "Which basin each start ended in" in report
     assert doc["meta"]["runtime_s"] > 0 and doc["meta"]["versions"]["jax"]
+    # the schedules study (issue 15) at its quick level: the hand gains and a gain + feed schedule
+    # tuned through the loop, on the same held-out seeds; its JSON also in DIR/schedules.json
+    sch = doc["studies"]["schedules"]
+    assert [p["variant"] for p in sch["pareto"]] == ["hand", "gain + feed schedule"]
+    for p in sch["pareto"]:
+        assert p["n_seeds"] == R.LEVELS["quick"].sched_eval and p["n_nonfinite"] == 0
+        assert p["lap_time_s"] > 17 and p["contour_max_px"] >= p["contour_rms_px"] > 0
+    assert json.loads((out / "schedules.json").read_text())["pareto"] == sch["pareto"]
+    assert {"pareto", "learned", "along"} <= set(doc["figures"])
 
 
 def _golden_view(x):
@@ -345,7 +354,7 @@ def _golden_view(x):
 #: the dynamics, where encoder quantisation amplifies it. Measured: the same code compiled for
 #: AVX2 instead of AVX-512 (``XLA_FLAGS=--xla_cpu_max_isa=AVX2``) moved 62 values under
 #: ``.studies.tuning.multistart`` by up to 5.7 % and nothing else beyond 1e-6.
-GOLDEN_LOOSE = {".studies.tuning": (0.15, 1e-6)}
+GOLDEN_LOOSE = {".studies.tuning": (0.15, 1e-6), ".studies.schedules": (0.15, 1e-6)}
 
 
 def _differences(got, want, path="", out=None, rtol=1e-6, atol=1e-9, loose=None) -> list:

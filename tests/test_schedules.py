@@ -215,3 +215,22 @@ def test_cli_tune_schedule_options_bad_input(argv, what):
     assert p.returncode == 2, p.stderr
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and what in lines[0] and "Traceback" not in p.stderr, p.stderr
+
+
+def test_curvature_behind_is_a_causal_exponential_window(sc):
+    sch = S.make_schedule(sc.path, kind="both", behind_px=40.0, grid=512)
+    assert sch.n_weights == 12 and np.asarray(sch.k).shape == (12,)
+    kap, beh = np.asarray(sch.kappa), np.asarray(sch.kappa_behind)
+    L, g = float(sc.path.length), 512
+    ds = L / g
+    i = int(np.argmax(kap)) + 20  # 20 grid points past the sharpest point
+    x = np.arange(g) * ds
+    w = np.exp(-x / 40.0)
+    direct = np.sum(kap[(i - np.arange(g)) % g] * w) / w.sum()  # only what lies behind point i
+    np.testing.assert_allclose(beh[i % g], direct, rtol=1e-9)
+    assert beh[i % g] > kap[i % g]  # the corner just passed still counts behind, not locally
+    B = np.asarray(S._grid_basis(sch))
+    assert B.shape == (512, 12)
+    np.testing.assert_allclose(B[:, :6].sum(-1), 1.0) and np.testing.assert_allclose(B[:, 6:].sum(-1), 1.0)
+    with pytest.raises(ValueError, match="behind_px must be >= 0 px"):
+        S.make_schedule(sc.path, behind_px=-1.0)

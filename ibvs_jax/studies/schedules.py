@@ -268,7 +268,7 @@ def _figures(ctx: Context, res: dict, runs: dict, V0: float) -> dict:
         B = np.asarray(_sch.basis(sch, jnp.asarray(k, sch.kappa.dtype)), np.float64)
         for g, ls in zip(_sch.GAIN_NAMES[sc4.controller], ("-", "--", ":")):
             for lab, s_, c in learned:
-                w = np.log(np.asarray(getattr(s_, g), np.float64))
+                w = np.log(np.asarray(getattr(s_, g), np.float64))[:s_.n_basis]  # local-curvature part
                 ax1.semilogx(k, np.exp(B @ w), color=c, ls=ls, lw=1.3, label=f"{g} ({lab})")
         ax1.axhline(1.0, color="k", lw=0.6)
         ax1.set_xlabel("smoothed |curvature| κ̄ (1/px)")
