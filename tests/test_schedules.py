@@ -8,9 +8,6 @@ the gain schedule's formula, the S-curve's point symmetry (lap time).
 
 from __future__ import annotations
 
-import subprocess
-import sys
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -209,12 +206,14 @@ def test_bad_use_is_refused_before_tracing(sc):
     (["--schedule", "speed"], "argument --schedule: invalid choice: 'speed'"),
     (["--max-contour-error", "0"], "--max-contour-error"),
 ])
-def test_cli_tune_schedule_options_bad_input(argv, what):
-    p = subprocess.run([sys.executable, "-m", "ibvs_jax.cli", "tune", *argv], capture_output=True, text=True,
-                       timeout=120)
-    assert p.returncode == 2, p.stderr
-    lines = p.stderr.strip().splitlines()
-    assert len(lines) == 1 and what in lines[0] and "Traceback" not in p.stderr, p.stderr
+def test_cli_tune_schedule_options_bad_input(argv, what, capsys):
+    from ibvs_jax import cli
+
+    with pytest.raises(SystemExit) as e:
+        cli.main(["tune", *argv])
+    assert e.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and what in lines[0], lines
 
 
 def test_curvature_behind_is_a_causal_exponential_window(sc):
