@@ -118,7 +118,7 @@ LEVELS = {
         sr1k_latency_steps=(1, 20),
         gif_step_s=0.2, cmaes=True, tune_starts=8, tune_contour_only=True,
         tune_robust=("smc_tanh", "pi"),
-        sched_feeds=(60.0, 90.0, 120.0), sched_steps=60, sched_seeds=8, sched_lr=0.1, sched_starts=4,
+        sched_feeds=(60.0, 90.0, 120.0), sched_steps=120, sched_seeds=8, sched_lr=0.1, sched_starts=4,
         sched_eval=128, sched_min_time_steps=60, sched_transfer=True, sched_full=True,
     ),
     "quick": Settings(

@@ -38,6 +38,11 @@ from .tables import fmt, img, table
 
 NAME = "schedules"
 
+#: The schedules' second feature: the curvature the command has passed, over this many px (the
+#: tuned loop lags, and its largest error is the transient after a corner; measured at 60 px/s,
+#: 60 steps: −6 % max error with it, −2.8 % without).
+BEHIND_PX = 60.0
+
 VARIANTS = ("hand", "tuned constant", "gain schedule", "gain + feed schedule")
 #: Generated contours of the transfer check: rounded plates ("belt around pulleys", m,
 #: relative to the built-in object's centre) with sharper and rounder corners than the built-in one.
@@ -107,7 +112,8 @@ def run(ctx: Context) -> StudyResult:
         f"error, {s.sched_steps} Adam steps of {s.sched_seeds} fresh seeds (lr {s.sched_lr}), best of "
         f"{s.tune_val} validation seeds; constant gains from {s.sched_starts} starts. Schedules: {_sch.GRID}-point "
         f"arc grid, |κ| smoothed over {_sch.SMOOTH_PX:g} px, 6 cubic B-splines in log(ε + κ), ε = {_sch.EPS:g}/px, "
-        f"κ ∈ [0, {_sch.KAPPA_RANGE[1]:g}]/px. Scores: mean over {n_eval} held-out seeds (95 % CI)."),
+        f"κ ∈ [0, {_sch.KAPPA_RANGE[1]:g}]/px, on the local curvature and on the curvature behind the command "
+        f"(exponential window of {BEHIND_PX:g} px). Scores: mean over {n_eval} held-out seeds (95 % CI)."),
         "pareto": []}
     runs: dict = {}
     for V in s.sched_feeds:
@@ -117,15 +123,16 @@ def run(ctx: Context) -> StudyResult:
         wall = {}
         if s.sched_full:
             r2 = _fit(ctx, sc1, starts=s.sched_starts)
-            r3 = _fit(ctx, _sch.apply(r2.scenario, kind="gains"))
+            r3 = _fit(ctx, _sch.apply(r2.scenario, kind="gains", behind_px=BEHIND_PX))
             sc3 = r3.scenario
-            both0 = _sch.apply(sc3, _carry_gain_schedule(sc3.schedule, _sch.make_schedule(sc3.path, kind="both")))
+            both0 = _sch.apply(sc3, _carry_gain_schedule(sc3.schedule, _sch.make_schedule(sc3.path, kind="both",
+                                                                                        behind_px=BEHIND_PX)))
             # Fair budget: the constant gains get as many steps in all as the schedules (which start from them).
             r2b = _fit(ctx, r2.scenario, steps=2 * s.sched_steps)
             variants.update({VARIANTS[1]: r2b.scenario, VARIANTS[2]: sc3})
             wall.update(constant=r2.wall_s + r2b.wall_s, gain_schedule=r3.wall_s)
         else:  # quick: the gain + feed schedule straight from the hand gains (CI covers the code path)
-            both0 = _sch.apply(sc1, kind="both")
+            both0 = _sch.apply(sc1, kind="both", behind_px=BEHIND_PX)
         r4 = _fit(ctx, both0)
         variants[VARIANTS[3]] = r4.scenario
         wall["gain_feed_schedule"] = r4.wall_s
