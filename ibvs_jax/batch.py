@@ -26,8 +26,10 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from . import _io
 from . import checks as _checks
+from . import cluster as _cluster
 from . import metrics as _metrics
 from . import sim as _sim
+from . import stream as _stream
 from .metrics import Metrics
 from .sim import Scenario
 
@@ -118,8 +120,9 @@ def _global_contour_fallback(sc: Scenario, keys: jax.Array, mb: Metrics, devices
 
 
 def seed_mesh(devices=None) -> Mesh:
-    """A 1-D mesh named ``"seed"`` over ``devices`` (default: all)."""
-    devs = jax.devices() if devices is None else list(devices)
+    """A 1-D mesh named ``"seed"`` over ``devices`` (default: this process's, ``jax.local_devices()``;
+    with several processes each shards its own share of the seeds: :mod:`ibvs_jax.cluster`)."""
+    devs = jax.local_devices() if devices is None else list(devices)
     return Mesh(np.array(devs), ("seed",))
 
 
@@ -155,7 +158,7 @@ def map_seeds(
     mesh = seed_mesh(devices)
     n_dev = mesh.devices.size
     n = keys.shape[0]
-    chunk = n if chunk_size is None else _check_count("chunk_size", chunk_size)
+    chunk = n if chunk_size is None else min(n, _check_count("chunk_size", chunk_size))
     chunk = -(-chunk // n_dev) * n_dev
     sharding = NamedSharding(mesh, P("seed"))
     outs = []
@@ -172,7 +175,10 @@ def map_seeds(
         path = None if tag is None else os.path.join(checkpoint_dir, f"chunk_{i:05d}.npz")
         res = _load_chunk(path, tag, result_type) if path else None
         if res is None:
-            part, m = _pad(keys[start:start + chunk], n_dev)
+            # The last chunk is padded to the full chunk: one compiled shape per run (a
+            # smaller last batch cost a second compilation, and XLA's code for another
+            # batch shape can differ in the last bits).
+            part, m = _pad(keys[start:start + chunk], chunk)
             part = jax.device_put(part, sharding)
             res = fn(sc, part)
             res = jax.tree_util.tree_map(lambda x: np.asarray(x)[:m], res)
@@ -209,29 +215,69 @@ def monte_carlo(
     devices=None,
     progress: bool = False,
     checkpoint_dir: str | os.PathLike | None = None,
-) -> Metrics:
+    out: str | os.PathLike | None = None,
+    resume: bool = False,
+) -> Metrics | dict:
     """Lap-2 :class:`~ibvs_jax.metrics.Metrics` for ``n_seeds`` noise seeds.
+
+    Under ``jax.distributed`` (several processes, :mod:`ibvs_jax.cluster`) every
+    process calls it with the same arguments: the chunks are split over all
+    processes' devices and each seed's metrics are bit-identical whatever the
+    number of processes or devices (:mod:`ibvs_jax.stream`); in memory, every
+    process gets all of them.
 
     Args:
       sc: scenario (validated here, before tracing).
       n_seeds: number of seeds (ignored when ``keys`` is given).
       seed: integer root seed; seed i uses ``jax.random.split(key(seed), n)[i]``.
-      chunk_size: seeds per compiled batch (bounds memory); rounded up to a
-        multiple of the device count. Results do not depend on it.
-      devices: devices to shard over (default ``jax.devices()``).
-      progress: show a tqdm bar over seeds.
-      checkpoint_dir: write each finished chunk there atomically and reuse
-        chunks found there (resume after an interruption).
+      chunk_size: seeds per compiled batch (bounds memory). In one process in
+        memory, rounded up to a multiple of the device count and sharded over the
+        devices; streamed (``out``) or with several processes, one device's batch.
+        Results do not depend on it up to round-off (docs/errors.md §2).
+      devices: this process's devices to use (default ``jax.local_devices()``).
+      progress: show a tqdm bar over seeds (seeds/s; on process 0).
+      checkpoint_dir: (in memory, one process) write each finished chunk there
+        atomically and reuse chunks found there (resume after an interruption).
+      out: stream the per-seed metrics to this directory instead of returning
+        them: ``out/per_seed.csv`` (a ``seed`` column, one column per metric) and the
+        summary ``out/montecarlo.json``, memory bounded whatever ``n_seeds``
+        (:mod:`ibvs_jax.stream`). A directory holding another run, or this run
+        without ``resume``, is refused (:class:`~ibvs_jax.stream.OutDirError`).
+      resume: with ``out``: continue the run there, computing only its missing chunks
+        (the same ``per_seed.csv`` as an uninterrupted run).
     Returns:
-      Metrics whose leaves have a leading axis of length ``n_seeds``. Contour
-      errors are exact: seeds with ``n_contour_far > 0`` (tip outside the
-      search window around ξ) are re-evaluated with a global search.
+      Metrics whose leaves have a leading axis of length ``n_seeds``; with ``out``,
+      the summary dict written to ``out/montecarlo.json`` (``"metrics"``: mean, std,
+      ci95, min, max per metric). Contour errors are exact: seeds with
+      ``n_contour_far > 0`` (tip outside the search window around ξ) are
+      re-evaluated with a global search.
     """
     _sim.validate_scenario(sc)
+    user_keys = keys is not None
     if keys is None:
         keys = seed_keys(seed, _check_count("n_seeds", n_seeds))
     else:
         _checks.check_keys(keys)
+    if not isinstance(resume, (bool, np.bool_)):
+        raise TypeError(f"resume must be True or False; got {resume!r}.")
+    if out is not None:
+        if checkpoint_dir is not None:
+            raise ValueError("give out=DIR (the streamed, resumable run) or checkpoint_dir, not both.")
+        if not isinstance(out, (str, os.PathLike)) or not os.fspath(out):
+            raise TypeError(f"out must be a directory path; got {out!r}.")
+        if os.path.exists(out) and not os.path.isdir(out):
+            raise ValueError(f"out must be a directory; {os.fspath(out)!r} is an existing file.")
+        chunk = keys.shape[0] if chunk_size is None else min(keys.shape[0], _check_count("chunk_size", chunk_size))
+        return _stream.stream(_batched, _batched_global, sc, keys, seed=None if user_keys else int(seed), out=out,
+                              resume=bool(resume), chunk_size=chunk, devices=devices, progress=progress)
+    if resume:
+        raise ValueError("resume=True needs out=DIR (the directory of the run to continue).")
+    if _cluster.active():
+        if checkpoint_dir is not None:
+            raise ValueError("checkpoint_dir is for one process; with several processes use out=DIR (streamed, "
+                             "resumable).")
+        chunk = keys.shape[0] if chunk_size is None else min(keys.shape[0], _check_count("chunk_size", chunk_size))
+        return _stream.gather_in_memory(_batched, _batched_global, sc, keys, chunk, devices, progress)
     mb = map_seeds(
         _batched, sc, keys, chunk_size=chunk_size, devices=devices, progress=progress, desc="monte carlo",
         checkpoint_dir=checkpoint_dir,
@@ -279,7 +325,7 @@ def evaluate_checked(sc: Scenario, roll):
     return m
 
 
-def monte_carlo_checked(sc: Scenario, n_seeds: int = 256, seed: int = 0, **kwargs) -> Metrics:
+def monte_carlo_checked(sc: Scenario, n_seeds: int = 256, seed: int = 0, **kwargs) -> Metrics | dict:
     """:func:`monte_carlo` with :func:`~ibvs_jax.checks.check_scenario` before and
     :func:`~ibvs_jax.checks.check_metrics` after (the error names the first bad seed index ``i``;
     ``simulate_checked(sc, keys[i])`` then gives the signal and time).
@@ -288,12 +334,20 @@ def monte_carlo_checked(sc: Scenario, n_seeds: int = 256, seed: int = 0, **kwarg
       sc: the scenario.  n_seeds, seed: as in :func:`monte_carlo`.
       **kwargs: the other options of :func:`monte_carlo`.
     Returns:
-      Metrics with a leading seed axis of length ``n_seeds``.
+      Metrics with a leading seed axis of length ``n_seeds`` (with ``out``: the summary, after
+      checking that no seed had a non-finite metric or state).
     """
     _checks.check_scenario(sc)
     if kwargs.get("keys") is not None:
         _checks.check_keys(kwargs["keys"])
     m = monte_carlo(sc, n_seeds=n_seeds, seed=seed, **kwargs)
+    if isinstance(m, dict):  # streamed (out=DIR): the summary names the first bad seed
+        bad = m["nonfinite"]["first_seed"]
+        if bad is not None:
+            raise _checks.NonFiniteError(
+                f"seed {bad} has a non-finite metric or state (row seed={bad} of {m['files']['per_seed']}); locate "
+                "it with ibvs_jax.checks.simulate_checked(sc, key).", seed=bad)
+        return m
     _checks.check_metrics(m)
     return m
 

@@ -84,6 +84,27 @@ def _int_at_least(name, lo, hi=None):
     return conv
 
 
+def _address(s):
+    # (= cluster.parse_address, restated: importing it here would start JAX before --devices is applied)
+    host, _, port = s.rpartition(":")
+    if not host.strip("[]") or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise argparse.ArgumentTypeError(f"--coordinator must be HOST:PORT with a port in [1, 65535]; got {s!r}")
+    return s
+
+
+def _cluster_options(p: argparse.ArgumentParser):
+    g = p.add_argument_group("several processes or hosts (jax.distributed; nothing to give under SLURM srun or "
+                             "Open MPI mpirun: detected)")
+    g.add_argument("--coordinator", type=_address, default=None, metavar="HOST:PORT",
+                   help="address of process 0 and a free port, the same for every process")
+    g.add_argument("--num-processes", type=_int_at_least("--num-processes", 1), default=None, metavar="N",
+                   help="number of processes (1: a single process, no detection)")
+    g.add_argument("--process-id", type=_int_at_least("--process-id", 0), default=None, metavar="I",
+                   help="this process's index, 0 .. N-1")
+    g.add_argument("--init-timeout", type=_positive_float("--init-timeout"), default=300.0, metavar="S",
+                   help="give up (exit 2) if the processes have not all met within S seconds (default 300)")
+
+
 def _shared(p: argparse.ArgumentParser, seeds_default: int):
     p.add_argument("--controller", choices=["p", "pi", "smc_sign", "smc_tanh"], default="smc_tanh",
                    help="visual-loop controller (default: smc_tanh, paper eq. 27)")
@@ -122,7 +143,9 @@ def build_parser() -> argparse.ArgumentParser:
     _shared(m, 256)
     _check_option(m)
     m.add_argument("--chunk", type=_int_at_least("--chunk", 1), default=256, help="seeds per compiled batch")
-    m.add_argument("--resume", action="store_true", help="reuse finished chunks in --out (after an interruption)")
+    m.add_argument("--resume", action="store_true",
+                   help="continue the run in --out: compute only its missing chunks (after an interruption)")
+    _cluster_options(m)
     t = sub.add_parser("tune", help="gradient-based gain tuning (optax)")
     _shared(t, 16)
     t.add_argument("--steps", type=_int_at_least("--steps", 1), default=100, help="optimiser steps")
@@ -212,6 +235,16 @@ def _precheck(args) -> None:
             raise UsageError(f"--out: cannot write to {probe!r} (permission denied)")
     if getattr(args, "resume", False) and out is None:
         raise UsageError("--resume needs --out DIR (where the finished work is)")
+    n = getattr(args, "num_processes", None)
+    if n is not None and n > 1 or getattr(args, "coordinator", None) or getattr(args, "process_id", None) is not None:
+        missing = [o for o, v in (("--coordinator", args.coordinator), ("--num-processes", n),
+                                  ("--process-id", args.process_id)) if v is None]
+        if missing and n != 1:
+            raise UsageError(f"--coordinator, --num-processes and --process-id go together; missing: "
+                             f"{', '.join(missing)}")
+        if args.process_id is not None and not args.process_id < (n or 1):
+            raise UsageError(f"--process-id must be an integer in [0, {(n or 1) - 1}] for --num-processes "
+                             f"{n or 1}; got {args.process_id}")
 
 
 def _summary(m) -> dict:
@@ -297,36 +330,55 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_montecarlo(args) -> int:
+    from ibvs_jax import cluster
+
+    # Before anything touches JAX's backend (the scenario below computes).
+    cluster.initialize(args.coordinator, args.num_processes, args.process_id, timeout_s=args.init_timeout)
     import jax
     import ibvs_jax as ij
     from ibvs_jax import _io
 
     from ibvs_jax import checks
 
+    main_proc = cluster.is_main()  # the others compute their share and print nothing
     sc = _scenario(args)
-    ckpt = os.path.join(args.out, "montecarlo_chunks") if args.out else None
-    if ckpt and not args.resume and os.path.isdir(ckpt):
-        import shutil
-
-        shutil.rmtree(ckpt)
     t0 = time.perf_counter()
-    mb = ij.monte_carlo(sc, n_seeds=args.seeds, seed=args.seed, chunk_size=args.chunk,
-                        progress=not args.json, checkpoint_dir=ckpt)
-    jax.block_until_ready(mb)
-    elapsed = time.perf_counter() - t0
-    if args.check:
-        checks.check_metrics(mb)
-    _warn_nonfinite(mb)
+    if args.out:  # streamed: per_seed.csv and montecarlo.json, resumable, memory bounded whatever --seeds
+        summ = ij.monte_carlo(sc, n_seeds=args.seeds, seed=args.seed, chunk_size=args.chunk,
+                              progress=main_proc and not args.json, out=args.out, resume=args.resume)
+        bad = summ["nonfinite"]["first_seed"]
+        if args.check and bad is not None:
+            raise checks.NonFiniteError(f"seed {bad} has a non-finite metric or state (see {args.out}/per_seed.csv); "
+                                        "locate it with ibvs_jax.checks.simulate_checked(sc, key)", seed=bad)
+        if bad is not None and main_proc:
+            print(f"ibvs-jax: warning: rollout(s) had non-finite values (first: seed {bad}); rerun with --check",
+                  file=sys.stderr)
+        metrics, elapsed = summ["metrics"], summ["wall_s"]
+    else:
+        mb = ij.monte_carlo(sc, n_seeds=args.seeds, seed=args.seed, chunk_size=args.chunk,
+                            progress=main_proc and not args.json)
+        jax.block_until_ready(mb)
+        elapsed = time.perf_counter() - t0
+        if args.check:
+            checks.check_metrics(mb)
+        if main_proc:
+            _warn_nonfinite(mb)
+        metrics = _summary(mb)
+    devices = len(jax.devices())
     result = {"command": "montecarlo", "controller": sc.controller, "depth": sc.depth_mode, "seeds": args.seeds,
-              "seed": args.seed, "devices": len(jax.devices()), "metrics": _summary(mb), "wall_s": elapsed}
-    if args.out:
-        _io.write_json(os.path.join(args.out, "montecarlo.json"), result)
-        _io.savez(os.path.join(args.out, "montecarlo_metrics.npz"), **mb._asdict())
+              "seed": args.seed, "devices": devices, "processes": jax.process_count(), "metrics": metrics,
+              "wall_s": elapsed}
+    if not main_proc:
+        return 0
     if args.json:
         print(json.dumps(_io.to_jsonable(result)))
     else:
-        print(f"montecarlo: {args.seeds} seeds on {len(jax.devices())} devices, {elapsed:.1f} s", file=sys.stderr)
-        _print_table(result["metrics"])
+        procs = f" in {jax.process_count()} processes" if jax.process_count() > 1 else ""
+        print(f"montecarlo: {args.seeds} seeds on {devices} devices{procs}, {elapsed:.1f} s", file=sys.stderr)
+        _print_table(metrics)
+        if args.out:
+            print(f"per-seed metrics in {args.out}/per_seed.csv, summary in {args.out}/montecarlo.json",
+                  file=sys.stderr)
     return 0
 
 

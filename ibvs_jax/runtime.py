@@ -11,9 +11,10 @@ import os
 
 
 def setup_devices(n: int | None) -> None:
-    """Make ``n`` CPU host devices (default: one per core) so the seed axis is
+    """Make ``n`` CPU host devices (default: one per core this process may run on —
+    its CPU affinity, which SLURM and ``taskset`` restrict) so the seed axis is
     split over every core; a device count already in ``XLA_FLAGS`` is kept."""
-    n = n or os.cpu_count() or 1
+    n = n or _usable_cores()
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" not in flags:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
@@ -23,6 +24,13 @@ def setup_devices(n: int | None) -> None:
         jax.config.update("jax_num_cpu_devices", n)
     except Exception:  # older JAX: the XLA flag above does it
         pass
+
+
+def _usable_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except (AttributeError, OSError):  # not Linux
+        return os.cpu_count() or 1
 
 
 def enable_compile_cache() -> str | None:
