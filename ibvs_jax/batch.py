@@ -179,7 +179,8 @@ def map_seeds(
             # smaller last batch cost a second compilation, and XLA's code for another
             # batch shape can differ in the last bits).
             part, m = _pad(keys[start:start + chunk], chunk)
-            part = jax.device_put(part, sharding)
+            # One device: a plain device_put, the same compiled program as the streamed run's (ibvs_jax.stream).
+            part = jax.device_put(part, sharding if n_dev > 1 else mesh.devices.flat[0])
             res = fn(sc, part)
             res = jax.tree_util.tree_map(lambda x: np.asarray(x)[:m], res)
             if path:
