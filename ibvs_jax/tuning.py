@@ -60,6 +60,7 @@ from jax.flatten_util import ravel_pytree
 
 from . import _io
 from . import batch as _batch
+from . import cluster as _cluster
 from . import metrics as _metrics
 from . import sim as _sim
 from ._pytree import is_tracer
@@ -268,9 +269,14 @@ def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, 
         vg_one = jax.value_and_grad(one_seed, has_aux=True)
     per_seed_vg = jax.jit(jax.vmap(vg_one, in_axes=(None, 0, 0)))
     per_seed_ev = jax.jit(jax.vmap(one_seed, in_axes=(None, 0, 0)))
+    # Several processes (jax.distributed): each computes its block of the seeds and the
+    # per-seed results are gathered host-side, once per call (ibvs_jax.cluster); the
+    # aggregation below then runs on identical inputs everywhere. One process: unchanged.
+    vg_all = _cluster.across_processes(per_seed_vg, (None, 0, 0))
+    ev_all = _cluster.across_processes(per_seed_ev, (None, 0, 0))
 
     def value_and_grad(theta, keys, ukeys):
-        (l, m), g = per_seed_vg(theta, keys, ukeys)
+        (l, m), g = vg_all(theta, keys, ukeys)
         l = np.asarray(l)  # gathers the shards by copy
         w = _aggregate_weights(l, risk, cvar_alpha)
         val = jnp.asarray(np.dot(w, l.astype(np.float64)), dtype=l.dtype)
@@ -278,7 +284,7 @@ def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, 
         return val, grad, m
 
     def evaluate(theta, keys, ukeys):
-        l, m = per_seed_ev(theta, keys, ukeys)
+        l, m = ev_all(theta, keys, ukeys)
         if not is_tracer(l):
             l = jnp.asarray(np.asarray(l))  # aggregate on one device, not across the shards
         return _aggregate(l, risk, cvar_alpha), m
@@ -287,8 +293,8 @@ def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, 
     evaluate.per_seed = per_seed_ev
     # Each batch element with its own gains (theta with a leading element axis): the
     # multi-start tuner's one program for all starts (compiled only if used).
-    value_and_grad.per_element = jax.jit(jax.vmap(vg_one, in_axes=(0, 0, 0)))
-    evaluate.per_element = jax.jit(jax.vmap(one_seed, in_axes=(0, 0, 0)))
+    value_and_grad.per_element = _cluster.across_processes(jax.jit(jax.vmap(vg_one, in_axes=(0, 0, 0))), (0, 0, 0))
+    evaluate.per_element = _cluster.across_processes(jax.jit(jax.vmap(one_seed, in_axes=(0, 0, 0))), (0, 0, 0))
     return value_and_grad, evaluate
 
 
@@ -405,6 +411,8 @@ def _shard(x, devices):
 
 
 def _save_checkpoint(path, step, theta, opt_state, best_theta, best_val, best_step, history, bad_evals, meta):
+    if not _cluster.is_main():  # several processes: the same state everywhere, process 0 writes it
+        return
     leaves = jax.tree_util.tree_leaves(opt_state)
     arrays = {f"opt_{i}": np.asarray(x) for i, x in enumerate(leaves)}
     arrays.update({f"theta/{k}": np.asarray(v) for k, v in theta.items()})
@@ -619,6 +627,7 @@ def tune(
         raise TypeError(f"optimizer must be an optax.GradientTransformation; got {type(optimizer).__name__}.")
 
     t_start = time.perf_counter()
+    progress = progress and _cluster.is_main()
     opt = optax.chain(optax.clip_by_global_norm(clip_norm), optimizer or optax.adam(lr))
     theta0 = {n: jnp.log(get_path(sc, n)) for n in names}
     mode = resolve_grad_mode(grad_mode, n_scalar_params(sc, names), n_seeds * starts)

@@ -281,6 +281,17 @@ def test_cli_cluster_options_are_checked_before_jax_starts(capsys, monkeypatch, 
     assert __import__("re").search(match, lines[0]), lines[0]
 
 
+def test_cli_refuses_a_directory_of_another_run(runs, capsys, monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
+    one = runs["tmp"] / "one"
+    before = _tree(one)
+    rc, err = _main(["montecarlo", "--devices", "1", "--out", str(one), "--seeds", str(N_SEEDS), "--resume"], capsys)
+    lines = err.splitlines()
+    assert rc == 2 and len(lines) == 1, err
+    assert "holds a Monte Carlo run with other settings" in lines[0] and "nothing was changed" in lines[0], lines[0]
+    assert _tree(one) == before
+
+
 def test_unreachable_coordinator_times_out_with_one_line(capsys, monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
     port = _free_port()  # nobody listens there

@@ -1,9 +1,10 @@
 """Nothing lost: Monte Carlo chunks are written atomically and an interrupted
 run resumes without recomputing finished work (issue 6).
 
-* The CLI test interrupts ``ibvs-jax montecarlo`` with SIGINT once its first
-  chunk file exists, checks exit status 130 and the finished chunks, resumes
-  with ``--resume`` and compares with an uninterrupted run. The three
+* The CLI test interrupts ``ibvs-jax montecarlo --out`` (the streamed run,
+  :mod:`ibvs_jax.stream`) with SIGINT once its first chunk file exists, checks
+  exit status 130 and the finished chunks, resumes with ``--resume`` and
+  compares with an uninterrupted run (``per_seed.csv`` byte for byte). The three
   processes share a JAX persistent compilation cache (the first one compiles,
   the other two load), which keeps the test to about half a minute.
 * The in-process tests drive :func:`ibvs_jax.batch.map_seeds` with a cheap
@@ -47,7 +48,7 @@ def _env(cache):
 
 
 def _chunks(d):
-    cdir = os.path.join(d, "montecarlo_chunks")
+    cdir = os.path.join(d, "chunks")
     return sorted(f for f in os.listdir(cdir) if f.startswith("chunk_")) if os.path.isdir(cdir) else []
 
 
@@ -59,7 +60,7 @@ def _stat(path):
 
 def test_cli_sigint_then_resume_loses_nothing(tmp_path):
     out, ref, cache = tmp_path / "mc", tmp_path / "ref", tmp_path / "jax-cache"
-    first = out / "montecarlo_chunks" / "chunk_00000.npz"
+    first = out / "chunks" / "chunk_0000000.npz"
     p1 = subprocess.Popen(SIGINT_CLI + ["--out", str(out)], env=_env(cache), stdout=subprocess.PIPE,
                           stderr=subprocess.PIPE, text=True)
     try:
@@ -81,10 +82,10 @@ def test_cli_sigint_then_resume_loses_nothing(tmp_path):
     n_total = -(-N_SEEDS // CHUNK)
     done = _chunks(out)
     assert 1 <= len(done) < n_total, f"{len(done)} of {n_total} chunks: the interrupt came too late"
-    assert done == [f"chunk_{i:05d}.npz" for i in range(len(done))]
-    cdir = out / "montecarlo_chunks"
+    assert done == [f"chunk_{i:07d}.npz" for i in range(len(done))]
+    cdir = out / "chunks"
     assert not [f for f in os.listdir(cdir) if f.startswith(".tmp")], "a temporary file was left behind"
-    assert not (out / "montecarlo.json").exists() and not (out / "montecarlo_metrics.npz").exists()
+    assert not (out / "montecarlo.json").exists() and not (out / "per_seed.csv").exists()
     before = {}
     for f in done:  # every finished chunk is complete and readable
         with np.load(cdir / f) as z:
@@ -107,15 +108,13 @@ def test_cli_sigint_then_resume_loses_nothing(tmp_path):
     assert len(_chunks(out)) == n_total
     # (b) the result equals the uninterrupted run, chunk by chunk and in total.
     for i in range(n_total):
-        name = f"chunk_{i:05d}.npz"
-        with np.load(cdir / name) as a, np.load(ref / "montecarlo_chunks" / name) as b:
+        name = f"chunk_{i:07d}.npz"
+        with np.load(cdir / name) as a, np.load(ref / "chunks" / name) as b:
             for k in b.files:
                 np.testing.assert_array_equal(a[k], b[k], err_msg=f"{name}: {k}")
-    with np.load(out / "montecarlo_metrics.npz") as a, np.load(ref / "montecarlo_metrics.npz") as b:
-        assert set(a.files) == set(b.files) and "contour_rms" in a.files
-        for k in b.files:
-            assert a[k].shape == (N_SEEDS,)
-            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    csv = (out / "per_seed.csv").read_text()
+    assert csv == (ref / "per_seed.csv").read_text()
+    assert len(csv.splitlines()) == N_SEEDS + 1 and csv.startswith("seed,tracking_mean,")
     assert (out / "montecarlo.json").exists()
 
 
