@@ -105,6 +105,11 @@ class _Runner:
         self.n, self.chunk = self.rows.shape[0], int(chunk_size)
         self.devices = list(jax.local_devices() if devices is None else devices)
         self.sc = {d: jax.device_put(sc, d) for d in self.devices}
+        # Each device compiles its own program on its first chunk (and on its first
+        # global-search fallback): one at a time, so that peak memory is one compilation's
+        # (two at once took a 2-device process from 0.79 to 1.27 GB; BENCHMARKS.md).
+        self._compiling = threading.Lock()
+        self._warm: set = set()
 
     def compute(self, cid: int, dev) -> Metrics:
         """Chunk ``cid`` on ``dev`` → host Metrics of its seeds (contour errors exact)."""
@@ -112,15 +117,24 @@ class _Runner:
         rows = self.rows[a:b]
         if b - a < self.chunk:  # the last chunk: the same program (batch shape) as the others
             rows = np.concatenate([rows, np.repeat(rows[-1:], self.chunk - (b - a), axis=0)])
-        res = self.fn(self.sc[dev], jax.device_put(_wrap(rows, self.impl), dev))
-        m = Metrics(*(np.asarray(x)[:b - a] for x in res))
+        m = Metrics(*(np.asarray(x)[:b - a] for x in self._call(self.fn, dev, rows)))
         far = np.flatnonzero(m.n_contour_far > 0)
         if far.size:
             k = 1 << (far.size - 1).bit_length()
             idx = np.concatenate([far, np.repeat(far[-1:], k - far.size)])
-            mg = self.fn_global(self.sc[dev], jax.device_put(_wrap(self.rows[a + idx], self.impl), dev))
+            mg = self._call(self.fn_global, dev, self.rows[a + idx])
             m = _metrics._with_global_contour(m, Metrics(*(np.asarray(x)[:far.size] for x in mg)), far)
         return m
+
+    def _call(self, fn, dev, rows):
+        key = (fn, dev, rows.shape[0])
+        keys = jax.device_put(_wrap(rows, self.impl), dev)
+        if key in self._warm:
+            return fn(self.sc[dev], keys)
+        with self._compiling:
+            res = jax.block_until_ready(fn(self.sc[dev], keys))
+            self._warm.add(key)
+        return res
 
     def run(self, cids, on_result) -> None:
         """Compute the chunks ``cids`` (any order) and call ``on_result(cid, metrics)`` in this
