@@ -43,6 +43,7 @@ nav:
       - Gain tuning: tuning.md
       - Errors and faults: errors.md
       - Command line: cli.md
+      - Cluster use: cluster.md
       - Speed: speed.md
   - Results:
       - Results and the paper's claims: results.md
@@ -51,6 +52,8 @@ nav:
       - api/index.md
       - ibvs_jax.sim: api/sim.md
       - ibvs_jax.batch: api/batch.md
+      - ibvs_jax.stream: api/stream.md
+      - ibvs_jax.cluster: api/cluster.md
       - ibvs_jax.metrics: api/metrics.md
       - ibvs_jax.contour: api/contour.md
       - ibvs_jax.ph_spline: api/ph_spline.md

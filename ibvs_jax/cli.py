@@ -3,8 +3,10 @@
 Errors never print a traceback (``IBVS_JAX_DEBUG=1`` re-raises them):
 
 * bad arguments or input files (argparse errors, ``ValueError``/``TypeError``
-  from the library's checks, unreadable ``--image``, unwritable ``--out``):
-  one line ``ibvs-jax: error: ...`` on stderr, exit status 2;
+  from the library's checks, unreadable ``--image``, unwritable ``--out``, an
+  ``--out`` holding another run; processes that cannot meet within
+  ``--init-timeout``, ``cluster.ClusterError``): one line ``ibvs-jax: error: ...``
+  on stderr, exit status 2;
 * ``--check`` and a non-finite signal or metric (``checks.NonFiniteError``):
   one line naming the signal and its time, exit status 3;
 * Ctrl-C (SIGINT): one line, exit status 130; finished Monte Carlo chunks and

@@ -122,6 +122,10 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
     if num_processes is not None:
         num_processes = _check_int("num_processes", num_processes, 1)
     if not any(given):
+        from jax._src import distributed
+
+        if distributed.global_state.client is not None:  # the user's own jax.distributed.initialize()
+            return jax.process_count()
         if not _detected():
             return 1
         from jax._src import clusters  # the detection jax.distributed.initialize() itself runs

@@ -119,7 +119,7 @@ def count_compiles():
 #: Files that hold the longest tests start first, so that with ``pytest -n auto
 #: --dist loadfile`` (the README test command) the long ones do not run alone on
 #: one core at the end while the other core idles. Order only; nothing skipped.
-_SLOW_FIRST = ("test_reproduce.py", "test_sharding.py", "test_sim.py", "test_tune.py", "test_readme.py",
+_SLOW_FIRST = ("test_reproduce.py", "test_distributed.py", "test_sharding.py", "test_sim.py", "test_tune.py", "test_readme.py",
                "test_resume.py", "test_review_fixes.py", "test_faults.py", "test_fused.py")
 
 
