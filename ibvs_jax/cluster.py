@@ -399,11 +399,17 @@ def broadcast_bytes(data: bytes | None, name: str = "bcast", timeout_s: float = 
     c = _client()
     key = f"ibvs_jax/{next(_SEQ)}/{name}"
     if is_main():
-        c.key_value_set_bytes(key, data)
+        pieces = [data[i:i + _PIECE] for i in range(0, len(data), _PIECE)] or [b""]
+        for k, piece in enumerate(pieces):
+            c.key_value_set_bytes(f"{key}/{k}", piece)
+        c.key_value_set(f"{key}/n", str(len(pieces)))
         c.wait_at_barrier(f"{key}/read", _ms(timeout_s))
-        c.key_value_delete(key)
+        for k in range(len(pieces)):
+            c.key_value_delete(f"{key}/{k}")
+        c.key_value_delete(f"{key}/n")
         return data
-    out = c.blocking_key_value_get_bytes(key, _ms(timeout_s))
+    k = int(c.blocking_key_value_get(f"{key}/n", _ms(timeout_s)))
+    out = b"".join(c.blocking_key_value_get_bytes(f"{key}/{i}", _ms(timeout_s)) for i in range(k))
     c.wait_at_barrier(f"{key}/read", _ms(timeout_s))
     return out
 

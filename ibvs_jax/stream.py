@@ -208,8 +208,11 @@ def gather_in_memory(fn, fn_global, sc, keys, chunk_size: int, devices=None, pro
         _cluster.barrier("mc-in-memory-done")
         bar(runner.n)
     mine = [got[c] for c in range(lo, hi)]
-    local = (jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *mine) if mine else
-             Metrics(*(np.zeros((0,), np.asarray(x).dtype) for x in runner.compute(0, runner.devices[0]))))
+    if mine:
+        local = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *mine)
+    else:  # fewer chunks than processes: an empty block of the right dtypes (traced, not compiled)
+        shapes = jax.eval_shape(runner.fn, sc, _wrap(runner.rows[:1], runner.impl))
+        local = Metrics(*(np.zeros((0,), x.dtype) for x in shapes))
     full = _cluster.concat(local, name="monte_carlo")
     return Metrics(*(jnp.asarray(x) for x in full))
 
@@ -333,19 +336,28 @@ def _agree(ident: dict, extra: dict) -> None:
                          + " | ".join(f"process {q}: {d}" for q, d in bad) + "; nothing was written.")
 
 
+_ERRORS = {"OutDirError": OutDirError, "ValueError": ValueError, "OSError": OSError}
+
+
 def _on_all(fn, name: str):
-    """Run ``fn()`` on process 0 and hand its result (JSON) or its ValueError to every process."""
+    """Run ``fn()`` on process 0 and hand its result (JSON) to every process; if it
+    raises, every process raises (the others a copy: no one is left waiting)."""
     if not _cluster.active():
         return fn()
-    payload = None
+    payload, error = None, None
     if _cluster.is_main():
         try:
             payload = json.dumps({"ok": fn()})
-        except ValueError as exc:
-            payload = json.dumps({"error": str(exc), "type": type(exc).__name__})
+        except Exception as exc:  # noqa: BLE001  (re-raised below, here and on the others)
+            error = exc
+            kind = next((k for k, t in _ERRORS.items() if type(exc) is t), None) or (
+                "OSError" if isinstance(exc, OSError) else "ValueError" if isinstance(exc, ValueError) else None)
+            payload = json.dumps({"error": f"on process 0: {exc}" if kind is None else str(exc), "type": kind})
     got = json.loads(_cluster.broadcast_bytes(payload.encode() if payload else None, name).decode())
+    if error is not None:
+        raise error
     if "error" in got:
-        raise (OutDirError if got["type"] == "OutDirError" else ValueError)(got["error"])
+        raise _ERRORS.get(got["type"], RuntimeError)(got["error"])
     return got["ok"]
 
 

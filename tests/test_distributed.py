@@ -12,8 +12,9 @@ processes, which
 3. start a streamed run, in which process 1 SIGKILLs itself right after writing
    its first chunk file; the test then kills process 0 too (the job is dead).
 
-Meanwhile this (pytest) process computes the references, one process with one
-device: the same streamed run uninterrupted, and the in-memory run. Then it
+This (pytest) process computes the references, one process with one device:
+the same streamed run uninterrupted (first: in CI process 0 then loads its
+compiled program from the persistent cache), and the in-memory run. Then it
 *resumes* the killed two-process run (another process count: the per-seed
 metrics do not depend on it): only the missing chunks are computed, the
 finished ones are reused untouched, and ``per_seed.csv`` equals the
@@ -73,8 +74,10 @@ _DRIVER = textwrap.dedent(r"""
     except ValueError as exc:
         res["mismatch"] = str(exc)
     m = ij.monte_carlo(sc, n_seeds=n, chunk_size=chunk)  # in memory: gathered on every process
+    one = ij.monte_carlo(sc, n_seeds=chunk, chunk_size=chunk)  # one chunk: process 1 has none to compute
     if pid == 0:
         np.savez(os.path.join(d, "in_memory.npz"), **{k: np.asarray(v) for k, v in m._asdict().items()})
+        np.savez(os.path.join(d, "in_memory_one_chunk.npz"), **{k: np.asarray(v) for k, v in one._asdict().items()})
         json.dump(res, open(os.path.join(d, "result.json"), "w"))
     if pid == 1:  # die for real, right after the first chunk file of the streamed run is in place
         save = _io.savez
@@ -135,10 +138,11 @@ def runs(tmp_path_factory):
     (d / "mm").mkdir(parents=True)  # a directory the mismatched call must not touch
     (d / "mm" / stream.RUN_FILE).write_text("{}")
     mm_before = _tree(d / "mm")
+    sc = ij.default_scenario(**SCENARIO)
+    # First, so that process 0 of the launch finds this program in CI's persistent compilation cache.
+    ref = ij.monte_carlo(sc, n_seeds=N_SEEDS, chunk_size=CHUNK, out=tmp / "one")
     procs = _launch("mc", d, dict(scenario=SCENARIO, n=N_SEEDS, chunk=CHUNK), _env(tmp))
     try:
-        sc = ij.default_scenario(**SCENARIO)
-        ref = ij.monte_carlo(sc, n_seeds=N_SEEDS, chunk_size=CHUNK, out=tmp / "one")
         mem = ij.monte_carlo(sc, n_seeds=N_SEEDS, chunk_size=CHUNK)  # the same compiled program
         deadline = time.monotonic() + 300
         while procs[1].poll() is None:  # process 1 kills itself after its first chunk
@@ -179,9 +183,10 @@ def test_killed_two_process_run_resumes_to_the_uninterrupted_file(runs):
 
 
 def test_two_process_in_memory_run_equals_one_process(runs):
-    with np.load(runs["d"] / "in_memory.npz") as z:
+    with np.load(runs["d"] / "in_memory.npz") as z, np.load(runs["d"] / "in_memory_one_chunk.npz") as z1:
         for f in ij.Metrics._fields:
             np.testing.assert_array_equal(z[f], np.asarray(getattr(runs["mem"], f)), err_msg=f)
+            np.testing.assert_array_equal(z1[f], np.asarray(getattr(runs["mem"], f))[:CHUNK], err_msg=f)
 
 
 def test_per_seed_csv_holds_the_in_memory_metrics(runs):
