@@ -199,7 +199,7 @@ def main(argv=None) -> None:
         return gather_worker(a) if a.gather else worker(a)
     meta = dict(cpu_count=os.cpu_count(), load_avg_start=os.getloadavg(), date=time.strftime("%Y-%m-%d %H:%M"))
     if a.gather:
-        res, usage = _spawn(["--worker", "--gather", "--repeats", str(a.repeats)], 2)
+        res, _ = _spawn(["--worker", "--gather", "--repeats", str(a.repeats)], 2)
         print("| gather of a 16-seed tuning step (2 processes) | ms per call |\n|---|---|")
         for k, v in res["gather_s"].items():
             print(f"| {k} | {1e3 * v:.2f} |")

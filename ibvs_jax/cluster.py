@@ -182,9 +182,11 @@ def _preflight(host: str, port: int, n: int, pid: int, timeout_s: float) -> None
 
 
 def _server(port: int) -> socket.socket:
-    try:
-        if socket.has_dualstack_ipv6():
+    """Listen on every interface, as jax.distributed's service will (``[::]:port``)."""
+    if socket.has_dualstack_ipv6():
+        with contextlib.suppress(OSError):  # IPv6 off in the kernel: IPv4 only, below
             return socket.create_server(("::", port), family=socket.AF_INET6, dualstack_ipv6=True)
+    try:
         return socket.create_server(("", port))
     except OSError as exc:
         raise ClusterError(f"process 0 cannot listen on port {port} ({exc.strerror or exc}): pick a free port "
@@ -218,7 +220,7 @@ def _preflight_coordinator(port, n, addr, timeout_s, deadline):
             srv.settimeout(left)
             try:
                 conn, _ = srv.accept()
-            except (socket.timeout, TimeoutError):
+            except TimeoutError:
                 continue
             try:
                 words = _readline(conn, time.monotonic() + 5.0).split()

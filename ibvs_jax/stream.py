@@ -298,7 +298,8 @@ def _claim(out: str, ident: dict, resume: bool, launch: str) -> dict:
         try:
             with open(path) as fh:
                 old = json.load(fh)
-            old_ident, run_id = old["settings"], old["run_id"]
+            old_ident = old["settings"]
+            old["run_id"]  # noqa: B018  (KeyError below if missing)
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise OutDirError(f"out directory {out!r}: {RUN_FILE} is unreadable ({type(exc).__name__}); nothing was "
                               f"changed: delete the directory to start over, or choose another.") from None
