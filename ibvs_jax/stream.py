@@ -389,8 +389,14 @@ def stream(fn, fn_global, sc, keys, *, seed, out, resume: bool = False, chunk_si
         _agree(ident, {"resume": bool(resume), "out": out})
     launch = _on_all(lambda: uuid.uuid4().hex, "mc-launch")
     manifest = _on_all(lambda: _claim(out, ident, resume, launch), "mc-claim")
-    if _cluster.active() and not _cluster.is_main():
-        _check_shared(out, launch)
+    if _cluster.active():  # every process sees process 0's manifest, or all of them stop
+        errs = [json.loads(b) for b in _cluster.allgather_bytes(
+            json.dumps(None if _cluster.is_main() else _shared_error(out, launch)).encode(), "mc-shared")]
+        bad = [f"process {q}" for q, e in enumerate(errs) if e]
+        if bad:
+            raise ValueError(f"out directory {out!r} is not the one process 0 writes to ({', '.join(bad)} cannot "
+                             f"see its {RUN_FILE} of this launch): give every process the same directory on a "
+                             f"shared filesystem.")
     run_id = manifest["run_id"]
     C = n_chunks(n, chunk_size)
     # Every process sees the same list (process 0's listing), taken before anyone writes.
@@ -422,19 +428,22 @@ def stream(fn, fn_global, sc, keys, *, seed, out, resume: bool = False, chunk_si
     return _on_all(merge, "mc-summary")
 
 
-def _check_shared(out: str, launch: str, wait_s: float = 30.0) -> None:
-    """A process other than 0 sees process 0's manifest of this launch: ``out`` is one shared directory."""
+def _shared_error(out: str, launch: str, wait_s: float = 30.0) -> str | None:
+    """None if this process sees process 0's manifest of this launch (``out`` is one shared
+    directory), else what it saw."""
     path = os.path.join(out, RUN_FILE)
     deadline = time.monotonic() + wait_s
+    seen = "no file"
     while True:  # a network filesystem may show the new file a little later
-        with contextlib.suppress(OSError, ValueError):
+        try:
             with open(path) as fh:
                 if json.load(fh).get("launch") == launch:
-                    return
+                    return None
+            seen = "another launch's manifest"
+        except (OSError, ValueError) as exc:
+            seen = type(exc).__name__
         if time.monotonic() > deadline:
-            raise ValueError(f"out directory {out!r} is not the one process 0 writes to (its {RUN_FILE} of this "
-                             f"launch is not visible here after {wait_s:g} s): give every process the same "
-                             f"directory on a shared filesystem.")
+            return seen
         time.sleep(0.2)
 
 
