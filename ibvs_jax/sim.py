@@ -36,7 +36,7 @@ from . import interpolator as _interp
 from . import observer as _observer
 from . import ph_spline as _ph
 from . import robot as _robot
-from . import schedules as _schedules
+from . import _schedule_core as _schedules
 from ._pytree import (
     as_float,
     check_choice,

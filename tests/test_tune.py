@@ -447,7 +447,7 @@ def test_named_losses_and_the_tradeoff_warning():
     (dict(patience=0), ValueError, r"patience must be an integer >= 1"),
     (dict(resume=True), ValueError, r"resume=True needs checkpoint_path"),
     (dict(optimizer="adam"), TypeError, r"optax.GradientTransformation; got str"),
-    (dict(loss="lag"), ValueError, r"loss must be one of contour, contour\+tracking, corners; got 'lag'"),
+    (dict(loss="lag"), ValueError, r"loss must be one of contour, contour\+tracking, corners, max\+rms; got 'lag'"),
     (dict(starts=0), ValueError, r"starts must be an integer >= 1; got 0"),
     (dict(starts=2.5), ValueError, r"starts must be an integer >= 1"),
     (dict(starts=True), ValueError, r"starts must be an integer >= 1"),

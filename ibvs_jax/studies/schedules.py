@@ -20,7 +20,6 @@ generated contours with sharper and rounder corners.
 
 from __future__ import annotations
 
-import math
 
 import jax.numpy as jnp
 import numpy as np
