@@ -58,6 +58,7 @@ def _stat(path):
         return st.st_ino, st.st_mtime_ns, fh.read()
 
 
+@pytest.mark.long  # ~32 s; CI: tests/test_distributed.py kills a streamed run and resumes it to the same file
 def test_cli_sigint_then_resume_loses_nothing(tmp_path):
     out, ref, cache = tmp_path / "mc", tmp_path / "ref", tmp_path / "jax-cache"
     first = out / "chunks" / "chunk_0000000.npz"

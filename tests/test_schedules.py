@@ -58,13 +58,17 @@ def test_gain_multipliers_follow_the_formula(sc):
     assert kap_grid.max() < raw.max()
 
 
-def test_zero_weights_are_todays_loop_exactly(sc):
+@pytest.mark.long  # ~20 s (two float64 compilations); pytest -m long
+def test_zero_gain_weights_are_todays_loop_exactly(sc):
     key = jax.random.key(4)
     short = sc.replace(n_steps=80, truncated=True)
     r0 = sim.simulate(short, key)
     r1 = sim.simulate(S.apply(short, kind="gains", n_steps=80), key)
     for f in ("f", "q", "v_c", "tau"):
         np.testing.assert_array_equal(np.asarray(getattr(r1, f)), np.asarray(getattr(r0, f)), err_msg=f)
+
+
+def test_zero_feed_weights_are_the_s_curve(sc):
     # zero feed weights: the warped profile is the S-curve (r ≡ 1, τ = t).
     s3 = S.apply(sc, kind="feed")
     p = jax.jit(S.warped_profile)(s3)

@@ -77,6 +77,7 @@ def test_grad_matches_central_differences(controller):
         assert abs(grad - fd) <= 1e-5 * abs(fd) + 1e-9, (name, i, grad, fd)
 
 
+@pytest.mark.long  # ~22 s, full horizon; deselected in CI for its 7-minute budget: pytest -m long
 def test_grad_finite_on_full_horizon():
     sc = ij.default_scenario()
     keys = ij.seed_keys(0, 2)
@@ -218,6 +219,7 @@ def test_default_pi_is_the_linearised_smc():
     np.testing.assert_allclose(np.asarray(v_smc), np.asarray(v_pi), rtol=1e-6)
 
 
+@pytest.mark.long  # ~22 s (64-seed runs); CI checks the same claim in the reproduce quick run (smc_beats_pi)
 def test_paper_claim_smc_beats_pi_with_wrong_fixed_depth(claim_runs):
     """Paper Fig. 8: with a 15 %-wrong fixed depth SMC-tanh beats PI in every
     category (mean and max of tracking and contour error, averaged over seeds).
@@ -231,6 +233,7 @@ def test_paper_claim_smc_beats_pi_with_wrong_fixed_depth(claim_runs):
         assert d.mean() > 1.96 * d.std(ddof=1) / np.sqrt(d.size), name
 
 
+@pytest.mark.long  # shares the 64-seed runs above; CI: the reproduce quick run (observer_beats_fixed)
 def test_paper_claim_observer_vs_fixed_depth(claim_runs):
     """Paper Fig. 11: the observer 'slightly outperforms' the fixed depth,
     'especially in tracking error'. With σ = 0.5 px image noise this does NOT

@@ -623,6 +623,7 @@ def test_cli_tune_end_to_end(tmp_path, capsys, monkeypatch, short):
     np.testing.assert_allclose(d["after"]["contour_rms"]["mean"], np.mean(res.after.contour_rms), rtol=1e-9)
 
 
+@pytest.mark.long  # ~22 s; deselected in CI for its 7-minute budget: pytest -m long
 def test_forward_mode_gradient_equals_reverse_mode():
     """grad_mode="forward" (one jvp per scalar gain) = reverse mode to 1e-8 (float64),
     per seed, for all 8 default scalars of SMC-tanh + observer; "auto" picks forward

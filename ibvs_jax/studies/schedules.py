@@ -132,7 +132,8 @@ def run(ctx: Context) -> StudyResult:
             wall.update(constant=r2.wall_s + r2b.wall_s, gain_schedule=r3.wall_s)
         else:  # quick: the gain + feed schedule straight from the hand gains (CI covers the code path)
             both0 = _sch.apply(sc1, kind="both", behind_px=BEHIND_PX)
-        r4 = _fit(ctx, both0)
+        # (quick: two of the schedules only, a smaller forward-mode program for CI)
+        r4 = _fit(ctx, both0, **({} if s.sched_full else {"gains": ("schedule.k", "schedule.feed")}))
         variants[VARIANTS[3]] = r4.scenario
         wall["gain_feed_schedule"] = r4.wall_s
         row = {}
