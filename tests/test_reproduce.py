@@ -330,13 +330,13 @@ def test_quick_run_writes_report_results_and_figures(quick_run):
     assert doc["studies"]["robustness"]["robust_vs_hand"] == {}
     assert "Which basin each start ended in" in report
     assert doc["meta"]["runtime_s"] > 0 and doc["meta"]["versions"]["jax"]
-    # the schedules study (issue 15) at its quick level: the hand gains and a gain + feed schedule
-    # tuned through the loop, on the same held-out seeds; its JSON also in DIR/schedules.json
+    # the schedules study (issue 15) at its quick level: the hand gains and an untrained feed
+    # schedule, on the same held-out seeds; its JSON also in DIR/schedules.json
     sch = doc["studies"]["schedules"]
     assert [p["variant"] for p in sch["pareto"]] == ["hand", "gain + feed schedule"]
     for p in sch["pareto"]:
         assert p["n_seeds"] == R.LEVELS["quick"].sched_eval and p["n_nonfinite"] == 0
-        assert p["lap_time_s"] > 17 and p["contour_max_px"] >= p["contour_rms_px"] > 0
+        assert 17.3 < p["lap_time_s"] < 17.7 and p["contour_max_px"] >= p["contour_rms_px"] > 0  # the same lap time
     assert json.loads((out / "schedules.json").read_text())["pareto"] == sch["pareto"]
     assert {"pareto", "learned", "along"} <= set(doc["figures"])
 

@@ -128,8 +128,12 @@ def test_gradients_wrt_schedule_weights_match_central_differences(sc):
         return jnp.mean(jnp.sum(err * err, -1)) + S.penalty(x)
 
     th = {n: jnp.log(tuning.get_path(s2, n)) for n in names}
-    g = jax.jit(jax.grad(f))(th)
-    fj = jax.jit(f)
+    vg = jax.jit(jax.value_and_grad(f))  # one compilation: the differences use its value
+    g = vg(th)[1]
+
+    def fj(t):
+        return vg(t)[0]
+
     h = 1e-5
     for n in names:
         for j in (1, 4):

@@ -76,6 +76,7 @@ def two_devices(tmp_path_factory):
     return json.loads(out.read_text())
 
 
+@pytest.mark.long  # the 2-device subprocess, ~75 s; CI shards Monte Carlo over 2 devices in the reproduce quick run and over 2 processes in test_distributed.py
 def test_sharded_value_and_grad_equals_single_device(two_devices):
     r = two_devices["batch"]
     assert r["v1"] > 0.05  # a real loss (lap-1 errors of a short horizon), not an empty mask
@@ -84,6 +85,7 @@ def test_sharded_value_and_grad_equals_single_device(two_devices):
     assert r["coll"] == [], r["coll"]
 
 
+@pytest.mark.long  # shares the 2-device subprocess above; pytest -m long
 def test_tuner_objective_sharded_without_collectives(two_devices):
     r = two_devices["tune"]
     assert "seed" in r["sharded"]  # the training seeds really are split over the 2 devices

@@ -246,6 +246,7 @@ def test_paper_claim_observer_vs_fixed_depth(claim_runs):
     assert _mean(obs, "tracking_mean") > _mean(fixed, "tracking_mean")
 
 
+@pytest.mark.long  # ~14 s; CI: the reproduce quick run (observer_beats_fixed_noise_free)
 def test_observer_beats_fixed_depth_noise_free():
     keys = KEYS  # noise-free: the seeds do not matter, the shapes reuse compiled code
     fixed = ij.monte_carlo(ij.default_scenario(depth_mode="fixed", sigma_px=0.0), keys=keys)

@@ -206,6 +206,7 @@ def test_huge_steps_keep_gains_positive_and_finite(poor):
         assert np.all(np.isfinite(g)) and np.all(np.asarray(g) > 0), (name, g)
 
 
+@pytest.mark.long  # ~20 s; deselected in CI for its 7-minute budget: pytest -m long
 def test_nonfinite_step_is_skipped_and_does_not_poison_adam(poor, monkeypatch):
     vg, ev = T.cached_objective(poor, T.default_gains(poor))
     calls = {"n": 0}

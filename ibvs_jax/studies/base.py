@@ -128,7 +128,7 @@ LEVELS = {
         tune_steps=6, tune_seeds=4, tune_val=8, tune_lr=0.1,
         sr50_crossover_hz=(8.0, 12.5), sr50_gain_scale=(0.75, 1.0), sr1k_latency_steps=(),
         gif_step_s=1.0, cmaes=False, tune_starts=2,
-        sched_feeds=(60.0,), sched_steps=1, sched_seeds=2, sched_eval=32,
+        sched_feeds=(60.0,), sched_steps=0, sched_seeds=2, sched_eval=32,
     ),
     "smoke": Settings(
         level="smoke", chunk=4, n_main=4, n_sweep=4,

@@ -42,6 +42,9 @@ NAME = "schedules"
 #: 60 steps: −6 % max error with it, −2.8 % without).
 BEHIND_PX = 60.0
 
+#: The quick level's untrained feed-schedule weights (local curvature, lowest κ first).
+QUICK_FEED_WEIGHTS = [0.3, 0.2, 0.0, -0.3, -0.6, -0.9]
+
 VARIANTS = ("hand", "tuned constant", "gain schedule", "gain + feed schedule")
 #: Generated contours of the transfer check: rounded plates ("belt around pulleys", m,
 #: relative to the built-in object's centre) with sharper and rounder corners than the built-in one.
@@ -130,12 +133,15 @@ def run(ctx: Context) -> StudyResult:
             r2b = _fit(ctx, r2.scenario, steps=2 * s.sched_steps)
             variants.update({VARIANTS[1]: r2b.scenario, VARIANTS[2]: sc3})
             wall.update(constant=r2.wall_s + r2b.wall_s, gain_schedule=r3.wall_s)
-        else:  # quick: the gain + feed schedule straight from the hand gains (CI covers the code path)
-            both0 = _sch.apply(sc1, kind="both", behind_px=BEHIND_PX)
-        # (quick: two of the schedules only, a smaller forward-mode program for CI)
-        r4 = _fit(ctx, both0, **({} if s.sched_full else {"gains": ("schedule.k", "schedule.feed")}))
-        variants[VARIANTS[3]] = r4.scenario
-        wall["gain_feed_schedule"] = r4.wall_s
+            r4 = _fit(ctx, both0)
+            variants[VARIANTS[3]] = r4.scenario
+            wall["gain_feed_schedule"] = r4.wall_s
+        else:
+            # Quick (CI's budget): not trained — the CNC heuristic (feed slower where the curvature is
+            # larger, at the same lap time) on the hand gains, through the same study code.
+            r4 = None
+            variants[VARIANTS[3]] = _sch.apply(sc1, kind="both", behind_px=BEHIND_PX,
+                                               weights={"feed": QUICK_FEED_WEIGHTS + [0.0] * 6})
         row = {}
         for name, sc in variants.items():
             b = ctx.evaluate(sc, f"{name} {V:g} px/s", n=n_eval, seed=EVAL_SEED)
@@ -147,15 +153,15 @@ def run(ctx: Context) -> StudyResult:
         res.setdefault("tuned", {})[f"{V:g}"] = {
             **({"constant_gains": gains_jsonable(_tune.gains_of(variants[VARIANTS[1]], _tune.default_gains(sc1))),
                 "gain_schedule": _schedule_json(variants[VARIANTS[2]])} if s.sched_full else {}),
-            "gain_feed_schedule": _schedule_json(r4.scenario),
-            "gain_feed_schedule_constant_part": gains_jsonable({k: v for k, v in r4.gains_after.items()
-                                                                if not k.startswith("schedule.")}),
+            "gain_feed_schedule": _schedule_json(variants[VARIANTS[3]]),
+            **({"gain_feed_schedule_constant_part": gains_jsonable({k: v for k, v in r4.gains_after.items()
+                                                                   if not k.startswith("schedule.")})} if r4 else {}),
             "wall_s": wall}
     V0 = _sim.DEFAULTS["feed_rate"] if _sim.DEFAULTS["feed_rate"] in runs else s.sched_feeds[0]
     if not s.sched_full:
-        res["note"] = (f"level {s.level!r}: hand gains and a gain + feed schedule tuned for {s.sched_steps} step(s) "
-                       f"only (the comparison with tuned constant gains, the minimum lap time and the transfer check "
-                       f"run at the full level)")
+        res["note"] = (f"level {s.level!r}: the hand gains and, untrained, a feed schedule slower where the curvature "
+                       f"is larger (weights {QUICK_FEED_WEIGHTS}) — training, the comparison with tuned constant gains, "
+                       f"the minimum lap time and the transfer check run at the full level")
         ctx.status("schedules: figures")
         figs.update(_figures(ctx, res, runs, V0))
         ctx.out.mkdir(parents=True, exist_ok=True)
@@ -383,6 +389,8 @@ def claims(r: dict) -> list:
 
 def section(r: dict, figs: dict) -> list:
     L = ["## Beyond the paper: curvature-scheduled gains and feed rate, trained end to end\n", f"{r['setup']}\n"]
+    if r.get("note"):
+        L.append(f"> **Note:** {r['note']}.\n")
     L.append(img(figs, "pareto") + "\n" + img(figs, "learned") + "\n" + img(figs, "along") + "\n")
     rows = []
     for p in r["pareto"]:
