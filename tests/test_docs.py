@@ -50,8 +50,8 @@ UNRUN_PAGES = {
     "errors.md": "the README's checked-mode block, which tests/test_readme.py runs",
     "tuning.md": "tune(steps=100): the README's quick start runs the same call at 2 steps",
     "cluster.md": "calls made in several processes (10**6 seeds); tests/test_distributed.py runs them in two",
-    "schedules.md": "two 60-step tunings on the full horizon (minutes); tests/test_schedules.py and the schedules "
-                    "study's quick level (tests/test_reproduce.py) make the same calls",
+    "schedules.md": "two 60-step tunings on the full horizon (minutes); the schedules study makes the same calls "
+                    "at the full level (python experiments/schedules.py)",
 }
 
 #: Arguments a public callable may leave undocumented, with the reason. Keep it empty.

@@ -40,6 +40,7 @@ def test_joint_hold_equals_the_reference(quantize):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.long  # ~12 s; CI: the per-step equality tests of the fused hold and the lean step; pytest -m long
 def test_closed_loop_metrics_equal_with_the_fused_hold(monkeypatch):
     """Whole rollout, float64: fused vs reference joint loop, metrics to 1e-10."""
     sc = ij.make_scenario(feed_rate=240.0, laps=1, n_steps=120, quantize_encoders=False)

@@ -111,6 +111,7 @@ def test_feed_schedule_keeps_the_lap_time_and_integrates_consistently(sc):
     assert float(S.penalty(s2)) > 0.0
 
 
+@pytest.mark.long  # ~30 s (a float64 closed-loop gradient); CI: the lap-time gradient below and test_sim's closed-loop FD checks; pytest -m long
 def test_gradients_wrt_schedule_weights_match_central_differences(sc):
     """float64, encoder quantisation off, a short run: d(loss)/d(log-multiplier) = d/dw."""
     base = ij.default_scenario(quantize_encoders=False, feed_rate=150.0)
