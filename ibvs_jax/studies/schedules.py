@@ -243,34 +243,47 @@ def _equal_error(pareto: list, eps: float, t_const: float) -> dict:
 # --------------------------------------------------------------------------- figures
 
 
+def variant_colors() -> dict:
+    C = colors()
+    return {VARIANTS[0]: C.get("pi", "#d95f02"), VARIANTS[1]: "#7570b3", VARIANTS[2]: "#1b9e77", VARIANTS[3]: "#e7298a"}
+
+
+def pareto_figure(res: dict, path: str, cols: dict | None = None) -> str:
+    """Lap time against the lap-2 max contour error, every variant (left) and the tuned ones
+    zoomed (right), from the study's numbers alone (``res``: its JSON)."""
+    plt = pyplot()
+    cols = cols or variant_colors()
+    mt = res.get("min_lap_time")
+    with style():
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4.0))
+        for ax, shown in zip(axes, (VARIANTS, VARIANTS[1:])):
+            for v in shown:
+                pts = sorted((p for p in res["pareto"] if p["variant"] == v), key=lambda p: p["lap_time_s"])
+                if not pts:
+                    continue
+                ax.errorbar([p["lap_time_s"] for p in pts], [p["contour_max_px"] for p in pts],
+                            yerr=[p["ci95"]["contour_max_px"] for p in pts], color=cols[v], marker="o", ms=4, lw=1.3,
+                            capsize=2.5, label=v)
+            if mt:
+                ax.errorbar([mt["lap_time_s"]], [mt["contour_max_px"]], yerr=[mt["ci95"]["contour_max_px"]],
+                            color="k", marker="*", ms=10, ls="none", capsize=2.5,
+                            label=f"minimum lap time at ε = {mt['epsilon_px']:.3f} px ({mt['speedup_vs_constant']:.2f}×)")
+                ax.axhline(mt["epsilon_px"], color="k", lw=0.6, ls=":")
+            ax.set_xlabel("lap-2 time of the command (s)")
+            ax.set_ylabel("lap-2 max contour error (px)")
+        axes[0].set_title(f"Lap time vs precision (mean of {res['pareto'][0]['n_seeds']} held-out seeds, 95 % CI)")
+        axes[1].set_title("the tuned variants (zoom)")
+        axes[0].legend(loc="best")
+        fig.tight_layout()
+        return save(fig, path)
+
+
 def _figures(ctx: Context, res: dict, runs: dict, V0: float) -> dict:
     plt = pyplot()
-    C = colors()
-    cols = {VARIANTS[0]: C.get("pi", "#d95f02"), VARIANTS[1]: "#7570b3", VARIANTS[2]: "#1b9e77",
-            VARIANTS[3]: "#e7298a"}
+    cols = variant_colors()
     figs = {}
-    with style():
-        fig, ax = plt.subplots(figsize=(6.4, 4.2))
-        for v in VARIANTS:
-            pts = sorted((p for p in res["pareto"] if p["variant"] == v), key=lambda p: p["lap_time_s"])
-            if not pts:
-                continue
-            ax.errorbar([p["lap_time_s"] for p in pts], [p["contour_max_px"] for p in pts],
-                        yerr=[p["ci95"]["contour_max_px"] for p in pts], color=cols[v], marker="o", ms=4, lw=1.3,
-                        capsize=2.5, label=v)
-        mt = res.get("min_lap_time")
-        if mt:
-            ax.errorbar([mt["lap_time_s"]], [mt["contour_max_px"]], yerr=[mt["ci95"]["contour_max_px"]], color="k",
-                        marker="*", ms=10, ls="none", capsize=2.5,
-                        label=f"minimum lap time at ε = {mt['epsilon_px']:.3f} px ({mt['speedup_vs_constant']:.2f}×)")
-            ax.axhline(mt["epsilon_px"], color="k", lw=0.6, ls=":")
-        ax.set_xlabel("lap-2 time of the command (s)")
-        ax.set_ylabel("lap-2 max contour error (px)")
-        ax.set_title(f"Lap time vs precision (mean of {res['pareto'][0]['n_seeds']} held-out seeds, 95 % CI)")
-        ax.legend(loc="best")
-        fig.tight_layout()
-        figs["pareto"] = ctx.figure(save(fig, ctx.fig_path("schedules_pareto.png")),
-                                    "Pareto front: lap time against the lap-2 max contour error.")
+    figs["pareto"] = ctx.figure(pareto_figure(res, ctx.fig_path("schedules_pareto.png"), cols),
+                                "Pareto front: lap time against the lap-2 max contour error.")
     sc4, b4 = runs[V0][VARIANTS[3]]
     sch = sc4.schedule
     learned = [(lab, runs[V0][v][0].schedule, cols[v]) for v, lab in ((VARIANTS[2], "gain schedule"),
