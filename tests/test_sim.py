@@ -41,7 +41,8 @@ GRAD_CASES = {
 }
 
 
-@pytest.mark.parametrize("controller", list(GRAD_CASES))
+# (PI's case is long, ~17 s: CI checks the SMC-tanh case; pytest -m long runs both)
+@pytest.mark.parametrize("controller", ["smc_tanh", pytest.param("pi", marks=pytest.mark.long)])
 def test_grad_matches_central_differences(controller):
     from ibvs_jax.tuning import get_path, set_path
 
@@ -126,6 +127,7 @@ def test_observer_converges_inside_the_loop():
     assert err[moving].max() < 0.01
 
 
+@pytest.mark.long  # ~12 s; CI: the golden reproduce run pins every number of a seeded run; pytest -m long
 def test_same_key_identical_and_vmap_equals_loop():
     keys = ij.seed_keys(5, 3)
     sim_j = jax.jit(sim._simulate)

@@ -149,6 +149,7 @@ def test_other_starting_gains_share_the_compiled_objective(poor):
     assert res.steps_done == 1
 
 
+@pytest.mark.long  # ~11 s; CI: the README block and the reproduce quick run tune and score on held-out seeds; pytest -m long
 def test_heldout_metrics_match_independent_monte_carlo(poor, tuned):
     keys, _ = T.heldout_seeds(0, SEEDS)["test"]
     # The objective writes exp(log g) (within an ulp of g): compare like with like.
