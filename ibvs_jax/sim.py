@@ -685,7 +685,8 @@ def _loop(sc: Scenario, key: jax.Array) -> _Loop:
     prof = profile(sc)
     cmd = _interp.interpolate(sc.path, prof, sc.Tv, T, sc.interp_method)
     # Curvature-scheduled gains at the command's arc length (issue 15): per-step multipliers, data of the scan.
-    gmul = _schedules.gain_multipliers(sc, prof.distance(jnp.arange(T, dtype=dtype) * sc.Tv))
+    gmul = (_schedules.gain_multipliers(sc, prof.distance(jnp.arange(T, dtype=dtype) * sc.Tv))
+            if sc.schedule is not None and sc.schedule.on_gains else {})
     draws = _camera.draw_measurement(key, T, dtype)
     f_ref_all = cmd.f_star
     if sc.compare_delayed and d > 0:

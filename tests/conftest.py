@@ -114,6 +114,21 @@ def count_compiles():
                 unregister(listener)
 
 
+# --------------------------------------------------------------------------- the command line
+
+
+def run_cli(argv, capsys):
+    """``ibvs_jax.cli.main(argv)`` in this process: ``(exit status, stderr)`` (argparse's
+    ``SystemExit`` becomes its status)."""
+    from ibvs_jax import cli
+
+    try:
+        rc = cli.main(argv)
+    except SystemExit as e:  # argparse
+        rc = e.code
+    return rc, capsys.readouterr().err
+
+
 # --------------------------------------------------------------------------- scheduling
 
 #: Files that hold the longest tests start first, so that with ``pytest -n auto

@@ -42,7 +42,9 @@ import numpy as np
 import pytest
 
 import ibvs_jax as ij
-from ibvs_jax import cli, cluster, stream
+from ibvs_jax import cluster, stream
+
+from conftest import run_cli
 
 N_SEEDS, CHUNK = 24, 2  # 12 chunks, 6 per process
 SCENARIO = dict(feed_rate=240.0, laps=1, n_steps=20, depth_mode="fixed")  # 0.4 s of sim time
@@ -257,14 +259,6 @@ def test_stale_output_directory_is_refused_untouched(runs):
         ij.monte_carlo(sc, n_seeds=4, out=legacy, checkpoint_dir=legacy)
 
 
-def _main(argv, capsys):
-    try:
-        rc = cli.main(argv)
-    except SystemExit as e:  # argparse
-        rc = e.code
-    return rc, capsys.readouterr().err
-
-
 CLI_CASES = [
     ("num-processes-zero", ["--num-processes", "0"], r"--num-processes must be an integer >= 1; got '0'"),
     ("process-id-too-big", ["--num-processes", "2", "--process-id", "2", "--coordinator", "127.0.0.1:5"],
@@ -280,7 +274,7 @@ CLI_CASES = [
 @pytest.mark.parametrize("cid,argv,match", CLI_CASES, ids=[c[0] for c in CLI_CASES])
 def test_cli_cluster_options_are_checked_before_jax_starts(capsys, monkeypatch, cid, argv, match):
     monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
-    rc, err = _main(["montecarlo", "--devices", "1", *argv], capsys)
+    rc, err = run_cli(["montecarlo", "--devices", "1", *argv], capsys)
     lines = err.splitlines()
     assert rc == 2 and len(lines) == 1 and lines[0].startswith("ibvs-jax: error: "), err
     assert __import__("re").search(match, lines[0]), lines[0]
@@ -290,7 +284,7 @@ def test_cli_refuses_a_directory_of_another_run(runs, capsys, monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
     one = runs["tmp"] / "one"
     before = _tree(one)
-    rc, err = _main(["montecarlo", "--devices", "1", "--out", str(one), "--seeds", str(N_SEEDS), "--resume"], capsys)
+    rc, err = run_cli(["montecarlo", "--devices", "1", "--out", str(one), "--seeds", str(N_SEEDS), "--resume"], capsys)
     lines = err.splitlines()
     assert rc == 2 and len(lines) == 1, err
     assert "holds a Monte Carlo run with other settings" in lines[0] and "nothing was changed" in lines[0], lines[0]
@@ -301,7 +295,7 @@ def test_unreachable_coordinator_times_out_with_one_line(capsys, monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
     port = _free_port()  # nobody listens there
     t = time.monotonic()
-    rc, err = _main(["montecarlo", "--devices", "1", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
+    rc, err = run_cli(["montecarlo", "--devices", "1", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
                      "--process-id", "1", "--init-timeout", "1"], capsys)
     assert time.monotonic() - t < 30
     lines = err.splitlines()

@@ -20,9 +20,11 @@ import numpy as np
 import pytest
 
 import ibvs_jax as ij
-from ibvs_jax import checks, cli, contour, feedrate, ph_spline, sim
+from ibvs_jax import checks, contour, feedrate, ph_spline, sim
 from ibvs_jax import tuning as tune_mod
 from ibvs_jax._pytree import as_float
+
+from conftest import run_cli
 
 NAN, INF = math.nan, math.inf
 
@@ -412,14 +414,6 @@ def test_check_metrics_and_evaluate_checked(sc):
 # ----------------------------------------------------------------------------- CLI
 
 
-def _main(argv, capsys):
-    try:
-        rc = cli.main(argv)
-    except SystemExit as e:  # argparse
-        rc = e.code
-    return rc, capsys.readouterr().err
-
-
 CLI_CASES = [
     ("controller", ["simulate", "--controller", "pid"],
      r"argument --controller: invalid choice: 'pid' \(choose from 'p', 'pi', 'smc_sign', 'smc_tanh'\)"),
@@ -452,7 +446,7 @@ def test_cli_rejects_bad_arguments(tmp_path, capsys, monkeypatch, cid, argv, mat
     monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))  # restored even if main touched it
     (tmp_path / "afile").write_text("x")
     argv = [a.format(tmp=tmp_path) for a in argv]
-    rc, err = _main(argv, capsys)
+    rc, err = run_cli(argv, capsys)
     assert rc == 2
     lines = err.splitlines()
     assert len(lines) == 1 and lines[0].startswith("ibvs-jax: error: "), err

@@ -18,6 +18,8 @@ import ibvs_jax as ij
 from ibvs_jax import schedules as S
 from ibvs_jax import sim, tuning
 
+from conftest import run_cli
+
 
 @pytest.fixture(scope="module")
 def sc():
@@ -216,12 +218,9 @@ def test_bad_use_is_refused_before_tracing(sc):
     (["--max-contour-error", "0"], "--max-contour-error"),
 ])
 def test_cli_tune_schedule_options_bad_input(argv, what, capsys):
-    from ibvs_jax import cli
-
-    with pytest.raises(SystemExit) as e:
-        cli.main(["tune", *argv])
-    assert e.value.code == 2
-    lines = capsys.readouterr().err.strip().splitlines()
+    rc, err = run_cli(["tune", *argv], capsys)
+    assert rc == 2
+    lines = err.strip().splitlines()
     assert len(lines) == 1 and what in lines[0], lines
 
 
