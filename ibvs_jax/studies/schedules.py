@@ -281,6 +281,7 @@ def pareto_figure(res: dict, path: str, cols: dict | None = None) -> str:
 def _figures(ctx: Context, res: dict, runs: dict, V0: float) -> dict:
     plt = pyplot()
     cols = variant_colors()
+    what = "Learned" if not res.get("note") else "Untrained (quick level)"  # the quick level trains nothing
     figs = {}
     figs["pareto"] = ctx.figure(pareto_figure(res, ctx.fig_path("schedules_pareto.png"), cols),
                                 "Pareto front: lap time against the lap-2 max contour error.")
@@ -299,14 +300,14 @@ def _figures(ctx: Context, res: dict, runs: dict, V0: float) -> dict:
         ax1.axhline(1.0, color="k", lw=0.6)
         ax1.set_xlabel("smoothed |curvature| κ̄ (1/px)")
         ax1.set_ylabel("gain / tuned constant gain")
-        ax1.set_title("Learned gain schedules g(κ)/g₀")
+        ax1.set_title(f"{what} gain schedules g(κ)/g₀")
         ax1.legend(ncol=2, fontsize=7)
         r, _ = _sch.feed_shape(sc4)
         L = float(sc4.path.length)
         sg = np.arange(sch.kappa.shape[0]) * (L / sch.kappa.shape[0])
         rv = np.asarray(r(jnp.asarray(sg, sch.kappa.dtype)), np.float64)
         kap = np.asarray(sch.kappa, np.float64)
-        ax2.plot(sg, float(sc4.feed.v) * rv, color=cols[VARIANTS[3]], lw=1.3, label="learned feed rate V(s)")
+        ax2.plot(sg, float(sc4.feed.v) * rv, color=cols[VARIANTS[3]], lw=1.3, label=f"{what.lower()} feed rate V(s)")
         ax2.axhline(float(sc4.feed.v), color=cols[VARIANTS[1]], lw=1.0, ls="--", label="constant feed (same lap time)")
         ax2.set_xlabel("arc length along the contour (px)")
         ax2.set_ylabel("feed rate (px/s)")
@@ -315,7 +316,7 @@ def _figures(ctx: Context, res: dict, runs: dict, V0: float) -> dict:
         ax2b.set_ylabel("smoothed |κ| (1/px, dotted)", color="0.4")
         ax2b.grid(False)
         ax2b.spines["right"].set_visible(True)
-        ax2.set_title(f"Learned feed rate along the contour ({V0:g} px/s lap time)")
+        ax2.set_title(f"{what} feed rate along the contour ({V0:g} px/s lap time)")
         ax2.legend(loc="lower left", fontsize=7)
         fig.tight_layout()
         figs["learned"] = ctx.figure(save(fig, ctx.fig_path("schedules_learned.png")),
