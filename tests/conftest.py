@@ -131,11 +131,20 @@ def run_cli(argv, capsys):
 
 # --------------------------------------------------------------------------- scheduling
 
-#: Files that hold the longest tests start first, so that with ``pytest -n auto
-#: --dist loadfile`` (the README test command) the long ones do not run alone on
-#: one core at the end while the other core idles. Order only; nothing skipped.
-_SLOW_FIRST = ("test_reproduce.py", "test_distributed.py", "test_sharding.py", "test_sim.py", "test_tune.py", "test_readme.py",
-               "test_resume.py", "test_review_fixes.py", "test_faults.py", "test_fused.py")
+#: Files that hold the longest tests start first (longest-processing-time-first),
+#: so that with ``pytest -n auto --dist loadfile`` (the README test command) the
+#: long ones do not run alone on one core at the end while the other core idles.
+#: Order only; nothing skipped. Ranked by each file's summed durations in CI.
+_SLOW_FIRST = ("test_reproduce.py", "test_readme.py", "test_tune.py", "test_docs.py", "test_sim.py",
+               "test_distributed.py", "test_faults.py", "test_review_fixes.py", "test_schedules.py",
+               "test_errors.py", "test_fused.py", "test_resume.py", "test_online_metrics.py", "test_sharding.py")
+
+
+def pytest_configure(config):
+    # pytest-xdist (>= 3.6) reorders --dist loadfile's files by their number of tests
+    # unless told not to; the order above is by time, which is what balances two cores.
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False
 
 
 def pytest_collection_modifyitems(config, items):
