@@ -134,10 +134,12 @@ def run_cli(argv, capsys):
 #: Files that hold the longest tests start first (longest-processing-time-first),
 #: so that with ``pytest -n auto --dist loadfile`` (the README test command) the
 #: long ones do not run alone on one core at the end while the other core idles.
-#: Order only; nothing skipped. Ranked by each file's summed durations in CI.
-_SLOW_FIRST = ("test_reproduce.py", "test_readme.py", "test_tune.py", "test_docs.py", "test_sim.py",
-               "test_distributed.py", "test_faults.py", "test_review_fixes.py", "test_schedules.py",
-               "test_errors.py", "test_fused.py", "test_resume.py", "test_online_metrics.py", "test_sharding.py")
+#: Order only; nothing skipped. Ranked by each file's summed durations in a CI run
+#: (``--durations=0``, 2026-12-15: 155 s, 75 s, 58 s, ... of 702 s in all).
+_SLOW_FIRST = ("test_reproduce.py", "test_tune.py", "test_docs.py", "test_readme.py", "test_review_fixes.py",
+               "test_distributed.py", "test_faults.py", "test_schedules.py", "test_sim.py", "test_fused.py",
+               "test_observer.py", "test_ph_spline.py", "test_robot.py", "test_metrics.py", "test_camera.py",
+               "test_errors.py", "test_feedrate.py", "test_online_metrics.py", "test_interpolator.py")
 
 
 def pytest_configure(config):

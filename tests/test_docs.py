@@ -89,7 +89,7 @@ def test_every_tutorial_has_a_knob_that_matches():
         assert not unused, f"SIZE_KNOBS[{page!r}] entries the tutorial no longer uses (update the table): {unused}"
 
 
-@pytest.mark.tutorial  # not in CI yet (7-minute budget, issue 17): pytest -m tutorial tests/test_docs.py
+@pytest.mark.tutorial  # in CI (the README test command); alone: pytest -m tutorial tests/test_docs.py
 @pytest.mark.parametrize("page", sorted(SIZE_KNOBS))
 def test_tutorial_runs(page, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # the tutorials write their figures into the current folder
