@@ -71,6 +71,8 @@ nav:
       - ibvs_jax.camera_view: api/camera_view.md
       - ibvs_jax.runtime: api/runtime.md
       - ibvs_jax.reproduce: api/reproduce.md
+      - ibvs_jax.studies: api/studies.md
+      - ibvs_jax.cli: api/cli.md
 
 plugins:
   - search

@@ -13,7 +13,7 @@ seeds and differentiates with ``jax.grad``::
 Components are importable on their own: ``ibvs_jax.contour``,
 ``ph_spline``, ``feedrate``, ``interpolator``, ``camera``, ``observer``,
 ``controllers``, ``robot``, ``metrics``; gain tuning is ``ij.tune`` (module
-``ibvs_jax.tuning``).
+``ibvs_jax.tuning``), curvature-scheduled gains and feed rate ``ibvs_jax.schedules``.
 """
 
 __version__ = "0.1.0"

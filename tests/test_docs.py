@@ -47,7 +47,6 @@ SIZE_KNOBS = {
 UNRUN_PAGES = {
     "index.md": "the README's quick start, which tests/test_readme.py runs",
     "monte_carlo.md": "the calls of the README's quick start (monte_carlo, seed_keys, value_and_grad(loss))",
-    "errors.md": "the README's checked-mode block, which tests/test_readme.py runs",
     "tuning.md": "tune(steps=100): the README's quick start runs the same call at 2 steps",
     "cluster.md": "calls made in several processes (10**6 seeds); tests/test_distributed.py runs them in two",
     "schedules.md": "two 60-step tunings on the full horizon (minutes); the schedules study makes the same calls "

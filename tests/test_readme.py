@@ -19,7 +19,6 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 SIZE_KNOB = {
     "steps=100": "steps=2",
     "n_seeds=256": "n_seeds=4",
-    "n_seeds=64": "n_seeds=2",
     "n_seeds=16": "n_seeds=2",
     "seed_keys(0, 16)": "seed_keys(0, 2)",
 }
@@ -43,7 +42,7 @@ def shrink(code: str) -> str:
 
 
 def test_readme_has_python_blocks_and_the_knob_matches():
-    assert len(BLOCKS) >= 2
+    assert len(BLOCKS) >= 1
     text = "\n".join(code for _, code in BLOCKS)
     unused = [k for k in SIZE_KNOB if k not in text]
     assert not unused, f"SIZE_KNOB entries no README block uses (update the table): {unused}"
