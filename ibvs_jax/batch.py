@@ -25,6 +25,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from . import _io
+from ._compile import jit as _jit
 from . import checks as _checks
 from . import cluster as _cluster
 from . import metrics as _metrics
@@ -98,14 +99,14 @@ def rollout_metrics(sc: Scenario, key: jax.Array, window: int | None = 10) -> Me
     return _metrics._online_finalize(sc, acc, jnp.stack([fx, fy], -1), loop.cmd.xi, lap, window)
 
 
-_batched = jax.jit(jax.vmap(rollout_metrics, in_axes=(None, 0)))
+_batched = _jit(jax.vmap(rollout_metrics, in_axes=(None, 0)))
 
 
 def _rollout_metrics_global(sc: Scenario, key: jax.Array) -> Metrics:
     return rollout_metrics(sc, key, None)
 
 
-_batched_global = jax.jit(jax.vmap(_rollout_metrics_global, in_axes=(None, 0)))
+_batched_global = _jit(jax.vmap(_rollout_metrics_global, in_axes=(None, 0)))
 
 
 def _global_contour_fallback(sc: Scenario, keys: jax.Array, mb: Metrics, devices=None) -> Metrics:
@@ -372,7 +373,7 @@ def _loss(sc: Scenario, keys: jax.Array) -> jax.Array:
     return loss_from_metrics(sc, jax.vmap(rollout_metrics, in_axes=(None, 0))(sc, keys))
 
 
-_loss_jit = jax.jit(_loss)
+_loss_jit = _jit(_loss)
 
 
 def loss(sc: Scenario, keys: jax.Array) -> jax.Array:
@@ -456,6 +457,6 @@ def _vg_partial_sums(mesh: Mesh):
     for ``mesh`` (memoised per device set)."""
     key = tuple(d.id for d in mesh.devices.flat)
     if key not in _VG_CACHE:
-        _VG_CACHE[key] = jax.jit(jax.shard_map(_vg_local, mesh=mesh, in_specs=(P(), P("seed")),
+        _VG_CACHE[key] = _jit(jax.shard_map(_vg_local, mesh=mesh, in_specs=(P(), P("seed")),
                                                out_specs=(P("seed"), P("seed")), check_vma=False))
     return _VG_CACHE[key]

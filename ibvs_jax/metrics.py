@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .ph_spline import PHSpline
+from ._compile import jit as _jit
 
 
 class Metrics(NamedTuple):
@@ -401,7 +402,7 @@ def _with_global_contour(m: Metrics, m_global: Metrics, idx=None) -> Metrics:
     return m._replace(**fields)
 
 
-evaluate_jit = jax.jit(_evaluate, static_argnames="window")
+evaluate_jit = _jit(_evaluate, static_argnames="window")
 
 
 def evaluate(sc, roll) -> Metrics:

@@ -32,6 +32,7 @@ from . import contour as _contour
 from . import controllers as _ctrl
 from . import feedrate as _feedrate
 from . import _lean
+from ._compile import jit as _jit
 from . import interpolator as _interp
 from . import observer as _observer
 from . import ph_spline as _ph
@@ -844,7 +845,7 @@ def _unpack(packed: jax.Array, sizes: dict) -> dict:
     return res
 
 
-_simulate_jit = jax.jit(_simulate)
+_simulate_jit = _jit(_simulate)
 
 
 def simulate(sc: Scenario, key: jax.Array) -> Rollout:

@@ -59,6 +59,7 @@ import optax
 from jax.flatten_util import ravel_pytree
 
 from . import _io
+from ._compile import jit as _jit
 from . import batch as _batch
 from . import cluster as _cluster
 from . import metrics as _metrics
@@ -295,8 +296,8 @@ def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, 
         vg_one = functools.partial(_forward_value_and_grad, one_seed)
     else:
         vg_one = jax.value_and_grad(one_seed, has_aux=True)
-    per_seed_vg = jax.jit(jax.vmap(vg_one, in_axes=(None, 0, 0)))
-    per_seed_ev = jax.jit(jax.vmap(one_seed, in_axes=(None, 0, 0)))
+    per_seed_vg = _jit(jax.vmap(vg_one, in_axes=(None, 0, 0)))
+    per_seed_ev = _jit(jax.vmap(one_seed, in_axes=(None, 0, 0)))
     # Several processes (jax.distributed): each computes its block of the seeds and the
     # per-seed results are gathered host-side, once per call (ibvs_jax.cluster); the
     # aggregation below then runs on identical inputs everywhere. One process: unchanged.
@@ -321,8 +322,8 @@ def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, 
     evaluate.per_seed = per_seed_ev
     # Each batch element with its own gains (theta with a leading element axis): the
     # multi-start tuner's one program for all starts (compiled only if used).
-    value_and_grad.per_element = _cluster.across_processes(jax.jit(jax.vmap(vg_one, in_axes=(0, 0, 0))), (0, 0, 0))
-    evaluate.per_element = _cluster.across_processes(jax.jit(jax.vmap(one_seed, in_axes=(0, 0, 0))), (0, 0, 0))
+    value_and_grad.per_element = _cluster.across_processes(_jit(jax.vmap(vg_one, in_axes=(0, 0, 0))), (0, 0, 0))
+    evaluate.per_element = _cluster.across_processes(_jit(jax.vmap(one_seed, in_axes=(0, 0, 0))), (0, 0, 0))
     return value_and_grad, evaluate
 
 

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import batch as _batch
+from .._compile import jit as _jit
 from .. import camera as _camera
 from .. import controllers as _ctrl
 from .. import metrics as _metrics
@@ -179,7 +180,7 @@ def _seed_trace(sc: Scenario, key: jax.Array) -> Trace:
     return Trace(m, track, cont, roll.z_hat, roll.z_true, roll.f, roll.f_star, roll.q, roll.xi)
 
 
-_trace_batched = jax.jit(jax.vmap(_seed_trace, in_axes=(None, 0)))
+_trace_batched = _jit(jax.vmap(_seed_trace, in_axes=(None, 0)))
 
 
 @dataclasses.dataclass

@@ -1,0 +1,55 @@
+"""``jit`` for the simulation programs: ``jax.jit`` with XLA options chosen by measurement.
+
+On the CPU backend the closed-loop programs are compiled with LLVM at ``-O1``
+(``xla_backend_optimization_level=1``) instead of XLA:CPU's default ``-O2``:
+on the 2-core test machine (BENCHMARKS.md, "Compile options") the compile of the
+B = 256 forward drops 3.45 → 2.94 s, B = 16 3.22 → 2.85 s, the tuner's
+forward-mode gradient 4.0 → 3.5 s, the reverse gradient 5.2 → 4.8 s; run times are
+equal within noise. The HLO (the fusion, the arithmetic) is the same, only LLVM's
+machine-code optimisation differs: the metrics equal the default build to round-off
+(float64, quantisation off: 7e-13 relative at most, ``tests/test_compile.py``).
+``-O0`` compiles faster still but runs 3.8-5.7× slower. Other backends (GPU) keep
+XLA's defaults: nothing was measured there.
+
+``IBVS_JAX_XLA_OPT_LEVEL`` (read at import) overrides the level on the CPU; ``""``
+keeps XLA's default. The options take part in the persistent cache's key.
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+
+_level = os.environ.get("IBVS_JAX_XLA_OPT_LEVEL", "1").strip()
+#: ``compiler_options`` of every program made by :func:`jit` on the CPU backend.
+CPU_COMPILER_OPTIONS: dict = {} if _level == "" else {"xla_backend_optimization_level": int(_level)}
+
+
+class _Jit:
+    """A ``jax.jit`` made on first use, when the backend is known (building it at
+    import would initialise the backend before ``runtime.setup_devices``)."""
+
+    def __init__(self, fun, kwargs):
+        self._fun, self._kwargs, self._jitted = fun, kwargs, None
+        self.__wrapped__ = fun
+        self.__doc__ = getattr(fun, "__doc__", None)
+
+    def _get(self):
+        if self._jitted is None:
+            opts = CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else {}
+            self._jitted = jax.jit(self._fun, compiler_options=opts or None, **self._kwargs)
+        return self._jitted
+
+    def __call__(self, *args, **kwargs):
+        return self._get()(*args, **kwargs)
+
+    def __getattr__(self, name):  # lower, trace, eval_shape, ...
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(self._get(), name)
+
+
+def jit(fun, **kwargs):
+    """``jax.jit(fun, **kwargs)`` with :data:`CPU_COMPILER_OPTIONS` on the CPU backend."""
+    return _Jit(fun, kwargs)
