@@ -28,21 +28,37 @@ CPU_COMPILER_OPTIONS: dict = {} if _level == "" else {"xla_backend_optimization_
 
 class _Jit:
     """A ``jax.jit`` made on first use, when the backend is known (building it at
-    import would initialise the backend before ``runtime.setup_devices``)."""
+    import would initialise the backend before ``runtime.setup_devices``).
+
+    JAX takes ``compiler_options`` only on a top-level jit: called inside another
+    transformation (a user's ``jit``, ``grad``, ``vmap``) the plain ``jax.jit`` is
+    used, and the enclosing program is compiled with whatever options it has."""
 
     def __init__(self, fun, kwargs):
-        self._fun, self._kwargs, self._jitted = fun, kwargs, None
+        self._fun, self._kwargs = fun, kwargs
+        self._top = self._nested = None
         self.__wrapped__ = fun
         self.__doc__ = getattr(fun, "__doc__", None)
 
-    def _get(self):
-        if self._jitted is None:
+    def _get(self, nested: bool = False):
+        if nested:
+            if self._nested is None:
+                self._nested = jax.jit(self._fun, **self._kwargs)
+            return self._nested
+        if self._top is None:
             opts = CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else {}
-            self._jitted = jax.jit(self._fun, compiler_options=opts or None, **self._kwargs)
-        return self._jitted
+            self._top = jax.jit(self._fun, compiler_options=opts or None, **self._kwargs) if opts else self._get(True)
+        return self._top
 
     def __call__(self, *args, **kwargs):
-        return self._get()(*args, **kwargs)
+        nested = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((args, kwargs)))
+        if not nested:
+            try:
+                return self._get()(*args, **kwargs)
+            except ValueError as e:  # under a trace that closes over concrete arguments
+                if "compiler_options" not in str(e):
+                    raise
+        return self._get(True)(*args, **kwargs)
 
     def __getattr__(self, name):  # lower, trace, eval_shape, ...
         if name.startswith("__"):
