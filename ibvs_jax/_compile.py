@@ -11,7 +11,7 @@ machine-code optimisation differs: the metrics equal the default build to round-
 ``-O0`` compiles faster still but runs 3.8-5.7× slower. Other backends (GPU) keep
 XLA's defaults: nothing was measured there.
 
-``IBVS_JAX_XLA_OPT_LEVEL`` (read at import) overrides the level on the CPU; ``""``
+``IBVS_JAX_XLA_OPT_LEVEL`` overrides the level on the CPU; ``""``
 keeps XLA's default. The options take part in the persistent cache's key.
 """
 
@@ -21,9 +21,18 @@ import os
 
 import jax
 
-_level = os.environ.get("IBVS_JAX_XLA_OPT_LEVEL", "1").strip()
-#: ``compiler_options`` of every program made by :func:`jit` on the CPU backend.
-CPU_COMPILER_OPTIONS: dict = {} if _level == "" else {"xla_backend_optimization_level": int(_level)}
+
+
+def cpu_compiler_options() -> dict:
+    """``compiler_options`` of every program made by :func:`jit` on the CPU backend,
+    from ``IBVS_JAX_XLA_OPT_LEVEL`` (default 1; read when the first program is built,
+    so that a bad value is a ``ValueError`` there, which the CLI reports in one line)."""
+    level = os.environ.get("IBVS_JAX_XLA_OPT_LEVEL", "1").strip()
+    if level == "":
+        return {}
+    if level not in ("0", "1", "2", "3"):
+        raise ValueError(f"IBVS_JAX_XLA_OPT_LEVEL must be 0, 1, 2, 3 or empty (XLA's default); got {level!r}.")
+    return {"xla_backend_optimization_level": int(level)}
 
 
 class _Jit:
@@ -46,7 +55,7 @@ class _Jit:
                 self._nested = jax.jit(self._fun, **self._kwargs)
             return self._nested
         if self._top is None:
-            opts = CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else {}
+            opts = cpu_compiler_options() if jax.default_backend() == "cpu" else {}
             self._top = jax.jit(self._fun, compiler_options=opts or None, **self._kwargs) if opts else self._get(True)
         return self._top
 
@@ -67,5 +76,5 @@ class _Jit:
 
 
 def jit(fun, **kwargs):
-    """``jax.jit(fun, **kwargs)`` with :data:`CPU_COMPILER_OPTIONS` on the CPU backend."""
+    """``jax.jit(fun, **kwargs)`` with :func:`cpu_compiler_options` on the CPU backend."""
     return _Jit(fun, kwargs)

@@ -24,7 +24,7 @@ from ibvs_jax import _compile, batch
 
 
 def test_cpu_programs_get_the_options_and_equal_the_default_build():
-    assert _compile.CPU_COMPILER_OPTIONS == {"xla_backend_optimization_level": 1}
+    assert _compile.cpu_compiler_options() == {"xla_backend_optimization_level": 1}
     sc = ij.make_scenario(feed_rate=240.0, laps=1, n_steps=120, quantize_encoders=False)  # a short lap, scored
     keys = ij.seed_keys(3, 4)
     ours = batch._batched.lower(sc, keys)
@@ -40,6 +40,15 @@ def test_cpu_programs_get_the_options_and_equal_the_default_build():
 @pytest.mark.parametrize("value, expected", [("", "{}"), ("2", "{'xla_backend_optimization_level': 2}")])
 def test_the_environment_switch(value, expected):
     env = dict(os.environ, IBVS_JAX_XLA_OPT_LEVEL=value)
-    out = subprocess.run([sys.executable, "-c", "from ibvs_jax import _compile; print(_compile.CPU_COMPILER_OPTIONS)"],
+    out = subprocess.run([sys.executable, "-c", "from ibvs_jax import _compile; print(_compile.cpu_compiler_options())"],
                          env=env, capture_output=True, text=True, check=True).stdout.strip()
     assert out == expected
+
+
+def test_a_bad_level_is_one_line_from_the_cli(tmp_path):
+    env = dict(os.environ, IBVS_JAX_XLA_OPT_LEVEL="fast")
+    p = subprocess.run([sys.executable, "-m", "ibvs_jax.cli", "simulate", "--json", "--out", str(tmp_path)],
+                       env=env, capture_output=True, text=True)
+    assert p.returncode == 2, p.stderr
+    assert "IBVS_JAX_XLA_OPT_LEVEL must be 0, 1, 2, 3 or empty" in p.stderr and "'fast'" in p.stderr
+    assert "Traceback" not in p.stderr
