@@ -167,7 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "(same mean speed), or both")
     t.add_argument("--max-contour-error", type=_positive_float("--max-contour-error"), default=None, metavar="PX",
                    help="minimise the lap time (the feed rate is tuned too) subject to the lap-2 max contour error "
-                        "<= PX (a penalty; see ij.tune(max_contour_error=...))")
+                        "<= PX, in the mean over seeds (method of multipliers; see ij.tune(max_contour_error=...))")
     t.add_argument("--starts", type=_int_at_least("--starts", 1, 4096), default=1, metavar="P",
                    help="multi-start: P starting gain sets in one program, successive halving (default 1)")
     t.add_argument("--scale-gains", type=_positive_float("--scale-gains"), default=1.0, metavar="F",

@@ -77,6 +77,7 @@ __all__ = [
     "penalty",
     "limit_ratios",
     "lap_time",
+    "horizon_shortfall",
     "schedule_names",
 ]
 
@@ -278,4 +279,20 @@ def lap_time(sc, lap: int = 2) -> jax.Array:
         t_at = lambda x: jnp.interp(x, D + tt * 1e-9, tt)  # noqa: E731
     start = t_at((lap - 1) * L)
     end = prof.duration if lap >= laps else t_at(lap * L)
+    if isinstance(prof, WarpedProfile):
+        # A run whose horizon ends before the lap does (a slow lap): the rest of the lap at the last
+        # speed, so that the lap time keeps growing as the feed slows (not cut at the horizon).
+        t_last = (prof.s.shape[0] - 1) * prof.dt
+        rest = jax.nn.relu(lap * L - prof.s[-1]) / jnp.maximum(prof.v[-1], 1e-3 * jax.lax.stop_gradient(sc.feed.v))
+        end = jnp.where(prof.s[-1] < lap * L * (1 - 1e-6), t_last + rest, end)
     return end - start
+
+
+def horizon_shortfall(sc) -> jax.Array:
+    """Fraction of the command's path the run's horizon does not reach, ``relu(1 − covered)``, ():
+    0 when the feed-rate profile ends within ``n_steps`` visual steps. The minimum-lap-time tuner
+    penalises it, so that it cannot shorten lap 2 (and its errors) by cutting it at the horizon."""
+    prof = _sim.profile(sc)
+    if isinstance(prof, WarpedProfile):
+        return jax.nn.relu(1.0 - prof.s[-1] / prof.total)
+    return jax.nn.relu(1.0 - (sc.n_steps * sc.Tv) / prof.duration)

@@ -82,9 +82,22 @@ GAINS = {
     "feed.v": "px/s",
 }
 
-#: Weight of the error-bound penalty of ``tune(max_contour_error=ε)``: per seed,
-#: ``lap_time / lap_time_start + CONSTRAINT_WEIGHT · relu(contour_max / ε − 1)²``.
+#: ``tune(max_contour_error=ε)`` — minimum lap time subject to mean lap-2 max contour error
+#: ≤ ε — by the method of multipliers. Training loss per seed: ``lap_time / lap_time_start +
+#: λ · (contour_max / ε − 1)`` (its seed mean is the Lagrangian of the *mean* constraint), λ ≥ 0
+#: updated after every step by dual ascent on the training batch, ``λ ← max(0, λ + DUAL_LR ·
+#: (mean contour_max / ε − 1))``, from ``MULTIPLIER_START``. Near a feasible optimum λ* = −(∂
+#: lap ratio)/(∂ constraint) ≈ 2 when the error grows as √V (docs/schedules.md). Selection on
+#: the validation seeds: ``lap_time / lap_time_start + CONSTRAINT_WEIGHT · relu(mean
+#: contour_max / ε − 1)²`` (the fastest lap that keeps the bound, nearly). The first version
+#: penalised every seed above ε (``relu(contour_max_i / ε − 1)²`` per seed): with a seed spread of
+#: ±15 % it pushed the error down and never the lap time up (1.00× in the schedules study).
 CONSTRAINT_WEIGHT = 100.0
+MULTIPLIER_START = 1.0
+DUAL_LR = 1.0
+#: The key of the multiplier λ in the tuner's parameter dict (not a gain: its gradient is
+#: stopped, the dual update sets it; checkpointed with the gains).
+MULTIPLIER = "_multiplier"
 
 
 _USED_GAINS = {"smc_tanh": ("smc.k", "smc.Ks", "smc.Kb"), "smc_sign": ("smc.k", "smc.Ks"),
@@ -272,8 +285,11 @@ def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, 
 
     With a feed schedule, :func:`ibvs_jax.schedules.penalty` (acceleration and jerk
     beyond the S-curve's limits) is added to every seed's loss; with
-    ``max_contour_error`` ε the per-seed loss is ``lap_time / lap_time_ref +
-    CONSTRAINT_WEIGHT · relu(contour_max / ε − 1)²`` instead of ``loss``.
+    ``max_contour_error`` ε the per-seed loss is the Lagrangian term ``lap_time /
+    lap_time_ref + λ · (contour_max / ε − 1)`` (λ = ``theta[MULTIPLIER]``, gradient
+    stopped) instead of ``loss``, and ``evaluate`` returns the selection score
+    ``lap_time / lap_time_ref + CONSTRAINT_WEIGHT · relu(mean contour_max / ε − 1)²``
+    (see :data:`CONSTRAINT_WEIGHT`).
     """
 
     def one_seed(theta, key, ukey):
@@ -286,8 +302,10 @@ def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, 
         if max_contour_error is None:
             L = _per_seed_loss(sc, m, loss)
         else:
-            over = jax.nn.relu(m.contour_max / max_contour_error - 1.0)
-            L = _schedules.lap_time(sc_i) / lap_time_ref + CONSTRAINT_WEIGHT * over * over
+            lam = jax.lax.stop_gradient(theta[MULTIPLIER])
+            short = _schedules.horizon_shortfall(sc_i)  # a lap cut at the horizon is not a faster lap
+            L = (_schedules.lap_time(sc_i) / lap_time_ref + lam * (m.contour_max / max_contour_error - 1.0)
+                 + CONSTRAINT_WEIGHT * short * short)
         if sc.schedule is not None and sc.schedule.on_feed:
             L = L + _schedules.penalty(sc_i)
         return L, m
@@ -313,9 +331,14 @@ def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, 
         return val, grad, m
 
     def evaluate(theta, keys, ukeys):
+        if max_contour_error is not None:  # λ = 0: the per-seed loss is the lap-time ratio alone
+            theta = {**theta, MULTIPLIER: jnp.zeros_like(theta[MULTIPLIER])}
         l, m = ev_all(theta, keys, ukeys)
         if not is_tracer(l):
             l = jnp.asarray(np.asarray(l))  # aggregate on one device, not across the shards
+        if max_contour_error is not None:
+            over = jax.nn.relu(jnp.mean(m.contour_max) / max_contour_error - 1.0)
+            return jnp.mean(l) + CONSTRAINT_WEIGHT * over * over, m
         return _aggregate(l, risk, cvar_alpha), m
 
     value_and_grad.per_seed = per_seed_vg  # the jitted programs (tests check they hold no collective)
@@ -575,10 +598,12 @@ def tune(
         ``uncertainty=robust_uncertainty(), risk="cvar"``. Measured (fixed-depth SMC,
         64 seeds, docs/tuning.md): the mean over that uncertainty is not enough (the
         tuned gains still lose to the hand gains at μ̂/μ = 1.1); CVaR_0.25 is.
-      max_contour_error: ε, px: minimise the lap time subject to the lap-2 max contour error
-        ≤ ε instead of ``loss`` — per seed ``lap_time / lap_time_start + CONSTRAINT_WEIGHT ·
-        relu(contour_max / ε − 1)²`` (a quadratic penalty on every seed above ε, so the mean
-        ends below it). ``feed.v`` is tuned too (added to the default ``gains``); the
+      max_contour_error: ε, px: minimise the lap time subject to the mean (over seeds) lap-2
+        max contour error ≤ ε instead of ``loss``, by the method of multipliers (per seed
+        ``lap_time / lap_time_start + λ · (contour_max / ε − 1)``, λ by dual ascent after every
+        step, recorded in ``history["multiplier"]``; selection on the validation seeds by
+        ``lap_time / lap_time_start + CONSTRAINT_WEIGHT · relu(mean contour_max / ε − 1)²``;
+        :data:`CONSTRAINT_WEIGHT`). One start only. ``feed.v`` is tuned too (added to the default ``gains``); the
         scenario's horizon must leave room for a slower lap (the run only gets faster when
         the bound allows). With a curvature schedule attached
         (:func:`ibvs_jax.schedules.apply`), its weights are tuned by default, and with a feed
@@ -666,6 +691,8 @@ def tune(
                              "uncertainty=tuning.robust_uncertainty()).")
         uncertainty = robust_uncertainty()
     starts = _check_int("starts", starts, 1)
+    if starts > 1 and max_contour_error is not None:
+        raise ValueError(f"max_contour_error runs one start (its multiplier is updated per run); got starts={starts}.")
     try:
         lo, hi = (float(b) for b in start_bounds)
     except (TypeError, ValueError):
@@ -682,6 +709,8 @@ def tune(
     progress = progress and _cluster.is_main()
     opt = optax.chain(optax.clip_by_global_norm(clip_norm), optimizer or optax.adam(lr))
     theta0 = {n: jnp.log(get_path(sc, n)) for n in names}
+    if max_contour_error is not None:
+        theta0[MULTIPLIER] = jnp.asarray(MULTIPLIER_START, theta0[names[0]].dtype)
     mode = resolve_grad_mode(grad_mode, n_scalar_params(sc, names), n_seeds * starts)
     lap_ref = None if max_contour_error is None else float(_schedules.lap_time(sc))
     vg, ev = cached_objective(sc, names, uncertainty, risk, cvar_alpha, devices, grad_mode=mode, loss=loss,
@@ -759,7 +788,7 @@ def tune(
             if stop_after is not None and step >= stop_after:
                 break
             keys, ukeys = training_seeds(seed, step, n_seeds, fresh_seeds, devices)
-            val, g, _ = vg(theta, keys, ukeys)
+            val, g, m_train = vg(theta, keys, ukeys)
             val = float(val)
             gnorm = _global_norm(g)
             # Only finite steps touch the parameters *and* the optimiser state:
@@ -767,6 +796,12 @@ def tune(
             if np.isfinite(val) and np.isfinite(gnorm):
                 updates, opt_state = opt.update(g, opt_state, theta)
                 theta = optax.apply_updates(theta, updates)
+                if max_contour_error is not None:  # dual ascent on the mean constraint
+                    viol = float(np.mean(np.asarray(m_train.contour_max))) / max_contour_error - 1.0
+                    lam = max(0.0, float(theta[MULTIPLIER]) + DUAL_LR * viol)
+                    theta = {**theta, MULTIPLIER: jnp.asarray(lam, theta[MULTIPLIER].dtype)}
+            if max_contour_error is not None:
+                history.setdefault("multiplier", []).append(float(theta[MULTIPLIER]))
             history["step"].append(step)
             history["loss"].append(val)
             history["grad_norm"].append(gnorm)
@@ -813,7 +848,7 @@ def _result(sc, names, theta0, best_theta, best_step, history, steps_done, stopp
     """The :class:`TuneResult` of a finished run: held-out test metrics before and after."""
     test_keys, u_test = test
     # best_step 0: hand back the input gains exactly (not exp(log g), an ulp off).
-    tuned = sc if best_step == 0 else with_log_gains(sc, best_theta)
+    tuned = sc if best_step == 0 else with_log_gains(sc, {n: best_theta[n] for n in names})
 
     def heldout(theta):
         """Test-seed metrics with exact contour errors: seeds whose windowed

@@ -241,3 +241,35 @@ def test_curvature_behind_is_a_causal_exponential_window(sc):
     np.testing.assert_allclose(B[:, :6].sum(-1), 1.0) and np.testing.assert_allclose(B[:, 6:].sum(-1), 1.0)
     with pytest.raises(ValueError, match="behind_px must be >= 0 px"):
         S.make_schedule(sc.path, behind_px=-1.0)
+
+
+def test_lap_time_of_a_lap_cut_by_the_horizon_keeps_growing(sc):
+    # The minimum-lap-time tuner must not shorten lap 2 (and its errors) by slowing down until the
+    # horizon cuts it: past the horizon the lap time runs on at the last speed, and the shortfall
+    # is reported (and penalised by tune(max_contour_error=...)).
+    s2 = S.apply(sc, kind="feed")
+    assert float(S.horizon_shortfall(s2)) == 0.0
+    laps = []
+    for f in (1.0, 0.9, 0.8):
+        s3 = s2.replace(feed=s2.feed.replace(v=s2.feed.v * f))  # the same horizon: cut when slower
+        laps.append(float(S.lap_time(s3)))
+        short = float(S.horizon_shortfall(s3))
+        assert (short > 0) == (f < 1.0), (f, short)
+    assert laps[0] < laps[1] < laps[2], laps
+    np.testing.assert_allclose(laps[2] / laps[0], 1 / 0.8, rtol=0.05)  # T ∝ 1/V, ramps aside
+
+
+def test_min_lap_time_multiplier_follows_the_constraint():
+    # A bound far above the error: λ drops to ~0 after one dual step and the lap gets faster
+    # (selected on validation); a bound far below: λ grows every step (the constraint is violated).
+    s = ij.make_scenario(feed_rate=240.0, laps=1)
+    kw = dict(steps=3, n_seeds=2, val_seeds=2, test_seeds=2, val_every=1, lr=0.1, gains=("feed.v",), progress=False)
+    loose = ij.tune(s, max_contour_error=1e5, **kw)
+    lam = loose.history["multiplier"]
+    assert lam[0] < 1e-2 and all(x >= 0 for x in lam)
+    assert float(S.lap_time(loose.scenario)) < float(S.lap_time(s)) and loose.best_step > 0
+    tight = ij.tune(s, max_contour_error=1e-3, **kw)
+    lam = np.asarray(tight.history["multiplier"])
+    assert lam[0] > tuning.MULTIPLIER_START and np.all(np.diff(lam) > 0), lam
+    with pytest.raises(ValueError, match="max_contour_error runs one start"):
+        ij.tune(s, max_contour_error=1.0, starts=2, steps=1)

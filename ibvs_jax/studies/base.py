@@ -73,7 +73,8 @@ class Settings:
     sched_*: the schedules study — constant feed rates of the lap-time grid (px/s),
       tuning steps / seeds per step / learning rate, starts of the constant-gain
       tuning, held-out evaluation seeds, steps of the minimum-lap-time tuning (0:
-      skipped), transfer check on/off, all four variants (False: hand gains and the
+      skipped) and its learning rate (0.1 made every parameter jump at once and the
+      multiplier run away: docs/schedules.md), transfer check on/off, all four variants (False: hand gains and the
       gain + feed schedule only).
     """
 
@@ -105,6 +106,7 @@ class Settings:
     sched_starts: int = 1
     sched_eval: int = 64
     sched_min_time_steps: int = 0
+    sched_min_time_lr: float = 0.02
     sched_transfer: bool = False
     sched_full: bool = False
 

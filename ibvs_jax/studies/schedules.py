@@ -182,7 +182,7 @@ def run(ctx: Context) -> StudyResult:
         ctx.status("schedules: minimum lap time")
         sc_b0 = _sch.apply(sc4_0, sc4_0.schedule, kind="both")
         rb = _tune.tune(sc_b0, steps=s.sched_min_time_steps, n_seeds=s.sched_seeds, max_contour_error=eps,
-                        lr=s.sched_lr, val_seeds=s.tune_val, test_seeds=s.tune_val, val_every=5, seed=TUNE_SEED,
+                        lr=s.sched_min_time_lr, val_seeds=s.tune_val, test_seeds=s.tune_val, val_every=5, seed=TUNE_SEED,
                         progress=False)
         bb = ctx.evaluate(rb.scenario, "minimum lap time", n=n_eval, seed=EVAL_SEED)
         pt = _point("min lap time @ ε", float(rb.scenario.feed.v), rb.scenario, bb)
