@@ -8,7 +8,8 @@ and scores the result on 128 held-out seeds (``seed_keys(1000, n)`` as in the st
 lap time, the speed-up over the constant 60 px/s lap, the held-out max contour error and the
 multiplier's path; writes DIR/min_time.json. ~10 min on 2 cores.
 
-    python experiments/schedules_min_time.py --results results/schedules [--steps 60] [--seeds 128]
+    python experiments/schedules_min_time.py --results results/schedules [--steps 60] [--seeds 128] [--lr 0.02]
+                                             [--gains feed.v]
 """
 
 import argparse
@@ -27,7 +28,8 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=int, default=128, help="held-out seeds of the score")
     p.add_argument("--gains", default=None, metavar="NAME,...",
                    help="what to tune (default: the tuner's default — gains, schedule weights and feed.v)")
-    p.add_argument("--lr", type=float, default=None, help="Adam learning rate (default: the study's, 0.1)")
+    p.add_argument("--lr", type=float, default=None,
+                   help="Adam learning rate (default: the study's sched_min_time_lr, 0.02)")
     args = p.parse_args(argv)
     path = os.path.join(args.results, "schedules.json")
     if not os.path.exists(path):
@@ -49,7 +51,8 @@ def main(argv=None) -> int:
     sc = with_gains(sc, learned["gain_feed_schedule_constant_part"])
     s = LEVELS["full"]
     gains = None if args.gains is None else tuple(args.gains.split(","))
-    res = T.tune(sc, steps=args.steps, n_seeds=s.sched_seeds, max_contour_error=eps, lr=args.lr or s.sched_lr, gains=gains,
+    lr = args.lr or s.sched_min_time_lr
+    res = T.tune(sc, steps=args.steps, n_seeds=s.sched_seeds, max_contour_error=eps, lr=lr, gains=gains,
                  val_seeds=s.tune_val, test_seeds=s.tune_val, val_every=5, seed=TUNE_SEED, grad_mode="reverse")
 
     def score(scn):
@@ -60,7 +63,8 @@ def main(argv=None) -> int:
     m0, c0 = score(sc)
     m1, c1 = score(res.scenario)
     lap0, lap1 = float(S.lap_time(sc)), float(S.lap_time(res.scenario))
-    out = dict(epsilon_px=eps, steps=args.steps, gains=args.gains or "default", lr=args.lr or s.sched_lr, best_step=res.best_step, lap_time_start_s=lap0, lap_time_s=lap1,
+    out = dict(epsilon_px=eps, steps=args.steps, gains=args.gains or "default", lr=lr, best_step=res.best_step,
+               lap_time_start_s=lap0, lap_time_s=lap1,
                speedup_vs_constant=t_const / lap1, feed_rate_px_s=float(res.scenario.feed.v),
                contour_max_start_px=[m0, c0], contour_max_px=[m1, c1],
                multiplier=res.history.get("multiplier", []), val_loss=res.history["val_loss"],
