@@ -37,12 +37,10 @@ def test_cpu_programs_get_the_options_and_equal_the_default_build():
     assert float(jnp.mean(a.contour_rms)) > 0
 
 
-@pytest.mark.parametrize("value, expected", [("", "{}"), ("2", "{'xla_backend_optimization_level': 2}")])
-def test_the_environment_switch(value, expected):
-    env = dict(os.environ, IBVS_JAX_XLA_OPT_LEVEL=value)
-    out = subprocess.run([sys.executable, "-c", "from ibvs_jax import _compile; print(_compile.cpu_compiler_options())"],
-                         env=env, capture_output=True, text=True, check=True).stdout.strip()
-    assert out == expected
+@pytest.mark.parametrize("value, expected", [("", {}), ("2", {"xla_backend_optimization_level": 2})])
+def test_the_environment_switch(value, expected, monkeypatch):
+    monkeypatch.setenv("IBVS_JAX_XLA_OPT_LEVEL", value)  # read when a program is first built
+    assert _compile.cpu_compiler_options() == expected
 
 
 def test_a_bad_level_is_one_line_from_the_cli(tmp_path):

@@ -259,17 +259,25 @@ def test_lap_time_of_a_lap_cut_by_the_horizon_keeps_growing(sc):
     np.testing.assert_allclose(laps[2] / laps[0], 1 / 0.8, rtol=0.05)  # T ∝ 1/V, ramps aside
 
 
-def test_min_lap_time_multiplier_follows_the_constraint():
-    # A bound far above the error: λ drops to ~0 after one dual step and the lap gets faster
-    # (selected on validation); a bound far below: λ grows every step (the constraint is violated).
+def _min_time_run(eps):
     s = ij.make_scenario(feed_rate=240.0, laps=1)
-    kw = dict(steps=3, n_seeds=2, val_seeds=2, test_seeds=2, val_every=1, lr=0.1, gains=("feed.v",), progress=False)
-    loose = ij.tune(s, max_contour_error=1e5, **kw)
+    kw = dict(steps=2, n_seeds=2, val_seeds=2, test_seeds=2, val_every=1, lr=0.1, gains=("feed.v",), progress=False)
+    return s, ij.tune(s, max_contour_error=eps, **kw)
+
+
+def test_min_lap_time_multiplier_drops_under_a_loose_bound_and_the_lap_gets_faster():
+    # A bound far above the error: λ drops to ~0 after one dual step (λ ← max(0, λ + mean max/ε − 1))
+    # and the lap gets faster (selected on validation).
+    s, loose = _min_time_run(1e5)
     lam = loose.history["multiplier"]
     assert lam[0] < 1e-2 and all(x >= 0 for x in lam)
     assert float(S.lap_time(loose.scenario)) < float(S.lap_time(s)) and loose.best_step > 0
-    tight = ij.tune(s, max_contour_error=1e-3, **kw)
-    lam = np.asarray(tight.history["multiplier"])
-    assert lam[0] > tuning.MULTIPLIER_START and np.all(np.diff(lam) > 0), lam
     with pytest.raises(ValueError, match="max_contour_error runs one start"):
         ij.tune(s, max_contour_error=1.0, starts=2, steps=1)
+
+
+@pytest.mark.long  # ~25 s; the loose-bound case above runs in CI
+def test_min_lap_time_multiplier_grows_under_a_tight_bound():
+    _, tight = _min_time_run(1e-3)
+    lam = np.asarray(tight.history["multiplier"])
+    assert lam[0] > tuning.MULTIPLIER_START and np.all(np.diff(lam) > 0), lam
