@@ -95,6 +95,14 @@ GAINS = {
 CONSTRAINT_WEIGHT = 100.0
 MULTIPLIER_START = 1.0
 DUAL_LR = 1.0
+
+
+def dual_update(lam: float, contour_max, eps: float) -> float:
+    """One dual-ascent step of ``tune(max_contour_error=eps)``: ``max(0, λ + DUAL_LR ·
+    (mean(contour_max) / ε − 1))``; ``contour_max``: (n_seeds,) px of the step's batch."""
+    return max(0.0, float(lam) + DUAL_LR * (float(np.mean(contour_max)) / float(eps) - 1.0))
+
+
 #: The key of the multiplier λ in the tuner's parameter dict (not a gain: its gradient is
 #: stopped, the dual update sets it; checkpointed with the gains).
 MULTIPLIER = "_multiplier"
@@ -797,8 +805,7 @@ def tune(
                 updates, opt_state = opt.update(g, opt_state, theta)
                 theta = optax.apply_updates(theta, updates)
                 if max_contour_error is not None:  # dual ascent on the mean constraint
-                    viol = float(np.mean(np.asarray(m_train.contour_max))) / max_contour_error - 1.0
-                    lam = max(0.0, float(theta[MULTIPLIER]) + DUAL_LR * viol)
+                    lam = dual_update(float(theta[MULTIPLIER]), np.asarray(m_train.contour_max), max_contour_error)
                     theta = {**theta, MULTIPLIER: jnp.asarray(lam, theta[MULTIPLIER].dtype)}
             if max_contour_error is not None:
                 history.setdefault("multiplier", []).append(float(theta[MULTIPLIER]))

@@ -23,6 +23,7 @@ import ibvs_jax as ij
 from ibvs_jax import _compile, batch
 
 
+@pytest.mark.long  # ~13 s (two compiles of the loop); `pytest -m long` runs it
 def test_cpu_programs_get_the_options_and_equal_the_default_build():
     assert _compile.cpu_compiler_options() == {"xla_backend_optimization_level": 1}
     sc = ij.make_scenario(feed_rate=240.0, laps=1, n_steps=120, quantize_encoders=False)  # a short lap, scored

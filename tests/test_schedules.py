@@ -259,6 +259,12 @@ def test_lap_time_of_a_lap_cut_by_the_horizon_keeps_growing(sc):
     np.testing.assert_allclose(laps[2] / laps[0], 1 / 0.8, rtol=0.05)  # T ∝ 1/V, ramps aside
 
 
+def test_dual_update_is_projected_ascent_on_the_mean_constraint():
+    assert tuning.dual_update(1.0, [0.3, 0.5], 0.4) == pytest.approx(1.0 + tuning.DUAL_LR * 0.0)
+    assert tuning.dual_update(1.0, [0.6, 0.6], 0.4) == pytest.approx(1.0 + tuning.DUAL_LR * 0.5)
+    assert tuning.dual_update(0.2, [0.1, 0.1], 0.4) == 0.0  # projected onto λ >= 0
+
+
 def _min_time_run(eps):
     s = ij.make_scenario(feed_rate=240.0, laps=1)
     kw = dict(steps=2, n_seeds=2, val_seeds=2, test_seeds=2, val_every=1, lr=0.1, gains=("feed.v",), progress=False)
