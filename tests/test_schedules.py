@@ -271,6 +271,7 @@ def _min_time_run(eps):
     return s, ij.tune(s, max_contour_error=eps, **kw)
 
 
+@pytest.mark.long  # ~20-30 s (two tuner compiles); CI runs dual_update's closed form above
 def test_min_lap_time_multiplier_drops_under_a_loose_bound_and_the_lap_gets_faster():
     # A bound far above the error: λ drops to ~0 after one dual step (λ ← max(0, λ + mean max/ε − 1))
     # and the lap gets faster (selected on validation).
@@ -282,7 +283,7 @@ def test_min_lap_time_multiplier_drops_under_a_loose_bound_and_the_lap_gets_fast
         ij.tune(s, max_contour_error=1.0, starts=2, steps=1)
 
 
-@pytest.mark.long  # ~25 s; the loose-bound case above runs in CI
+@pytest.mark.long  # ~25 s
 def test_min_lap_time_multiplier_grows_under_a_tight_bound():
     _, tight = _min_time_run(1e-3)
     lam = np.asarray(tight.history["multiplier"])
