@@ -203,6 +203,8 @@ def test_bad_use_is_refused_before_tracing(sc):
         sim.validate_scenario(sc.replace(schedule="fast"))
     with pytest.raises(ValueError, match="max_contour_error must be a finite number > 0 px; got -1"):
         ij.tune(sc, steps=1, max_contour_error=-1)
+    with pytest.raises(ValueError, match="max_contour_error runs one start"):
+        ij.tune(sc, max_contour_error=1.0, starts=2, steps=1)
     with pytest.raises(ValueError, match="'feed.v' is tuned only with max_contour_error"):
         ij.tune(sc, steps=1, gains=("smc.k", "feed.v"))
     with pytest.raises(ValueError, match="have no effect"):
@@ -279,8 +281,6 @@ def test_min_lap_time_multiplier_drops_under_a_loose_bound_and_the_lap_gets_fast
     lam = loose.history["multiplier"]
     assert lam[0] < 1e-2 and all(x >= 0 for x in lam)
     assert float(S.lap_time(loose.scenario)) < float(S.lap_time(s)) and loose.best_step > 0
-    with pytest.raises(ValueError, match="max_contour_error runs one start"):
-        ij.tune(s, max_contour_error=1.0, starts=2, steps=1)
 
 
 @pytest.mark.long  # ~25 s

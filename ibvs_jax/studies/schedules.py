@@ -271,8 +271,11 @@ def pareto_figure(res: dict, path: str, cols: dict | None = None) -> str:
                 ax.axhline(mt["epsilon_px"], color="k", lw=0.6, ls=":")
             ax.set_xlabel("lap-2 time of the command (s)")
             ax.set_ylabel("lap-2 max contour error (px)")
+            lo, hi = ax.get_xlim()  # one lap time (the quick level): at least a second across, not 4 ms
+            if hi - lo < 1.0:
+                ax.set_xlim((lo + hi) / 2 - 0.5, (lo + hi) / 2 + 0.5)
         axes[0].set_title(f"Lap time vs precision (mean of {res['pareto'][0]['n_seeds']} held-out seeds, 95 % CI)")
-        axes[1].set_title("the tuned variants (zoom)")
+        axes[1].set_title("untrained (quick level), zoomed" if "note" in res else "the tuned variants (zoom)")
         axes[0].legend(loc="best")
         fig.tight_layout()
         return save(fig, path)
