@@ -13,6 +13,10 @@ XLA's defaults: nothing was measured there.
 
 ``IBVS_JAX_XLA_OPT_LEVEL`` overrides the level on the CPU; ``""``
 keeps XLA's default. The options take part in the persistent cache's key.
+
+A program made with a ``cache_key`` also uses :mod:`ibvs_jax._trace_cache` when
+that is on (:func:`ibvs_jax.runtime.enable_compile_cache`): a second process
+loads the traced program instead of tracing it again.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import os
 
 import jax
 
+from . import _trace_cache
 
 
 def cpu_compiler_options() -> dict:
@@ -41,13 +46,22 @@ class _Jit:
 
     JAX takes ``compiler_options`` only on a top-level jit: called inside another
     transformation (a user's ``jit``, ``grad``, ``vmap``) the plain ``jax.jit`` is
-    used, and the enclosing program is compiled with whatever options it has."""
+    used, and the enclosing program is compiled with whatever options it has.
 
-    def __init__(self, fun, kwargs):
-        self._fun, self._kwargs = fun, kwargs
+    With ``cache_key`` (a string naming everything ``fun`` closes over besides
+    the package's source and switches) and the trace cache on, a top-level call
+    without keyword arguments runs the :mod:`jax.export`-ed program: loaded from
+    the cache, or traced once and stored. Outputs equal the plain jit's bitwise."""
+
+    def __init__(self, fun, kwargs, cache_key=None):
+        self._fun, self._kwargs, self._cache_key = fun, kwargs, cache_key
         self._top = self._nested = None
+        self._exported = {}  # argument signature -> (jitted call of the exported program, out_tree)
         self.__wrapped__ = fun
         self.__doc__ = getattr(fun, "__doc__", None)
+
+    def _options(self):
+        return cpu_compiler_options() if jax.default_backend() == "cpu" else {}
 
     def _get(self, nested: bool = False):
         if nested:
@@ -55,13 +69,41 @@ class _Jit:
                 self._nested = jax.jit(self._fun, **self._kwargs)
             return self._nested
         if self._top is None:
-            opts = cpu_compiler_options() if jax.default_backend() == "cpu" else {}
+            opts = self._options()
             self._top = jax.jit(self._fun, compiler_options=opts or None, **self._kwargs) if opts else self._get(True)
         return self._top
+
+    def _call_exported(self, args):
+        leaves, in_tree = jax.tree_util.tree_flatten(args)
+        sig = (in_tree, _trace_cache.signature(leaves))
+        hit = self._exported.get(sig)
+        if hit is None:
+            opts = self._options()
+            name = getattr(self._fun, "__name__", "fun")
+            k = _trace_cache.key(name, self._cache_key, opts, in_tree, sig[1])
+            loaded = _trace_cache.load(k)
+            if loaded is None:
+                loaded = _trace_cache.export_flat(self._fun, in_tree, leaves)
+                _trace_cache.store(k, *loaded)
+            exported, out_tree = loaded
+
+            def call(*xs):
+                return exported.call(*xs)
+
+            call.__name__ = name  # the compile events keep the program's name
+            hit = self._exported[sig] = (jax.jit(call, compiler_options=opts or None), out_tree)
+        fn, out_tree = hit
+        return jax.tree_util.tree_unflatten(out_tree, fn(*leaves))
 
     def __call__(self, *args, **kwargs):
         nested = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((args, kwargs)))
         if not nested:
+            if self._cache_key is not None and not kwargs and _trace_cache.get_dir() is not None:
+                try:
+                    return self._call_exported(args)
+                except Exception as e:  # export cannot take this program, or the trace itself failed:
+                    self._cache_key = None  # plain jit from now on (which re-raises a genuine error)
+                    _trace_cache.note_failure(getattr(self._fun, "__name__", "fun"), e)
             try:
                 return self._get()(*args, **kwargs)
             except ValueError as e:  # under a trace that closes over concrete arguments
@@ -75,6 +117,7 @@ class _Jit:
         return getattr(self._get(), name)
 
 
-def jit(fun, **kwargs):
-    """``jax.jit(fun, **kwargs)`` with :func:`cpu_compiler_options` on the CPU backend."""
-    return _Jit(fun, kwargs)
+def jit(fun, cache_key: str | None = None, **kwargs):
+    """``jax.jit(fun, **kwargs)`` with :func:`cpu_compiler_options` on the CPU backend;
+    ``cache_key`` opts the program into the trace cache (see :class:`_Jit`)."""
+    return _Jit(fun, kwargs, cache_key)

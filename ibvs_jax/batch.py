@@ -99,14 +99,14 @@ def rollout_metrics(sc: Scenario, key: jax.Array, window: int | None = 10) -> Me
     return _metrics._online_finalize(sc, acc, jnp.stack([fx, fy], -1), loop.cmd.xi, lap, window)
 
 
-_batched = _jit(jax.vmap(rollout_metrics, in_axes=(None, 0)))
+_batched = _jit(jax.vmap(rollout_metrics, in_axes=(None, 0)), cache_key="batch._batched")
 
 
 def _rollout_metrics_global(sc: Scenario, key: jax.Array) -> Metrics:
     return rollout_metrics(sc, key, None)
 
 
-_batched_global = _jit(jax.vmap(_rollout_metrics_global, in_axes=(None, 0)))
+_batched_global = _jit(jax.vmap(_rollout_metrics_global, in_axes=(None, 0)), cache_key="batch._batched_global")
 
 
 def _global_contour_fallback(sc: Scenario, keys: jax.Array, mb: Metrics, devices=None) -> Metrics:
@@ -373,7 +373,7 @@ def _loss(sc: Scenario, keys: jax.Array) -> jax.Array:
     return loss_from_metrics(sc, jax.vmap(rollout_metrics, in_axes=(None, 0))(sc, keys))
 
 
-_loss_jit = _jit(_loss)
+_loss_jit = _jit(_loss, cache_key="batch._loss")
 
 
 def loss(sc: Scenario, keys: jax.Array) -> jax.Array:
@@ -458,5 +458,6 @@ def _vg_partial_sums(mesh: Mesh):
     key = tuple(d.id for d in mesh.devices.flat)
     if key not in _VG_CACHE:
         _VG_CACHE[key] = _jit(jax.shard_map(_vg_local, mesh=mesh, in_specs=(P(), P("seed")),
-                                               out_specs=(P("seed"), P("seed")), check_vma=False))
+                                               out_specs=(P("seed"), P("seed")), check_vma=False),
+                              cache_key=f"batch._vg_local mesh={mesh.devices.shape}")
     return _VG_CACHE[key]

@@ -39,21 +39,30 @@ def enable_compile_cache() -> str | None:
     ``$IBVS_JAX_CACHE_DIR`` (``""`` turns it off), default
     ``~/.cache/ibvs_jax/xla``; a cache the user configured
     (``JAX_COMPILATION_CACHE_DIR``) is left alone. Returns the directory used
-    (None: off). Library users: see README ("Speed")."""
+    (None: off). Library users: see README ("Speed").
+
+    Also turns on the package's cache of traced programs
+    (:mod:`ibvs_jax._trace_cache`, in the subdirectory ``traced`` of a local
+    compilation cache; ``IBVS_JAX_TRACE_CACHE=0`` keeps it off), so that a second
+    process skips tracing too."""
     import jax
 
-    if jax.config.jax_compilation_cache_dir:
-        return jax.config.jax_compilation_cache_dir
-    d = os.environ.get("IBVS_JAX_CACHE_DIR")
-    if d == "":
-        return None
-    if d is None:
-        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-        d = os.path.join(base, "ibvs_jax", "xla")
-    try:
-        os.makedirs(d, exist_ok=True)
-        jax.config.update("jax_compilation_cache_dir", d)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-    except OSError:
-        return None
+    d = jax.config.jax_compilation_cache_dir
+    if not d:
+        d = os.environ.get("IBVS_JAX_CACHE_DIR")
+        if d == "":
+            return None
+        if d is None:
+            base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+            d = os.path.join(base, "ibvs_jax", "xla")
+        try:
+            os.makedirs(d, exist_ok=True)
+            jax.config.update("jax_compilation_cache_dir", d)
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        except OSError:
+            return None
+    if "://" not in d:  # a local directory (JAX also takes URLs, which plain file I/O does not)
+        from . import _trace_cache
+
+        _trace_cache.set_dir(os.path.join(d, "traced"))
     return d

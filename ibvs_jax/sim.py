@@ -417,7 +417,7 @@ def make_scenario(
     if not isinstance(path, _ph.PHSpline):
         raise TypeError(f"path must be a PHSpline (ibvs_jax.ph_spline.fit_closed); got {type(path).__name__}.")
 
-    nominal_depth = float(_camera.depth(camera, _camera.back_project(camera, jnp.array([camera.u0, camera.v0]))))
+    nominal_depth = float(_nominal_depth(camera))
     fixed_depth = DEFAULTS["fixed_depth_factor"] * nominal_depth if fixed_depth is None else fixed_depth
     fixed_depth = float(check_positive("fixed_depth", fixed_depth, "m"))
     observer_z0 = fixed_depth if observer_z0 is None else float(check_positive("observer_z0", observer_z0, "m"))
@@ -438,7 +438,7 @@ def make_scenario(
         profile=profile,
         laps=int(laps),
     )
-    duration = float(_profile(feed, path).duration)
+    duration = float(_profile_duration(feed, path))
     full_steps = int(math.ceil((duration + settle_s) / Tv)) + 1
     if n_steps is None:
         n_steps = full_steps
@@ -491,8 +491,25 @@ def _check_shape(name, arr, shape):
     return arr
 
 
+# make_scenario's numbers from concrete inputs, each one small program: run op by op they were
+# ~50 eager dispatches, each compiled on its own (1.2 s of a process's first make_scenario).
+@jax.jit
+def _nominal_depth(camera: CameraParams) -> jax.Array:
+    return _camera.depth(camera, _camera.back_project(camera, jnp.stack([camera.u0, camera.v0])))
+
+
+@jax.jit
+def _start_point(camera: CameraParams, path: _ph.PHSpline, offset: jax.Array) -> jax.Array:
+    return _camera.back_project(camera, path.point(jnp.zeros((), offset.dtype)) + offset)
+
+
+@jax.jit
+def _profile_duration(feed: FeedRate, path: _ph.PHSpline) -> jax.Array:
+    return _profile(feed, path).duration
+
+
 def _check_start_reachable(sc: Scenario) -> None:
-    start = np.asarray(_camera.back_project(sc.camera, sc.path.point(jnp.asarray(0.0)) + sc.init_offset_px))
+    start = np.asarray(_start_point(sc.camera, sc.path, sc.init_offset_px))
     r = float(np.hypot(*start))
     l = np.asarray(sc.robot.l)
     if not (abs(l[0] - l[1]) < r < l[0] + l[1]):
@@ -525,10 +542,13 @@ def validate_scenario(sc: Scenario) -> Scenario:
         arr = np.asarray(x)
         if arr.dtype.kind == "f" and not np.all(np.isfinite(arr) | np.isposinf(arr)):
             raise ValueError(f"scenario{jax.tree_util.keystr(kp)} must be finite; got {arr!r}.")
-    prof = profile(sc)
-    duration = float(prof.duration)
-    if isinstance(prof, _schedules.WarpedProfile) and float(prof.s[-1]) < float(prof.total) * (1 - 1e-6):
-        duration = math.inf  # the warped command does not reach the end within n_steps
+    if sc.schedule is not None and sc.schedule.on_feed:
+        prof = profile(sc)
+        duration = float(prof.duration)
+        if float(prof.s[-1]) < float(prof.total) * (1 - 1e-6):
+            duration = math.inf  # the warped command does not reach the end within n_steps
+    else:
+        duration = float(_profile_duration(sc.feed, sc.path))
     if sc.n_steps * sc.Tv < duration and not sc.truncated:
         raise ValueError(
             f"n_steps = {sc.n_steps} visual steps ({sc.n_steps * sc.Tv:.2f} s) is shorter than the feed-rate profile "
@@ -845,7 +865,7 @@ def _unpack(packed: jax.Array, sizes: dict) -> dict:
     return res
 
 
-_simulate_jit = _jit(_simulate)
+_simulate_jit = _jit(_simulate, cache_key="sim._simulate")
 
 
 def simulate(sc: Scenario, key: jax.Array) -> Rollout:

@@ -322,8 +322,13 @@ def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, 
         vg_one = functools.partial(_forward_value_and_grad, one_seed)
     else:
         vg_one = jax.value_and_grad(one_seed, has_aux=True)
-    per_seed_vg = _jit(jax.vmap(vg_one, in_axes=(None, 0, 0)))
-    per_seed_ev = _jit(jax.vmap(one_seed, in_axes=(None, 0, 0)))
+    # What the programs close over, for the trace cache (ibvs_jax._trace_cache): the scenario and
+    # the uncertainty by value, the objective's settings; the package's source and switches are in its key.
+    closure = (f"tuning.make_objective sc={_io.fingerprint(sc)} unc={None if unc is None else _io.fingerprint(unc)} "
+               f"names={tuple(names)!r} window={window!r} grad_mode={grad_mode!r} loss={loss!r} "
+               f"eps={max_contour_error!r} lap_ref={lap_time_ref!r}")
+    per_seed_vg = _jit(jax.vmap(vg_one, in_axes=(None, 0, 0)), cache_key=closure + " vg per-seed")
+    per_seed_ev = _jit(jax.vmap(one_seed, in_axes=(None, 0, 0)), cache_key=closure + " ev per-seed")
     # Several processes (jax.distributed): each computes its block of the seeds and the
     # per-seed results are gathered host-side, once per call (ibvs_jax.cluster); the
     # aggregation below then runs on identical inputs everywhere. One process: unchanged.
@@ -331,6 +336,7 @@ def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, 
     ev_all = _cluster.across_processes(per_seed_ev, (None, 0, 0))
 
     def value_and_grad(theta, keys, ukeys):
+        theta = _placed_like(theta, keys)
         (l, m), g = vg_all(theta, keys, ukeys)
         l = np.asarray(l)  # gathers the shards by copy
         w = _aggregate_weights(l, risk, cvar_alpha)
@@ -341,7 +347,7 @@ def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, 
     def evaluate(theta, keys, ukeys):
         if max_contour_error is not None:  # λ = 0: the per-seed loss is the lap-time ratio alone
             theta = {**theta, MULTIPLIER: jnp.zeros_like(theta[MULTIPLIER])}
-        l, m = ev_all(theta, keys, ukeys)
+        l, m = ev_all(_placed_like(theta, keys), keys, ukeys)
         if not is_tracer(l):
             l = jnp.asarray(np.asarray(l))  # aggregate on one device, not across the shards
         if max_contour_error is not None:
@@ -353,9 +359,25 @@ def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, 
     evaluate.per_seed = per_seed_ev
     # Each batch element with its own gains (theta with a leading element axis): the
     # multi-start tuner's one program for all starts (compiled only if used).
-    value_and_grad.per_element = _cluster.across_processes(_jit(jax.vmap(vg_one, in_axes=(0, 0, 0))), (0, 0, 0))
-    evaluate.per_element = _cluster.across_processes(_jit(jax.vmap(one_seed, in_axes=(0, 0, 0))), (0, 0, 0))
+    value_and_grad.per_element = _cluster.across_processes(
+        _jit(jax.vmap(vg_one, in_axes=(0, 0, 0)), cache_key=closure + " vg per-element"), (0, 0, 0))
+    evaluate.per_element = _cluster.across_processes(
+        _jit(jax.vmap(one_seed, in_axes=(0, 0, 0)), cache_key=closure + " ev per-element"), (0, 0, 0))
     return value_and_grad, evaluate
+
+
+def _placed_like(theta, keys):
+    """``theta`` replicated on the devices of ``keys``. The gains reach the programs from
+    the scenario, the optimiser, a multi-start pick or a checkpoint, each placed its own way
+    (uncommitted, committed, replicated on the seed mesh); a jitted program is compiled
+    once per input placement, so without this the held-out evaluation compiled twice
+    (found by counting compilations in the tuning study: one 3-4 s compile per tune)."""
+    if is_tracer(keys) or not isinstance(keys, jax.Array) or any(is_tracer(x) for x in jax.tree_util.tree_leaves(theta)):
+        return theta
+    sh = keys.sharding
+    rep = jax.sharding.NamedSharding(sh.mesh, jax.sharding.PartitionSpec()) \
+        if isinstance(sh, jax.sharding.NamedSharding) else sh
+    return jax.tree_util.tree_map(lambda x: jax.device_put(x, rep), theta)
 
 
 #: Gradient modes of :func:`tune` (``grad_mode``).

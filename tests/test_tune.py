@@ -347,10 +347,31 @@ def test_checkpoint_of_other_settings_is_refused(poor, tmp_path):
 # ----------------------------------------------------------------------------- multi-start
 
 
+_MULTI_COMPILES: dict = {}
+
+
 @pytest.fixture(scope="module")
 def multi(poor):
-    # 6 steps, validation every 2: halving at steps 2 and 4; a named loss (one compile either way)
-    return _run(poor, starts=4, loss="contour+tracking")
+    # 6 steps, validation every 2: halving at steps 2 and 4; a named loss (one compile either way).
+    # The loss is used nowhere else in this file, so its programs are compiled here: counted.
+    # The gains start committed to the seed mesh, as the reproduce studies place them.
+    from ibvs_jax.studies.tuning import _replicate_gains
+
+    with count_compiles() as log:
+        res = _run(_replicate_gains(poor, T.default_gains(poor)), starts=4, loss="contour+tracking")
+    _MULTI_COMPILES["log"] = log
+    return res
+
+
+def test_a_tune_compiles_each_of_its_programs_once(multi):
+    """One gradient program (every start at once), one validation program (every start),
+    one held-out test program for the gains before and after. The gains come from the
+    scenario, the optimiser and the multi-start pick, each placed differently: before
+    tuning._placed_like the test program was compiled once per placement."""
+    log = _MULTI_COMPILES["log"]
+    assert log.of("jit(_forward_value_and_grad)") + log.of("jit(vg_one)") == 1, log
+    far = np.sum(multi.before.n_contour_far > 0) + np.sum(multi.after.n_contour_far > 0)
+    assert log.of("jit(one_seed)") == (2 if far == 0 else 3), log  # (+ the global contour search, if used)
 
 
 def test_multistart_starts_in_bounds_halving_keeps_the_better_half(poor, multi):
