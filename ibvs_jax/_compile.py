@@ -49,14 +49,19 @@ class _Jit:
     used, and the enclosing program is compiled with whatever options it has.
 
     With ``cache_key`` (a string naming everything ``fun`` closes over besides
-    the package's source and switches) and the trace cache on, a top-level call
-    without keyword arguments runs the :mod:`jax.export`-ed program: loaded from
-    the cache, or traced once and stored. Outputs equal the plain jit's bitwise."""
+    the package's source and switches), no static or donated arguments and the
+    trace cache on, a top-level call without keyword arguments runs the
+    :mod:`jax.export`-ed program: loaded from the cache, or traced once and
+    stored. Outputs equal the plain jit's bitwise. ``lower``/``trace`` (via
+    attribute access) are the plain jit's: the same StableHLO."""
 
     def __init__(self, fun, kwargs, cache_key=None):
         self._fun, self._kwargs, self._cache_key = fun, kwargs, cache_key
         self._top = self._nested = None
-        self._exported = {}  # argument signature -> (jitted call of the exported program, out_tree)
+        self._exported = {}  # (tree, leaf signature, config) -> (jitted exported call, out_tree), or False
+        # static or donated arguments would need their own handling in the exported call: plain jit
+        self._cacheable = cache_key is not None and not any(
+            k.startswith(("static_", "donate_")) for k in kwargs)
         self.__wrapped__ = fun
         self.__doc__ = getattr(fun, "__doc__", None)
 
@@ -73,18 +78,27 @@ class _Jit:
             self._top = jax.jit(self._fun, compiler_options=opts or None, **self._kwargs) if opts else self._get(True)
         return self._top
 
-    def _call_exported(self, args):
+    def _exported_for(self, args):
+        """``(jitted call of the exported program, out_tree, leaves)`` for ``args``, or None
+        when this signature cannot use the trace cache. Only loading and exporting are
+        guarded: an error of the program itself is raised by the plain jit it falls back to."""
         leaves, in_tree = jax.tree_util.tree_flatten(args)
-        sig = (in_tree, _trace_cache.signature(leaves))
+        config = _trace_cache.config_state()
+        sig = (in_tree, _trace_cache.signature(leaves), config)
         hit = self._exported.get(sig)
         if hit is None:
             opts = self._options()
             name = getattr(self._fun, "__name__", "fun")
-            k = _trace_cache.key(name, self._cache_key, opts, in_tree, sig[1])
-            loaded = _trace_cache.load(k)
-            if loaded is None:
-                loaded = _trace_cache.export_flat(self._fun, in_tree, leaves)
-                _trace_cache.store(k, *loaded)
+            try:
+                k = _trace_cache.key(name, self._cache_key, opts, in_tree, sig[1], config)
+                loaded = _trace_cache.load(k)
+                if loaded is None:
+                    loaded = _trace_cache.export_flat(self._fun, in_tree, leaves)
+                    _trace_cache.store(k, *loaded)
+            except Exception as e:  # not exportable (or the trace itself failed): the plain jit for this signature
+                _trace_cache.note_failure(name, e)
+                self._exported[sig] = False
+                return None
             exported, out_tree = loaded
 
             def call(*xs):
@@ -92,18 +106,16 @@ class _Jit:
 
             call.__name__ = name  # the compile events keep the program's name
             hit = self._exported[sig] = (jax.jit(call, compiler_options=opts or None), out_tree)
-        fn, out_tree = hit
-        return jax.tree_util.tree_unflatten(out_tree, fn(*leaves))
+        return None if hit is False else (*hit, leaves)
 
     def __call__(self, *args, **kwargs):
         nested = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((args, kwargs)))
         if not nested:
-            if self._cache_key is not None and not kwargs and _trace_cache.get_dir() is not None:
-                try:
-                    return self._call_exported(args)
-                except Exception as e:  # export cannot take this program, or the trace itself failed:
-                    self._cache_key = None  # plain jit from now on (which re-raises a genuine error)
-                    _trace_cache.note_failure(getattr(self._fun, "__name__", "fun"), e)
+            if self._cacheable and not kwargs and _trace_cache.usable():
+                hit = self._exported_for(args)
+                if hit is not None:
+                    fn, out_tree, leaves = hit
+                    return jax.tree_util.tree_unflatten(out_tree, fn(*leaves))
             try:
                 return self._get()(*args, **kwargs)
             except ValueError as e:  # under a trace that closes over concrete arguments

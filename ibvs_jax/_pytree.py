@@ -60,11 +60,11 @@ def float_dtype() -> Any:
 
 def as_float(x: Any) -> jax.Array:
     """``jnp.asarray(x)`` in the default float dtype."""
-    if isinstance(x, (jax.Array, jax.core.Tracer)):
-        return jnp.asarray(x, dtype=float_dtype())
-    # Host values are converted by numpy: jnp.asarray(x, dtype) converts on the device, one
-    # small compiled program per shape (56 of them, 0.14 s, in a process's first make_scenario).
-    return jnp.asarray(np.asarray(x, dtype=float_dtype()))
+    if isinstance(x, (bool, int, float, np.ndarray, np.generic)):
+        # Host numbers are converted by numpy: jnp.asarray(x, dtype) converts on the device, one
+        # small compiled program per shape (56 of them, 0.14 s, in a process's first make_scenario).
+        return jnp.asarray(np.asarray(x, dtype=float_dtype()))
+    return jnp.asarray(x, dtype=float_dtype())
 
 
 def check_finite(name: str, value: Any) -> np.ndarray:

@@ -12,9 +12,11 @@ The key must say everything the traced program depends on, or a stale program
 would run. It is a SHA-256 of:
 
 * the bytes of every ``.py`` file of the package (any source change is a miss);
-* the JAX and jaxlib versions, the backend, the device kinds and counts, the
-  process count, and the JAX configuration values that change tracing
-  (:data:`_CONFIG_KEYS`);
+* the JAX, jaxlib and numpy versions, the backend, the device kinds and counts,
+  the process count, and every JAX configuration value except those about
+  caches, logging and time-outs (:func:`config_state`; the in-process table is
+  keyed on it too, so a ``with jax.numpy_rank_promotion("raise"):`` block is a
+  new program, as with ``jax.jit``);
 * the package's module-level switches (upper-case names of ``bool``, ``int``,
   ``float``, ``str`` or tuples of them in any loaded ``ibvs_jax`` module, e.g.
   ``sim.LEAN_STEP``), since a test or a user may set them at run time;
@@ -28,23 +30,32 @@ The stored program is bitwise the one ``jax.jit`` builds (the same StableHLO;
 ``tests/test_trace_cache.py``). Loading unpickles the output tree structure:
 the directory is trusted as JAX's compilation cache is (it holds machine code).
 Any failure to read, deserialise or write falls back to tracing, silently.
+
+Not used (plain ``jax.jit``): with ``jax_disable_jit``, ``jax_debug_nans``,
+``jax_debug_infs`` or ``jax_enable_checks`` on; for a program with weak-typed
+outputs (serialisation drops the weak type); once a source file of the package
+is newer than its import (the running code is not the code on disk). Not in the
+key: dict- or function-valued module attributes (tables such as
+``tuning.GAIN_NAMES``); replacing one at run time needs ``IBVS_JAX_TRACE_CACHE=0``.
 """
 
 from __future__ import annotations
 
-import functools
 import hashlib
 import os
 import pickle
+import re
 import sys
 import tempfile
+import time
 
 import jax
+import numpy as np
 
-#: JAX configuration values that change what a trace produces.
-_CONFIG_KEYS = ("jax_enable_x64", "jax_default_prng_impl", "jax_threefry_partitionable",
-                "jax_default_matmul_precision", "jax_numpy_dtype_promotion", "jax_numpy_rank_promotion",
-                "jax_enable_checks", "jax_debug_nans", "jax_debug_infs", "jax_disable_jit")
+#: JAX configuration values left out of the key: they do not change a trace.
+_CONFIG_IGNORED = re.compile(r"cache|log|traceback|profil|timeout|topology|coordinat|distributed|mock|platform")
+#: With one of these on, the plain jit is used (they change how programs run, not only what they are).
+_CONFIG_OFF = ("jax_disable_jit", "jax_debug_nans", "jax_debug_infs", "jax_enable_checks")
 
 _SUFFIX = ".ibvs-traced"
 _dir: str | None = None
@@ -67,19 +78,48 @@ def get_dir() -> str | None:
     return _dir or os.environ.get("IBVS_JAX_TRACE_CACHE_DIR") or None
 
 
-@functools.lru_cache(maxsize=1)
-def _source_hash() -> str:
-    h = hashlib.sha256()
-    root = os.path.dirname(os.path.abspath(__file__))
-    for dirpath, dirnames, filenames in os.walk(root):
+_ROOT = os.path.dirname(os.path.abspath(__file__))
+
+
+def _sources() -> list:
+    out = []
+    for dirpath, dirnames, filenames in os.walk(_ROOT):
         dirnames[:] = sorted(d for d in dirnames if d != "__pycache__")
-        for f in sorted(filenames):
-            if f.endswith(".py"):
-                p = os.path.join(dirpath, f)
-                h.update(os.path.relpath(p, root).encode())
-                with open(p, "rb") as fh:
-                    h.update(fh.read())
+        out += [os.path.join(dirpath, f) for f in sorted(filenames) if f.endswith(".py")]
+    return out
+
+
+def _hash_sources() -> str:
+    h = hashlib.sha256()
+    for p in _sources():
+        h.update(os.path.relpath(p, _ROOT).encode())
+        with open(p, "rb") as fh:
+            h.update(fh.read())
     return h.hexdigest()
+
+
+# At import, i.e. of the code this process runs (the package imports this module).
+_IMPORTED_AT = time.time()
+_SOURCE_HASH = _hash_sources()
+
+
+def _sources_changed() -> bool:
+    """A package file was modified after the import: the hash no longer names the running code."""
+    try:
+        return any(os.stat(p).st_mtime > _IMPORTED_AT for p in _sources())
+    except OSError:
+        return True
+
+
+def config_state() -> tuple:
+    """The JAX configuration a trace depends on (every value not matched by ``_CONFIG_IGNORED``)."""
+    vals = jax.config.values
+    return tuple((k, repr(vals[k])) for k in sorted(vals) if not _CONFIG_IGNORED.search(k))
+
+
+def usable() -> bool:
+    """The cache is on and nothing in the configuration asks for the plain jit."""
+    return get_dir() is not None and not any(getattr(jax.config, k, False) for k in _CONFIG_OFF)
 
 
 def _simple(v) -> bool:
@@ -102,9 +142,8 @@ def _environment() -> str:
     import jaxlib
 
     devs = jax.devices()
-    parts = [jax.__version__, getattr(jaxlib, "__version__", "?"), jax.default_backend(),
+    parts = [jax.__version__, getattr(jaxlib, "__version__", "?"), np.__version__, jax.default_backend(),
              ",".join(sorted({d.device_kind for d in devs})), str(len(devs)), str(jax.process_count())]
-    parts += [f"{k}={getattr(jax.config, k, None)!r}" for k in _CONFIG_KEYS]
     return "\n".join(parts)
 
 
@@ -118,10 +157,12 @@ def signature(leaves) -> tuple:
     return tuple(sig)
 
 
-def key(label: str, cache_key: str, options: dict, in_tree, sig: tuple) -> str:
+def key(label: str, cache_key: str, options: dict, in_tree, sig: tuple, config: tuple | None = None) -> str:
+    """The file name (SHA-256) of a program; ``config`` defaults to :func:`config_state` now."""
     h = hashlib.sha256()
-    for part in (_source_hash(), _environment(), _switches(), label, cache_key, repr(sorted(options.items())),
-                 str(in_tree), repr([(s, d, w, str(sh)) for s, d, w, sh in sig])):
+    config = config_state() if config is None else config
+    for part in (_SOURCE_HASH, _environment(), repr(config), _switches(), label, cache_key,
+                 repr(sorted(options.items())), str(in_tree), repr([(s, d, w, str(sh)) for s, d, w, sh in sig])):
         h.update(part.encode())
         h.update(b"\0")
     return h.hexdigest()
@@ -130,7 +171,7 @@ def key(label: str, cache_key: str, options: dict, in_tree, sig: tuple) -> str:
 def load(k: str):
     """``(Exported, out_tree)`` stored under key ``k``, or None."""
     d = get_dir()
-    if d is None:
+    if d is None or _sources_changed():
         return None
     try:
         with open(os.path.join(d, k + _SUFFIX), "rb") as fh:
@@ -143,7 +184,7 @@ def load(k: str):
 def store(k: str, exported, out_tree) -> None:
     """Write atomically (a temporary file renamed over the target); errors are ignored."""
     d = get_dir()
-    if d is None:
+    if d is None or _sources_changed():
         return
     try:
         os.makedirs(d, exist_ok=True)
@@ -177,4 +218,7 @@ def export_flat(fun, in_tree, leaves):
 
     flat.__name__ = getattr(fun, "__name__", "fun")
     exported = jax.export.export(jax.jit(flat))(*leaves)
+    weak = [i for i, a in enumerate(exported.out_avals) if getattr(a, "weak_type", False)]  # (kept in memory)
+    if weak:  # serialisation drops weak types: a loaded program would not be the jit's
+        raise TypeError(f"weak-typed outputs {weak}: not cached")
     return exported, box["out_tree"]

@@ -402,7 +402,7 @@ def _with_global_contour(m: Metrics, m_global: Metrics, idx=None) -> Metrics:
     return m._replace(**fields)
 
 
-evaluate_jit = _jit(_evaluate, static_argnames="window", cache_key="metrics._evaluate")
+evaluate_jit = _jit(_evaluate, static_argnames="window")
 
 
 def evaluate(sc, roll) -> Metrics:

@@ -375,8 +375,12 @@ def _placed_like(theta, keys):
     if is_tracer(keys) or not isinstance(keys, jax.Array) or any(is_tracer(x) for x in jax.tree_util.tree_leaves(theta)):
         return theta
     sh = keys.sharding
-    rep = jax.sharding.NamedSharding(sh.mesh, jax.sharding.PartitionSpec()) \
-        if isinstance(sh, jax.sharding.NamedSharding) else sh
+    if isinstance(sh, jax.sharding.NamedSharding):
+        rep = jax.sharding.NamedSharding(sh.mesh, jax.sharding.PartitionSpec())
+    elif sh.is_fully_replicated:  # one device
+        rep = sh
+    else:  # another kind of multi-device sharding: leave the placement to the caller
+        return theta
     return jax.tree_util.tree_map(lambda x: jax.device_put(x, rep), theta)
 
 

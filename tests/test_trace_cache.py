@@ -45,7 +45,7 @@ def test_a_fresh_wrapper_loads_instead_of_tracing(cache):
 
     def f(d, x):
         traces.append(1)
-        return {"s": jnp.sin(d["a"]) * x, "n": (jnp.sum(x), x.size)}
+        return {"s": jnp.sin(d["a"]) * x, "n": (jnp.sum(x), jnp.max(x))}
 
     args = ({"a": jnp.arange(3.0)}, jnp.ones(3))
     first = _compile.jit(f, cache_key="test.f")(*args)
@@ -62,6 +62,45 @@ def test_a_fresh_wrapper_loads_instead_of_tracing(cache):
     _compile.jit(f, cache_key="test.f other closure")(*args)
     assert len(traces) == 5 and len(_files(cache)) == 5
     _equal(first, jax.jit(f)(*args))
+
+
+def test_weak_types_and_the_jax_configuration_are_part_of_the_signature(cache):
+    """A Python float and a float array of the same dtype and shape are two programs for
+    jax.jit (weak types promote differently); so is the same call under another JAX
+    configuration: a cached program traced under ``rank_promotion="allow"`` must not
+    run under ``"raise"``, where jax.jit raises."""
+    traces = []
+
+    def f(x, y):
+        traces.append(1)
+        return x + y
+
+    g = _compile.jit(f, cache_key="test.weak")
+    a = jnp.ones(3)
+    g(a, jnp.asarray(2.0, a.dtype))
+    g(a, 2.0)  # weak
+    assert len(traces) == 2 and len(_files(cache)) == 2
+    m = jnp.ones((2, 3))
+    g(a, m)  # rank promotion (3,) + (2, 3), allowed by default
+    with jax.numpy_rank_promotion("raise"):
+        with pytest.raises(ValueError, match="rank"):
+            g(a, m)
+
+
+def test_weak_typed_outputs_and_changed_sources_are_not_cached(cache, monkeypatch):
+    n0 = len(_trace_cache.failures)
+    out = _compile.jit(lambda x: (x * 2, 2.0), cache_key="test.weak-out")(jnp.ones(2))
+    assert jax.tree.leaves(out)[1].weak_type and _files(cache) == []  # the plain jit's result
+    assert "weak" in _trace_cache.failures[n0][1]
+    monkeypatch.setattr(_trace_cache, "_IMPORTED_AT", 0.0)  # as if a source file changed after the import
+    _compile.jit(lambda x: x * 3, cache_key="test.changed")(jnp.ones(2))
+    assert _files(cache) == []
+
+
+def test_debugging_flags_use_the_plain_jit(cache):
+    with jax.debug_nans(True):
+        _compile.jit(lambda x: x * 4, cache_key="test.debug")(jnp.ones(2))
+    assert _files(cache) == []
 
 
 def test_off_without_a_directory_or_with_the_switch(cache, monkeypatch):
@@ -111,8 +150,13 @@ def test_a_genuine_error_in_the_function_still_raises(cache):
     def bad(x):
         raise ValueError("field x: bad value")
 
+    g = _compile.jit(bad, cache_key="test.error")
     with pytest.raises(ValueError, match="field x"):
-        _compile.jit(bad, cache_key="test.error")(jnp.ones(2))
+        g(jnp.ones(2))
+    # the wrapper still uses the cache for other signatures
+    ok = _compile.jit(lambda x: x / 2, cache_key="test.error-then-ok")
+    ok(jnp.ones(2))
+    assert len(_files(cache)) == 1
 
 
 def test_the_rollout_program_loaded_from_the_cache_equals_the_plain_jit(cache, monkeypatch):
@@ -145,6 +189,8 @@ def test_the_key_holds_every_input_of_the_trace(monkeypatch):
     sig = _trace_cache.signature(leaves)
     base = _trace_cache.key("p", "c", {}, tree, sig)
     assert _trace_cache.key("p", "c", {}, tree, sig) == base
+    with jax.numpy_rank_promotion("raise"):
+        assert _trace_cache.key("p", "c", {}, tree, sig) != base
     with monkeypatch.context() as m:
         m.setattr(sim, "LEAN_STEP", not sim.LEAN_STEP)
         assert _trace_cache.key("p", "c", {}, tree, sig) != base

@@ -23,7 +23,7 @@ import optax
 import pytest
 
 import ibvs_jax as ij
-from ibvs_jax import cli
+from ibvs_jax import batch, cli
 from ibvs_jax import tuning as T
 
 from conftest import count_compiles
@@ -134,6 +134,26 @@ def test_best_by_validation_in_mid_run_is_returned(poor):
     v = np.asarray(res.history["val_loss"])
     assert res.best_step == 3 and v[-1] > v[3] * 1.2, v  # measured: 12.1 px at step 3, 21.2 px at step 6
     _assert_best_by_validation_returned(poor, res, seed=1)
+
+
+def test_gains_from_every_source_reach_the_programs_placed_alike():
+    """The tuner's gains come from the scenario (uncommitted, or committed to the seed mesh
+    as the reproduce studies place them), from the optimiser and from a multi-start pick;
+    a jitted program is compiled once per input placement, so before
+    ``tuning._placed_like`` the held-out program compiled twice per tune."""
+    keys = T._shard(ij.seed_keys(0, 2 * len(jax.devices())), None)
+    mesh = jax.sharding.NamedSharding(batch.seed_mesh(), jax.sharding.PartitionSpec())
+    sources = [jnp.asarray(0.5), jax.device_put(jnp.asarray(0.5), mesh), jax.device_put(jnp.asarray(0.5), jax.devices()[0])]
+    f = jax.jit(lambda th, k: th["a"] * jax.random.key_data(k).shape[0])
+    with count_compiles() as raw:
+        for x in sources:
+            f({"a": x}, keys)
+    assert raw.of("jit(<lambda>)") >= 2, raw  # the control: placements do split the cache
+    g = jax.jit(lambda th, k: th["a"] * jax.random.key_data(k).shape[0] + 1.0)
+    with count_compiles() as placed:
+        for x in sources:
+            assert float(g(T._placed_like({"a": x}, keys), keys)) == 0.5 * keys.shape[0] + 1.0
+    assert placed.of("jit(<lambda>)") == 1, placed
 
 
 def test_other_starting_gains_share_the_compiled_objective(poor):
@@ -347,31 +367,10 @@ def test_checkpoint_of_other_settings_is_refused(poor, tmp_path):
 # ----------------------------------------------------------------------------- multi-start
 
 
-_MULTI_COMPILES: dict = {}
-
-
 @pytest.fixture(scope="module")
 def multi(poor):
-    # 6 steps, validation every 2: halving at steps 2 and 4; a named loss (one compile either way).
-    # The loss is used nowhere else in this file, so its programs are compiled here: counted.
-    # The gains start committed to the seed mesh, as the reproduce studies place them.
-    from ibvs_jax.studies.tuning import _replicate_gains
-
-    with count_compiles() as log:
-        res = _run(_replicate_gains(poor, T.default_gains(poor)), starts=4, loss="contour+tracking")
-    _MULTI_COMPILES["log"] = log
-    return res
-
-
-def test_a_tune_compiles_each_of_its_programs_once(multi):
-    """One gradient program (every start at once), one validation program (every start),
-    one held-out test program for the gains before and after. The gains come from the
-    scenario, the optimiser and the multi-start pick, each placed differently: before
-    tuning._placed_like the test program was compiled once per placement."""
-    log = _MULTI_COMPILES["log"]
-    assert log.of("jit(_forward_value_and_grad)") + log.of("jit(vg_one)") == 1, log
-    far = np.sum(multi.before.n_contour_far > 0) + np.sum(multi.after.n_contour_far > 0)
-    assert log.of("jit(one_seed)") == (2 if far == 0 else 3), log  # (+ the global contour search, if used)
+    # 6 steps, validation every 2: halving at steps 2 and 4; a named loss (one compile either way)
+    return _run(poor, starts=4, loss="contour+tracking")
 
 
 def test_multistart_starts_in_bounds_halving_keeps_the_better_half(poor, multi):
