@@ -131,7 +131,7 @@ def _simple(v) -> bool:
 def _switches() -> str:
     items = []
     for name, mod in sorted(sys.modules.items()):
-        if name == "ibvs_jax" or name.startswith("ibvs_jax."):
+        if (name == "ibvs_jax" or name.startswith("ibvs_jax.")) and name != __name__:  # (not this module's clock)
             for k, v in sorted(vars(mod).items()):
                 if k.isupper() and _simple(v):
                     items.append(f"{name}.{k}={v!r}")

@@ -240,3 +240,26 @@ def test_enable_compile_cache_turns_it_on_beside_a_local_compilation_cache(tmp_p
         assert _trace_cache.get_dir() is None
     finally:
         jax.config.update("jax_compilation_cache_dir", prev)
+
+
+_KEY_SCRIPT = """
+import jax, jax.numpy as jnp, ibvs_jax as ij
+from ibvs_jax import _trace_cache as C
+leaves, tree = jax.tree.flatten((ij.make_scenario(n_steps=5), jnp.ones(3)))
+print("KEY", C.key("p", "c", {}, tree, C.signature(leaves)))
+"""
+
+
+def test_two_processes_compute_the_same_key():
+    """What the cache is for: a second process finds the first one's program. (A
+    per-process value in the key — the module's own import time was one — turns the
+    cache into a write-only store without any test of a single process noticing.)"""
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IBVS_JAX_")}
+    procs = [subprocess.Popen([sys.executable, "-c", _KEY_SCRIPT], stdout=subprocess.PIPE, text=True, env=env)
+             for _ in range(2)]
+    keys = [[ln for ln in p.communicate(timeout=120)[0].splitlines() if ln.startswith("KEY ")] for p in procs]
+    assert all(len(k) == 1 for k in keys), keys
+    assert keys[0] == keys[1]
