@@ -58,6 +58,8 @@ _CONFIG_IGNORED = re.compile(r"cache|log|traceback|profil|timeout|topology|coord
 _CONFIG_OFF = ("jax_disable_jit", "jax_debug_nans", "jax_debug_infs", "jax_enable_checks")
 
 _SUFFIX = ".ibvs-traced"
+#: Programs kept (least recently used dropped first; ~0.2–1 MB each). A scenario sweep makes one per variant.
+MAX_FILES = 256
 _dir: str | None = None
 #: ``(program name, exception repr)`` of each program that fell back to plain tracing.
 failures: list = []
@@ -174,9 +176,12 @@ def load(k: str):
     if d is None or _sources_changed():
         return None
     try:
-        with open(os.path.join(d, k + _SUFFIX), "rb") as fh:
+        path = os.path.join(d, k + _SUFFIX)
+        with open(path, "rb") as fh:
             blob, out_tree = pickle.load(fh)
-        return jax.export.deserialize(bytearray(blob)), out_tree
+        exported = jax.export.deserialize(bytearray(blob))
+        os.utime(path)  # recently used: kept by _evict
+        return exported, out_tree
     except Exception:  # missing, truncated, from another version: trace instead
         return None
 
@@ -197,8 +202,22 @@ def store(k: str, exported, out_tree) -> None:
         except BaseException:
             os.unlink(tmp)
             raise
+        _evict(d)
     except Exception:  # read-only or full disk, no flatbuffers: the program still runs
         pass
+
+
+def _evict(d: str) -> None:
+    """Keep the :data:`MAX_FILES` most recently used programs."""
+    files = [e for e in os.scandir(d) if e.name.endswith(_SUFFIX)]
+    if len(files) <= MAX_FILES:
+        return
+    files.sort(key=lambda e: e.stat().st_mtime)
+    for e in files[: len(files) - MAX_FILES]:
+        try:
+            os.unlink(e.path)
+        except OSError:  # another process removed it first
+            pass
 
 
 def note_failure(name: str, exc: BaseException) -> None:

@@ -138,7 +138,7 @@ def run_cli(argv, capsys):
 #: (``--durations=0``, 2026-12-15: 155 s, 75 s, 58 s, ... of 702 s in all).
 _SLOW_FIRST = ("test_reproduce.py", "test_tune.py", "test_docs.py", "test_readme.py", "test_review_fixes.py",
                "test_distributed.py", "test_faults.py", "test_schedules.py", "test_sim.py", "test_fused.py",
-               "test_observer.py", "test_ph_spline.py", "test_robot.py", "test_metrics.py", "test_camera.py",
+               "test_observer.py", "test_ph_spline.py", "test_trace_cache.py", "test_robot.py", "test_metrics.py", "test_camera.py",
                "test_errors.py", "test_feedrate.py", "test_online_metrics.py", "test_interpolator.py")
 
 

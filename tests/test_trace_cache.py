@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import ibvs_jax as ij
-from ibvs_jax import _compile, _trace_cache, batch, runtime, sim
+from ibvs_jax import _compile, _trace_cache, runtime, sim
 from ibvs_jax import tuning as T
 
 
@@ -135,6 +135,18 @@ def test_a_corrupt_file_is_traced_again_and_replaced(cache):
     assert (cache / name).stat().st_size > 100  # rewritten with the program
 
 
+def test_the_directory_keeps_the_most_recently_used_programs(cache, monkeypatch):
+    monkeypatch.setattr(_trace_cache, "MAX_FILES", 2)
+    g = _compile.jit(lambda x: x * 5, cache_key="test.lru")
+    g(jnp.ones(1))
+    first = _files(cache)
+    os.utime(cache / first[0], (1.0, 1.0))  # long ago
+    g(jnp.ones(2))
+    g(jnp.ones(3))
+    left = _files(cache)
+    assert len(left) == 2 and first[0] not in left
+
+
 def test_a_failing_export_falls_back_to_the_plain_jit(cache, monkeypatch):
     def boom(*a):
         raise RuntimeError("cannot export")
@@ -157,26 +169,6 @@ def test_a_genuine_error_in_the_function_still_raises(cache):
     ok = _compile.jit(lambda x: x / 2, cache_key="test.error-then-ok")
     ok(jnp.ones(2))
     assert len(_files(cache)) == 1
-
-
-def test_the_rollout_program_loaded_from_the_cache_equals_the_plain_jit(cache, monkeypatch):
-    """The real closed loop (batch._batched, a short horizon): stored, then loaded by
-    a fresh wrapper without tracing (export is made to fail), bitwise equal to
-    ``jax.jit`` with the same compiler options."""
-    sc = ij.make_scenario(n_steps=40, feed_rate=240.0, laps=1)
-    keys = ij.seed_keys(1, 2)
-    fun = jax.vmap(batch.rollout_metrics, in_axes=(None, 0))
-    ref = jax.jit(fun, compiler_options=_compile.cpu_compiler_options() or None)(sc, keys)
-    _equal(_compile.jit(fun, cache_key="test.rollout")(sc, keys), ref)
-    assert len(_files(cache)) == 1
-
-    def no_trace(*a):
-        raise AssertionError("traced although the program is in the cache")
-
-    monkeypatch.setattr(_trace_cache, "export_flat", no_trace)
-    n0 = len(_trace_cache.failures)
-    _equal(_compile.jit(fun, cache_key="test.rollout")(sc, keys), ref)
-    assert len(_trace_cache.failures) == n0
 
 
 def test_the_key_holds_every_input_of_the_trace(monkeypatch):
@@ -211,20 +203,33 @@ def test_the_key_holds_every_input_of_the_trace(monkeypatch):
         assert _trace_cache.signature([moved]) != _trace_cache.signature([keys])
 
 
-def test_the_tuner_programs_do_not_share_a_program_across_scenarios(cache):
-    """The tuner's programs close over the scenario (XLA folds it into constants):
-    two scenarios that differ only in a value (same shapes, same tree) must not
-    share a stored program — the second would return the first one's numbers."""
+def test_the_tuner_program_from_the_cache_is_the_jit_program_and_is_not_shared_across_scenarios(cache, monkeypatch):
+    """The real closed loop (the tuner's per-seed evaluation, a short horizon, quantised
+    encoders on, so any other compilation would show): exported, bitwise equal to
+    ``jax.jit`` with the same compiler options, and loaded by a fresh objective (what a
+    second process builds) without tracing. Its programs close over the scenario (XLA
+    folds it into constants): a scenario that differs only in a value (same shapes, same
+    tree) must not get the first one's program, which would return the first one's numbers."""
     names = ("smc.k",)
     theta = {"smc.k": jnp.log(jnp.asarray(0.6))}
     keys, ukeys = ij.seed_keys(2, 2), jax.random.split(jax.random.key(0), 2)
-    out = {}
-    for feed in (240.0, 200.0):
-        sc = ij.make_scenario(n_steps=40, feed_rate=feed, laps=1)
-        _, ev = T.make_objective(sc, names, None, "mean", 0.25)
-        out[feed] = np.asarray(ev.per_seed(theta, keys, ukeys)[0])
+    scs = {feed: ij.make_scenario(n_steps=40, feed_rate=feed, laps=1) for feed in (240.0, 200.0)}
+    _, ev = T.make_objective(scs[240.0], names, None, "mean", 0.25)
+    first = ev.per_seed(theta, keys, ukeys)
+    _equal(first, ev.per_seed._get()(theta, keys, ukeys))  # the plain jit, same options
+    _, ev_b = T.make_objective(scs[200.0], names, None, "mean", 0.25)
+    other = ev_b.per_seed(theta, keys, ukeys)
     assert len(_files(cache)) == 2
-    assert not np.array_equal(out[240.0], out[200.0])
+    assert not np.array_equal(np.asarray(first[0]), np.asarray(other[0]))
+
+    def no_trace(*a):
+        raise AssertionError("traced although the program is in the cache")
+
+    monkeypatch.setattr(_trace_cache, "export_flat", no_trace)
+    n0 = len(_trace_cache.failures)
+    _, ev_again = T.make_objective(scs[240.0], names, None, "mean", 0.25)
+    _equal(ev_again.per_seed(theta, keys, ukeys), first)
+    assert len(_trace_cache.failures) == n0
 
 
 def test_enable_compile_cache_turns_it_on_beside_a_local_compilation_cache(tmp_path, monkeypatch):
