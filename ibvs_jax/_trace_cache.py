@@ -75,8 +75,11 @@ def get_dir() -> str | None:
     """The cache directory, or None when off: the one :func:`set_dir` gave
     (:func:`ibvs_jax.runtime.enable_compile_cache` does), else
     ``$IBVS_JAX_TRACE_CACHE_DIR``; ``IBVS_JAX_TRACE_CACHE=0`` turns it off."""
-    if os.environ.get("IBVS_JAX_TRACE_CACHE", "").strip() == "0":
+    switch = os.environ.get("IBVS_JAX_TRACE_CACHE", "").strip().lower()
+    if switch in ("0", "false", "off", "no"):
         return None
+    if switch not in ("", "1", "true", "on", "yes"):
+        raise ValueError(f"IBVS_JAX_TRACE_CACHE must be 0 (off) or 1 (on, the default); got {switch!r}.")
     return _dir or os.environ.get("IBVS_JAX_TRACE_CACHE_DIR") or None
 
 

@@ -21,6 +21,7 @@ SIZE_KNOB = {
     "n_seeds=256": "n_seeds=4",
     "n_seeds=16": "n_seeds=2",
     "seed_keys(0, 16)": "seed_keys(0, 2)",
+    "val_seeds=32": "val_seeds=2",
 }
 
 

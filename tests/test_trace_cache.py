@@ -113,6 +113,10 @@ def test_off_without_a_directory_or_with_the_switch(cache, monkeypatch):
     monkeypatch.setenv("IBVS_JAX_TRACE_CACHE", "0")
     _compile.jit(f, cache_key="test.off")(jnp.ones(2))
     assert _files(cache) == []
+    monkeypatch.setenv("IBVS_JAX_TRACE_CACHE", "maybe")
+    with pytest.raises(ValueError, match="IBVS_JAX_TRACE_CACHE must be 0 .* got 'maybe'"):
+        _compile.jit(f, cache_key="test.off")(jnp.ones(2))
+    monkeypatch.setenv("IBVS_JAX_TRACE_CACHE", "off")
     monkeypatch.delenv("IBVS_JAX_TRACE_CACHE")
     monkeypatch.setattr(_trace_cache, "_dir", None)
     _compile.jit(f, cache_key="test.off")(jnp.ones(2))
@@ -203,33 +207,45 @@ def test_the_key_holds_every_input_of_the_trace(monkeypatch):
         assert _trace_cache.signature([moved]) != _trace_cache.signature([keys])
 
 
-def test_the_tuner_program_from_the_cache_is_the_jit_program_and_is_not_shared_across_scenarios(cache, monkeypatch):
+def test_the_tuner_program_from_the_cache_is_the_jit_program(cache):
     """The real closed loop (the tuner's per-seed evaluation, a short horizon, quantised
-    encoders on, so any other compilation would show): exported, bitwise equal to
-    ``jax.jit`` with the same compiler options, and loaded by a fresh objective (what a
-    second process builds) without tracing. Its programs close over the scenario (XLA
-    folds it into constants): a scenario that differs only in a value (same shapes, same
-    tree) must not get the first one's program, which would return the first one's numbers."""
+    encoders on, so any other compilation would show): exported and stored, bitwise
+    equal to ``jax.jit`` with the same compiler options. (Loading without tracing is
+    the first test's; a real program would compile once more here.)"""
     names = ("smc.k",)
     theta = {"smc.k": jnp.log(jnp.asarray(0.6))}
     keys, ukeys = ij.seed_keys(2, 2), jax.random.split(jax.random.key(0), 2)
-    scs = {feed: ij.make_scenario(n_steps=40, feed_rate=feed, laps=1) for feed in (240.0, 200.0)}
-    _, ev = T.make_objective(scs[240.0], names, None, "mean", 0.25)
+    _, ev = T.make_objective(ij.make_scenario(n_steps=40, feed_rate=240.0, laps=1), names, None, "mean", 0.25)
     first = ev.per_seed(theta, keys, ukeys)
-    _equal(first, ev.per_seed._get()(theta, keys, ukeys))  # the plain jit, same options
-    _, ev_b = T.make_objective(scs[200.0], names, None, "mean", 0.25)
-    other = ev_b.per_seed(theta, keys, ukeys)
-    assert len(_files(cache)) == 2
-    assert not np.array_equal(np.asarray(first[0]), np.asarray(other[0]))
+    assert len(_files(cache)) == 1
+    _equal(first, ev.per_seed._get()(theta, keys, ukeys))
 
-    def no_trace(*a):
-        raise AssertionError("traced although the program is in the cache")
 
-    monkeypatch.setattr(_trace_cache, "export_flat", no_trace)
-    n0 = len(_trace_cache.failures)
-    _, ev_again = T.make_objective(scs[240.0], names, None, "mean", 0.25)
-    _equal(ev_again.per_seed(theta, keys, ukeys), first)
-    assert len(_trace_cache.failures) == n0
+def test_the_tuner_programs_name_the_scenario_they_close_over():
+    """The tuner's programs close over the scenario (XLA folds it into constants): two
+    scenarios that differ only in a value (same shapes, same tree) must not share a
+    stored program, which would return the first one's numbers. So every program's
+    closure key names the scenario's fingerprint and the objective's settings."""
+    names = ("smc.k",)
+    sc_a, sc_b = (ij.make_scenario(n_steps=40, feed_rate=f, laps=1) for f in (240.0, 200.0))
+
+    def closure_keys(*a, **k):
+        vg, ev = T.make_objective(*a, **k)
+        return [f._cache_key for f in (vg.per_seed, ev.per_seed)]
+
+    base = closure_keys(sc_a, names, None, "mean", 0.25)
+    assert len(set(base)) == 2  # gradient and evaluation: two programs
+    assert closure_keys(sc_a, names, None, "mean", 0.25) == base
+    for other in (closure_keys(sc_b, names, None, "mean", 0.25),
+                  closure_keys(sc_a, names, None, "mean", 0.25, loss="contour+tracking"),
+                  closure_keys(sc_a, names, None, "mean", 0.25, window=None),
+                  closure_keys(sc_a, names, None, "mean", 0.25, grad_mode="forward"),
+                  closure_keys(sc_a, names, sim.make_uncertainty(mu_scale=0.05), "mean", 0.25),
+                  closure_keys(sc_a, names, sim.make_uncertainty(mu_scale=0.06), "mean", 0.25),
+                  closure_keys(sc_a, names, None, "mean", 0.25, max_contour_error=0.4, lap_time_ref=10.0)):
+        assert other[0] != base[0]
+    assert closure_keys(sc_a, names, sim.make_uncertainty(mu_scale=0.05), "mean", 0.25) != \
+        closure_keys(sc_a, names, sim.make_uncertainty(mu_scale=0.06), "mean", 0.25)
 
 
 def test_enable_compile_cache_turns_it_on_beside_a_local_compilation_cache(tmp_path, monkeypatch):
