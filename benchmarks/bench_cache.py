@@ -38,21 +38,12 @@ import json, os, resource, sys, time
 t_start = time.perf_counter()
 from ibvs_jax import runtime
 runtime.setup_devices(1)
-import jax, jax.numpy as jnp
+import jax
 jax.config.update("jax_compilation_cache_dir", os.environ["BENCH_CACHE"])
 runtime.enable_compile_cache()
-import ibvs_jax as ij
-from ibvs_jax import batch, tuning as T
-what = os.environ["BENCH_PROGRAM"]
-sc = ij.make_scenario()
-if what == "forward":
-    prog, args = batch._batched, (sc, ij.seed_keys(0, 256))
-else:
-    B = 16 if what == "fwdgrad" else 256
-    names = T.default_gains(sc); theta = {n: jnp.log(T.get_path(sc, n)) for n in names}
-    keys, ukeys = ij.seed_keys(0, B), jax.random.split(jax.random.key(1), B)
-    vg, _ = T.make_objective(sc, names, None, "mean", 0.25, grad_mode="forward" if what == "fwdgrad" else "reverse")
-    prog, args = vg.per_seed, (theta, keys, ukeys)
+sys.path.insert(0, os.environ["BENCH_DIR"])
+from _programs import build
+prog, args = build(os.environ["BENCH_PROGRAM"])
 t0 = time.perf_counter(); jax.block_until_ready(prog(*args)); t1 = time.perf_counter()
 jax.block_until_ready(prog(*args)); t2 = time.perf_counter()
 out = dict(first_s=t1 - t0, run_s=t2 - t1, setup_s=(t1 - t0) - (t2 - t1), process_s=time.perf_counter() - t_start,
@@ -79,7 +70,7 @@ def _env(cache, trace_cache):
 
 
 def _worker(program, cache, trace_cache):
-    env = dict(_env(cache, trace_cache), BENCH_PROGRAM=program)
+    env = dict(_env(cache, trace_cache), BENCH_PROGRAM=program, BENCH_DIR=os.path.dirname(os.path.abspath(__file__)))
     p = subprocess.run([sys.executable, "-c", WORKER], capture_output=True, text=True, env=env, timeout=900)
     line = [x for x in p.stdout.splitlines() if x.startswith("@@RESULT ")]
     if not line:

@@ -27,19 +27,12 @@ import tempfile
 
 WORKER = r'''
 import json, os, resource, sys, time
-import jax, jax.numpy as jnp
-import ibvs_jax as ij
-from ibvs_jax import batch, tuning as T
+import jax
+sys.path.insert(0, os.environ["BENCH_DIR"])
+from _programs import build
 what = os.environ["BENCH_PROGRAM"]
-sc = ij.make_scenario()
-if what == "forward":
-    B = 256; prog, args = batch._batched, (sc, ij.seed_keys(0, B))
-else:
-    B = 16 if what == "fwdgrad" else 256
-    names = T.default_gains(sc); theta = {n: jnp.log(T.get_path(sc, n)) for n in names}
-    keys, ukeys = ij.seed_keys(0, B), jax.random.split(jax.random.key(1), B)
-    vg, _ = T.make_objective(sc, names, None, "mean", 0.25, grad_mode="forward" if what == "fwdgrad" else "reverse")
-    prog, args = vg.per_seed, (theta, keys, ukeys)
+prog, args = build(what)
+B = args[1].shape[0]
 rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3
 t0 = time.perf_counter(); lo = prog.trace(*args).lower(); t1 = time.perf_counter()
 c = lo.compile(); t2 = time.perf_counter()
@@ -54,7 +47,8 @@ print("@@RESULT " + json.dumps(dict(B=B, trace_lower_s=t1 - t0, compile_s=t2 - t
 
 def run_one(program: str, level: str, cache: str | None) -> dict:
     env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_", "IBVS_JAX_"))}
-    env.update(BENCH_PROGRAM=program, IBVS_JAX_XLA_OPT_LEVEL="" if level == "default" else level)
+    env.update(BENCH_PROGRAM=program, BENCH_DIR=os.path.dirname(os.path.abspath(__file__)),
+               IBVS_JAX_XLA_OPT_LEVEL="" if level == "default" else level)
     if cache:
         env.update(JAX_COMPILATION_CACHE_DIR=cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
     p = subprocess.run([sys.executable, "-c", WORKER], capture_output=True, text=True, env=env, timeout=900)
