@@ -116,10 +116,17 @@ def _sources_changed() -> bool:
         return True
 
 
+_config_names: tuple | None = None
+
+
 def config_state() -> tuple:
-    """The JAX configuration a trace depends on (every value not matched by ``_CONFIG_IGNORED``)."""
+    """The JAX configuration a trace depends on (every value not matched by ``_CONFIG_IGNORED``).
+    Called on every call of a cached program: the names are filtered once."""
+    global _config_names
     vals = jax.config.values
-    return tuple((k, repr(vals[k])) for k in sorted(vals) if not _CONFIG_IGNORED.search(k))
+    if _config_names is None:
+        _config_names = tuple(k for k in sorted(vals) if not _CONFIG_IGNORED.search(k))
+    return tuple((k, repr(vals.get(k))) for k in _config_names)
 
 
 def usable() -> bool:
