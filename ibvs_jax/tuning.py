@@ -344,10 +344,21 @@ def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, 
         grad = {k: jnp.asarray(np.tensordot(w, np.asarray(x, np.float64), axes=1), dtype=x.dtype) for k, x in g.items()}
         return val, grad, m
 
+    per_element_vg = _cluster.across_processes(
+        _jit(jax.vmap(vg_one, in_axes=(0, 0, 0)), cache_key=closure + " vg per-element"), (0, 0, 0))
+    per_element_ev = _cluster.across_processes(
+        _jit(jax.vmap(one_seed, in_axes=(0, 0, 0)), cache_key=closure + " ev per-element"), (0, 0, 0))
+
     def evaluate(theta, keys, ukeys):
         if max_contour_error is not None:  # λ = 0: the per-seed loss is the lap-time ratio alone
             theta = {**theta, MULTIPLIER: jnp.zeros_like(theta[MULTIPLIER])}
-        l, m = ev_all(_placed_like(theta, keys), keys, ukeys)
+        if _traced(theta, keys):  # under a user's jit/vmap: the per-seed program, aggregated in the trace
+            l, m = ev_all(theta, keys, ukeys)
+        else:
+            # Concrete calls: the gains broadcast to every seed, through the one per-element program
+            # that the multi-start validation calls too (one held-out compile per tune, not two).
+            n = int(keys.shape[0])
+            l, m = per_element_ev(_placed_along(_broadcast(theta, n), keys), keys, ukeys)
         if not is_tracer(l):
             l = jnp.asarray(np.asarray(l))  # aggregate on one device, not across the shards
         if max_contour_error is not None:
@@ -358,12 +369,32 @@ def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, 
     value_and_grad.per_seed = per_seed_vg  # the jitted programs (tests check they hold no collective)
     evaluate.per_seed = per_seed_ev
     # Each batch element with its own gains (theta with a leading element axis): the
-    # multi-start tuner's one program for all starts (compiled only if used).
-    value_and_grad.per_element = _cluster.across_processes(
-        _jit(jax.vmap(vg_one, in_axes=(0, 0, 0)), cache_key=closure + " vg per-element"), (0, 0, 0))
-    evaluate.per_element = _cluster.across_processes(
-        _jit(jax.vmap(one_seed, in_axes=(0, 0, 0)), cache_key=closure + " ev per-element"), (0, 0, 0))
+    # multi-start tuner's one program for all starts (compiled only if used), its gains
+    # placed like the keys (a jitted program compiles once per input placement).
+    value_and_grad.per_element = lambda th, k, u: per_element_vg(_placed_along(th, k), k, u)  # noqa: E731
+    evaluate.per_element = lambda th, k, u: per_element_ev(_placed_along(th, k), k, u)  # noqa: E731
     return value_and_grad, evaluate
+
+
+def _traced(theta, keys) -> bool:
+    return is_tracer(keys) or any(is_tracer(x) for x in jax.tree_util.tree_leaves(theta))
+
+
+def _broadcast(theta, n: int):
+    """Each leaf of ``theta`` repeated along a new leading axis of length ``n``."""
+    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), theta)
+
+
+def _placed_along(theta, keys):
+    """Batched ``theta`` (leading axis = the keys' axis) sharded like ``keys``, so every caller
+    of a per-element program (the held-out evaluation, each multi-start pick) passes its
+    gains with one placement and the program compiles once."""
+    if _traced(theta, keys) or not isinstance(keys, jax.Array) or jax.process_count() > 1:
+        return theta  # (several processes: ibvs_jax.cluster hands each its block of the elements)
+    sh = keys.sharding
+    if not (isinstance(sh, jax.sharding.NamedSharding) or sh.is_fully_replicated):
+        return theta  # another kind of multi-device sharding: leave the placement to the caller
+    return jax.tree_util.tree_map(lambda x: jax.device_put(x, sh), theta)
 
 
 def _placed_like(theta, keys):
@@ -957,8 +988,6 @@ def _multistart_loop(theta, opt, vg, ev, seed, steps, n_seeds, fresh_seeds, devi
     N = P * n_seeds
     val_keys, u_val = val
     V = int(val_keys.shape[0])
-    v_idx = np.tile(np.arange(V), P)
-    vk, vu, v_owner = val_keys[v_idx], u_val[v_idx], np.repeat(np.arange(P), V)
     update = jax.jit(jax.vmap(opt.update))
     pick = lambda tree, idx: jax.tree_util.tree_map(lambda x: x[idx], tree)  # noqa: E731
 
@@ -970,8 +999,13 @@ def _multistart_loop(theta, opt, vg, ev, seed, steps, n_seeds, fresh_seeds, devi
         return w
 
     def validate(th):
-        l = np.asarray(ev.per_element(pick(th, v_owner), vk, vu)[0], np.float64)
-        return np.array([_aggregate_weights(l[v_owner == j], risk, cvar_alpha) @ l[v_owner == j] for j in range(P)])
+        # One start at a time, on the validation seeds: the same per-element program (and shapes)
+        # as the held-out evaluation of the result, so one compile serves both.
+        out = []
+        for j in range(P):
+            l = np.asarray(ev.per_element(pick(th, np.full(V, j)), val_keys, u_val)[0], np.float64)
+            out.append(_aggregate_weights(l, risk, cvar_alpha) @ l)
+        return np.array(out)
 
     theta0 = theta
     opt_state = jax.vmap(opt.init)(theta)
