@@ -75,6 +75,16 @@ def test_paired_matches_ttest_rel_and_counts():
     assert R.verdict(R.paired(b, a)) == "worse"
 
 
+def test_gains_jsonable_keeps_seven_significant_digits_of_small_gains():
+    from ibvs_jax.studies.base import gains_jsonable
+
+    g = {"smc.Kb": np.array([3.7e-7, 0.374612345]), "smc.k": np.float32(6.0023541), "pi.Ki": np.array(123456.789)}
+    out = json.loads(json.dumps(gains_jsonable(g)))
+    assert out["smc.Kb"][0] > 0.0  # 6 decimals wrote 0, which the scenario checks refuse when read back
+    for k, v in g.items():
+        np.testing.assert_allclose(out[k], np.asarray(v, np.float64), rtol=5e-7)
+
+
 def test_verdict_rules():
     v = R.verdict
     assert v({"diff": -0.1, "ci95": 0.05}) == "better"

@@ -264,7 +264,10 @@ def joint_gains_for(sc: Scenario, crossover_hz: float) -> Scenario:
 
 
 def gains_jsonable(g: dict) -> dict:
-    return {k: np.asarray(v, dtype=np.float64).round(6).tolist() for k, v in g.items()}
+    """``{name: value}`` as JSON numbers, 7 significant digits (not 6 decimals: a tuned gain of
+    4e-7 was written as 0, which the scenario checks then refuse when the file is read back)."""
+    sig = np.vectorize(lambda x: float(f"{x:.7g}"), otypes=[np.float64])
+    return {k: sig(np.asarray(v, dtype=np.float64)).tolist() for k, v in g.items()}
 
 
 # --------------------------------------------------------------------------- the shared context and a study's result
