@@ -1,0 +1,113 @@
+"""Designs for the schedules study's precision goal (docs/schedules.md, "Designs tried"): can a
+loop that is slow where it matters be more precise at the paper's lap time?
+
+Stages (each cached in DIR as JSON, written atomically; a rerun resumes after the last finished
+stage), every score on the same held-out seeds (``seed_keys(1000, n)`` as in the study):
+
+1. tuned constant gains at 60 px/s, as the study tunes them (4 starts × 120 steps, then 240 more;
+   loss lap-2 max + RMS contour error, 8 fresh seeds per step, 16 validation seeds);
+2. the same tuner for a 20 px/s lap (60 steps from 1): how precise a slow loop can be, and those
+   gains on the 60 px/s lap;
+3. the CNC heuristic at the 60 px/s lap time — a feed schedule slower where the curvature is larger
+   (the quick level's weights × 1, 2, 3: at the largest curvature 0.41×, 0.17×, 0.07× the straights'
+   speed) — with the gains of 1 and of 2, untrained;
+4. the gain + feed schedule trained from 1 with twice the seeds per step and 2.5× the study's
+   steps (300 × 16, lr 0.05).
+
+    python experiments/schedules_designs.py --out results/schedules_designs [--seeds 64]
+
+~15 min on 2 cores. Prints one line per configuration: lap time, max / RMS contour error, tracking
+RMS, the feed schedule's max |s̈|/A and |s⃛|/J.
+"""
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+CNC_WEIGHTS = (0.3, 0.2, 0.0, -0.3, -0.6, -0.9)  # = studies.schedules.QUICK_FEED_WEIGHTS
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--out", default="results/schedules_designs", metavar="DIR", help="stage results (JSON)")
+    p.add_argument("--seeds", type=int, default=64, help="held-out seeds per score")
+    args = p.parse_args(argv)
+    if args.seeds < 2:
+        p.error(f"--seeds must be >= 2; got {args.seeds}")
+    import ibvs_jax as ij
+    from ibvs_jax import _io
+    from ibvs_jax import schedules as S
+    from ibvs_jax.studies.base import EVAL_SEED, with_gains
+    from ibvs_jax.studies.schedules import BEHIND_PX
+
+    os.makedirs(args.out, exist_ok=True)
+    rows = []
+
+    def score(label, sc):
+        m = ij.monte_carlo(sc, n_seeds=args.seeds, seed=EVAL_SEED)
+        x = np.asarray(m.contour_max, np.float64)
+        row = {"config": label, "lap_time_s": float(S.lap_time(sc)), "contour_max_px": float(x.mean()),
+               "ci95_px": float(1.96 * x.std(ddof=1) / np.sqrt(x.size)),
+               "contour_rms_px": float(np.mean(m.contour_rms)), "tracking_rms_px": float(np.mean(m.tracking_rms))}
+        if sc.schedule is not None and sc.schedule.on_feed:
+            row["accel_ratio"], row["jerk_ratio"] = (float(r.max()) for r in S.limit_ratios(sc))
+        lim = f" |s̈|/A {row['accel_ratio']:.2f} |s⃛|/J {row['jerk_ratio']:.2f}" if "accel_ratio" in row else ""
+        print(f"{label:58s} lap {row['lap_time_s']:6.2f} s  max {row['contour_max_px']:.3f} ± {row['ci95_px']:.3f} px  "
+              f"RMS {row['contour_rms_px']:.3f}  tracking {row['tracking_rms_px']:.3f}{lim}", flush=True)
+        rows.append(row)
+
+    def stage(name, fn):
+        path = os.path.join(args.out, f"{name}.json")
+        if os.path.exists(path):
+            return json.load(open(path))
+        t = time.perf_counter()
+        print(f"[{name}] ...", flush=True)
+        out = fn()
+        print(f"[{name}] {time.perf_counter() - t:.0f} s", flush=True)
+        _io.write_json(path, out)
+        return out
+
+    def full(g):  # every digit: a gain tuned towards 0 must stay > 0
+        return {k: np.asarray(v, np.float64).tolist() for k, v in g.items()}
+
+    def tune(sc, steps, **kw):
+        return ij.tune(sc, steps=steps, loss="max+rms", seed=0, progress=False,
+                       **{"n_seeds": 8, "lr": 0.1, "val_seeds": 16, "test_seeds": 16, "val_every": 5, **kw})
+
+    base = ij.default_scenario()
+    slow = ij.default_scenario(feed_rate=20.0)
+
+    def s1():
+        r = tune(base, 120, starts=4)
+        return full(tune(r.scenario, 240).gains_after)
+
+    g1 = stage("1_constant_60", s1)
+    g2 = stage("2_constant_20", lambda: full(tune(with_gains(slow, g1), 60).gains_after))
+
+    def s4():
+        sc = S.apply(with_gains(base, g1), kind="both", behind_px=BEHIND_PX)
+        r = tune(sc, 300, n_seeds=16, lr=0.05, val_seeds=32, val_every=10)
+        return {"gains": full(r.gains_after), "best_step": r.best_step}
+
+    d4 = stage("4_schedules_300x16", s4)
+
+    score("1 tuned constant gains, 60 px/s", with_gains(base, g1))
+    score("2 tuned for 20 px/s, on the 20 px/s lap", with_gains(slow, g2))
+    score("2 tuned for 20 px/s, on the 60 px/s lap", with_gains(base, g2))
+    for amp in (1.0, 2.0, 3.0):
+        w = [amp * c for c in CNC_WEIGHTS] + [0.0] * len(CNC_WEIGHTS)
+        for lab, g in (("1", g1), ("2", g2)):
+            sc = S.apply(with_gains(base, g), kind="both", behind_px=BEHIND_PX, weights={"feed": w})
+            score(f"3 CNC feed × {amp:g}, gains of {lab}", sc)
+    sc4 = with_gains(S.apply(base, kind="both", behind_px=BEHIND_PX), d4["gains"])
+    score(f"4 gain + feed schedule, 300 × 16 (best step {d4['best_step']})", sc4)
+    _io.write_json(os.path.join(args.out, "scores.json"), {"n_seeds": args.seeds, "rows": rows})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
