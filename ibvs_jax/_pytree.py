@@ -53,26 +53,6 @@ def is_tracer(x: Any) -> bool:
     return isinstance(x, jax.core.Tracer)
 
 
-def tie(tree: Any, ref: jax.Array) -> Any:
-    """``tree`` with every leaf unchanged in value but data-dependent on ``ref`` (an array, or
-    a PRNG key array).
-
-    Why: under ``vmap``, a loop carry built from unbatched data starts unbatched, and
-    ``lax.scan``'s batching rule finds which carry entries become batched by a fixed-point
-    iteration that re-batches the whole body (nested scans included) once per round, one
-    round per dependency level. A carry tied to a batched ``ref`` (the seed's key, the
-    batched state) is batched from the start and converges in one round: measured on the
-    forward loop (B = 8, default scenario), its vmapped trace 1.1 → 0.5 s. ``where(r == r,
-    x, x)`` returns ``x`` bit for bit whatever ``r`` is (−0.0 and NaN included); XLA folds
-    it away, and without ``vmap`` it changes nothing.
-    """
-    if jax.dtypes.issubdtype(ref.dtype, jax.dtypes.prng_key):
-        ref = jax.random.key_data(ref)
-    r = jnp.ravel(ref)[0]
-    same = r == r
-    return jax.tree_util.tree_map(lambda x: jnp.where(same, x, x), tree)
-
-
 def float_dtype() -> Any:
     """The default float dtype: float64 under ``jax_enable_x64``, else float32."""
     return jnp.float64 if jax.config.jax_enable_x64 else jnp.float32

@@ -26,7 +26,6 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from . import _io
 from ._compile import jit as _jit
-from ._pytree import tie
 from . import checks as _checks
 from . import cluster as _cluster
 from . import metrics as _metrics
@@ -96,8 +95,7 @@ def rollout_metrics(sc: Scenario, key: jax.Array, window: int | None = 10) -> Me
     if _sim.CHECKPOINT_OUTER:
         step = jax.checkpoint(step)
     xs = (loop.xs, loop.cmd.f_star, lap, jnp.arange(T) == 0)
-    carry0 = tie((loop.carry0, _metrics._online_init(dtype)), key)  # batched from the start under vmap
-    (_, acc), (fx, fy) = jax.lax.scan(step, carry0, xs)
+    (_, acc), (fx, fy) = jax.lax.scan(step, (loop.carry0, _metrics._online_init(dtype)), xs)
     return _metrics._online_finalize(sc, acc, jnp.stack([fx, fy], -1), loop.cmd.xi, lap, window)
 
 

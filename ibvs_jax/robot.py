@@ -57,7 +57,6 @@ from ._pytree import (
     is_tracer,
     pytree_dataclass,
     static_field,
-    tie,
 )
 
 __all__ = [
@@ -749,7 +748,7 @@ def joint_hold_reference(p: RobotParams, state: JointState, tau_prev: jax.Array,
         return (js, tau, tsum + tau, jnp.maximum(tpk, jnp.abs(tau)), dtau + jnp.abs(tau - tp).sum(), nsat + sat), None
 
     z2 = jnp.zeros(2, dtype)
-    init = (state, tau_prev) + tie((z2, z2, jnp.zeros((), dtype), jnp.zeros((), dtype)), state.q)  # batched like q
+    init = (state, tau_prev, z2, z2, jnp.zeros((), dtype), jnp.zeros((), dtype))
     (js, tl, tsum, tpk, dtau, nsat), _ = lax.scan(body, init, None, length=n)
     return js, HoldStats(tau_last=tl, tau_mean=tsum / n, tau_peak=tpk, dtau=dtau, n_saturated=nsat)
 
@@ -859,5 +858,5 @@ def joint_hold_flat(p: RobotParams, flat: tuple, c1: jax.Array, c2: jax.Array, d
                 dtau + (jnp.abs(t1 - tp1) + jnp.abs(t2 - tp2)), nsat + sat), None
 
     z = jnp.zeros((), dtype)
-    c, _ = lax.scan(body, tuple(flat) + tie((z, z, z, z, z, z), flat[0]), None, length=n)  # batched like the state
+    c, _ = lax.scan(body, tuple(flat) + (z, z, z, z, z, z), None, length=n)
     return c

@@ -47,7 +47,6 @@ from ._pytree import (
     is_tracer,
     pytree_dataclass,
     static_field,
-    tie,
 )
 from .camera import CameraParams, NoiseParams
 from .checks import DEPTH_MODES, INTEGRATORS, OBSERVER_INPUTS, PROFILES  # the choices live with the validation
@@ -830,7 +829,7 @@ def _simulate(sc: Scenario, key: jax.Array) -> Rollout:
 
     if CHECKPOINT_OUTER:
         step = jax.checkpoint(step)
-    _, packed = jax.lax.scan(step, tie(loop.carry0, key), loop.xs)  # batched from the start under vmap
+    _, packed = jax.lax.scan(step, loop.carry0, loop.xs)
     sig = _unpack(packed, _SIGNAL_SIZES)
     cmd, f_ref_all, T = loop.cmd, loop.f_ref, sc.n_steps
     return Rollout(
