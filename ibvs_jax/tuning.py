@@ -358,7 +358,7 @@ def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, 
             # Concrete calls: the gains broadcast to every seed, through the one per-element program
             # that the multi-start validation calls too (one held-out compile per tune, not two).
             n = int(keys.shape[0])
-            l, m = per_element_ev(_placed_along(_broadcast(theta, n), keys), keys, ukeys)
+            l, m = per_element_ev(_placed_like(_broadcast(theta, n), keys, along=True), keys, ukeys)
         if not is_tracer(l):
             l = jnp.asarray(np.asarray(l))  # aggregate on one device, not across the shards
         if max_contour_error is not None:
@@ -371,8 +371,8 @@ def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, 
     # Each batch element with its own gains (theta with a leading element axis): the
     # multi-start tuner's one program for all starts (compiled only if used), its gains
     # placed like the keys (a jitted program compiles once per input placement).
-    value_and_grad.per_element = lambda th, k, u: per_element_vg(_placed_along(th, k), k, u)  # noqa: E731
-    evaluate.per_element = lambda th, k, u: per_element_ev(_placed_along(th, k), k, u)  # noqa: E731
+    value_and_grad.per_element = lambda th, k, u: per_element_vg(_placed_like(th, k, along=True), k, u)  # noqa: E731
+    evaluate.per_element = lambda th, k, u: per_element_ev(_placed_like(th, k, along=True), k, u)  # noqa: E731
     return value_and_grad, evaluate
 
 
@@ -385,34 +385,25 @@ def _broadcast(theta, n: int):
     return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), theta)
 
 
-def _placed_along(theta, keys):
-    """Batched ``theta`` (leading axis = the keys' axis) sharded like ``keys``, so every caller
-    of a per-element program (the held-out evaluation, each multi-start pick) passes its
-    gains with one placement and the program compiles once."""
-    if _traced(theta, keys) or not isinstance(keys, jax.Array) or jax.process_count() > 1:
-        return theta  # (several processes: ibvs_jax.cluster hands each its block of the elements)
-    sh = keys.sharding
-    if not (isinstance(sh, jax.sharding.NamedSharding) or sh.is_fully_replicated):
-        return theta  # another kind of multi-device sharding: leave the placement to the caller
-    return jax.tree_util.tree_map(lambda x: jax.device_put(x, sh), theta)
-
-
-def _placed_like(theta, keys):
-    """``theta`` replicated on the devices of ``keys``. The gains reach the programs from
-    the scenario, the optimiser, a multi-start pick or a checkpoint, each placed its own way
-    (uncommitted, committed, replicated on the seed mesh); a jitted program is compiled
-    once per input placement, so without this the held-out evaluation compiled twice
+def _placed_like(theta, keys, along: bool = False):
+    """``theta`` on the devices of ``keys``: replicated, or with ``along`` (a leading axis that
+    is the keys' axis: the per-element programs) sharded like ``keys``. The gains reach the
+    programs from the scenario, the optimiser, a multi-start pick or a checkpoint, each placed
+    its own way (uncommitted, committed, replicated on the seed mesh); a jitted program is
+    compiled once per input placement, so without this the held-out evaluation compiled twice
     (found by counting compilations in the tuning study: one 3-4 s compile per tune)."""
-    if is_tracer(keys) or not isinstance(keys, jax.Array) or any(is_tracer(x) for x in jax.tree_util.tree_leaves(theta)):
+    if _traced(theta, keys) or not isinstance(keys, jax.Array):
         return theta
+    if along and jax.process_count() > 1:
+        return theta  # ibvs_jax.cluster hands each process its block of the elements
     sh = keys.sharding
     if isinstance(sh, jax.sharding.NamedSharding):
-        rep = jax.sharding.NamedSharding(sh.mesh, jax.sharding.PartitionSpec())
+        to = sh if along else jax.sharding.NamedSharding(sh.mesh, jax.sharding.PartitionSpec())
     elif sh.is_fully_replicated:  # one device
-        rep = sh
+        to = sh
     else:  # another kind of multi-device sharding: leave the placement to the caller
         return theta
-    return jax.tree_util.tree_map(lambda x: jax.device_put(x, rep), theta)
+    return jax.tree_util.tree_map(lambda x: jax.device_put(x, to), theta)
 
 
 #: Gradient modes of :func:`tune` (``grad_mode``).
