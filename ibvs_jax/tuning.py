@@ -153,7 +153,9 @@ class TuneResult:
     Attributes:
       scenario: the input scenario with the best-by-validation gains.
       history: dict of per-step lists: ``step``, ``loss`` (training), ``grad_norm``,
-        and per validation: ``val_step``, ``val_loss``.
+        and per validation: ``val_step``, ``val_loss``; multi-start runs also ``start_val``
+        (each start's validation loss, NaN once halving has dropped it: not evaluated) and
+        ``alive`` (after that validation's halving).
       before, after: :class:`Metrics` on the test seeds (leading seed axis).
       gains_before, gains_after: name → value.
       best_step: step whose gains were returned (0: the starting gains); steps_done;
@@ -991,12 +993,13 @@ def _multistart_loop(theta, opt, vg, ev, seed, steps, n_seeds, fresh_seeds, devi
 
     def validate(th):
         # One start at a time, on the validation seeds: the same per-element program (and shapes)
-        # as the held-out evaluation of the result, so one compile serves both.
-        out = []
-        for j in range(P):
+        # as the held-out evaluation of the result, so one compile serves both. Only the live
+        # starts: a start that halving dropped is never read again (NaN in "start_val").
+        out = np.full(P, np.nan)
+        for j in np.flatnonzero(st["alive"]):
             l = np.asarray(ev.per_element(pick(th, np.full(V, j)), val_keys, u_val)[0], np.float64)
-            out.append(_aggregate_weights(l, risk, cvar_alpha) @ l)
-        return np.array(out)
+            out[j] = _aggregate_weights(l, risk, cvar_alpha) @ l
+        return out
 
     theta0 = theta
     opt_state = jax.vmap(opt.init)(theta)
@@ -1014,8 +1017,9 @@ def _multistart_loop(theta, opt, vg, ev, seed, steps, n_seeds, fresh_seeds, devi
                       for k, v in best_theta.items()}
         start, best_step, bad_evals = int(state["step"]), int(state["best_step"]), int(state["bad_evals"])
         best_val = float("inf") if state["best_val"] is None else float(state["best_val"])
-        history = {k: [float("nan") if v is None else v for v in vs] if k not in ("start_val", "alive") else vs
-                   for k, vs in state["history"].items() if k != "multistart"}
+        nan = lambda v: float("nan") if v is None else v  # noqa: E731  (JSON wrote NaN as null)
+        history = {k: vs if k == "alive" else [[nan(x) for x in v] for v in vs] if k == "start_val" else
+                   [nan(v) for v in vs] for k, vs in state["history"].items() if k != "multistart"}
         st = state["history"]["multistart"]
         st["start_best"] = [float("inf") if v is None else v for v in st["start_best"]]
         st["start_last"] = [float("nan") if v is None else v for v in st["start_last"]]
