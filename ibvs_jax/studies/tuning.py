@@ -12,12 +12,9 @@ from __future__ import annotations
 
 import os
 import time
-from typing import Sequence
 
-import jax
 import numpy as np
 
-from .. import batch as _batch
 from .. import tuning as _tune
 from ..sim import Scenario
 from . import cmaes as _cmaes_study
@@ -52,12 +49,11 @@ def _tune_from(ctx: Context, ctrl: str, loss: str | None = None, robust: bool = 
     ``tune_steps`` steps at ``tune_lr``, the tuner's default loss unless ``loss``);
     the same seeds for every call."""
     s = ctx.s
-    base = ctx.scenario(f"{ctrl}/fixed")
-    names = _tune.default_gains(base)
+    base = ctx.scenario(f"{ctrl}/fixed")  # tune() places the gains like its seeds (one compile per program)
     kw = {} if loss is None else {"loss": loss}
     what = (f" on {loss}" if loss else "") + (" (robust)" if robust else "")
     ctx.status(f"tuning {ctrl}{what} ({s.tune_starts} starts, {s.tune_steps} steps × {s.tune_seeds} seeds)")
-    return _tune.tune(_replicate_gains(base, names), steps=s.tune_steps, n_seeds=s.tune_seeds, val_seeds=s.tune_val,
+    return _tune.tune(base, steps=s.tune_steps, n_seeds=s.tune_seeds, val_seeds=s.tune_val,
                       lr=s.tune_lr, test_seeds=s.tune_val, val_every=max(1, s.tune_steps // 6), seed=TUNE_SEED,
                       progress=ctx.progress, starts=s.tune_starts, robust=robust, **kw)
 
@@ -149,17 +145,6 @@ def _pi_linearised(ctx: Context, tuned: dict, tb: dict) -> dict:
     return {"gains": gains_jsonable(lin), **summarize(bl),
             "switching_vanished": bool(np.max(Ks * Kb) < 0.05 * float(np.min(k))),
             "smc_minus_pi_lin": {kk: paired(tb["smc_tanh"].m[kk], bl.m[kk]) for kk in CATEGORIES + ("contour_rms",)}}
-
-
-def _replicate_gains(sc: Scenario, names: Sequence[str]) -> Scenario:
-    """Gains committed to the seed mesh, replicated. tune() derives its parameters
-    from them; after the first optimiser update they carry this sharding anyway,
-    so starting with it avoids a second compilation of the tuner's gradient and
-    evaluation functions (measured: 2 × ~20 s saved per tuning ctx)."""
-    rep = jax.sharding.NamedSharding(_batch.seed_mesh(), jax.sharding.PartitionSpec())
-    for n in names:
-        sc = _tune.set_path(sc, n, jax.device_put(_tune.get_path(sc, n), rep))
-    return sc
 
 
 def tuned_scenario(ctx: Context, ctrl: str, gains: dict, config: str | None = None) -> Scenario:
