@@ -12,11 +12,16 @@ stage), every score on the same held-out seeds (``seed_keys(1000, n)`` as in the
    (the quick level's weights × 1, 2, 3: at the largest curvature 0.41×, 0.17×, 0.07× the straights'
    speed) — with the gains of 1 and of 2, untrained;
 4. the gain + feed schedule trained from 1 with twice the seeds per step and 2.5× the study's
-   steps (300 × 16, lr 0.05).
+   steps (300 × 16, lr 0.05);
+5. the same schedule trained *noise-free* from 1 (σ = 0: every seed is the same rollout, so the
+   gradient has no seed noise; 150 steps on 2 seeds), scored with the noise;
+6. 5 fine-tuned with the noise (100 × 16, lr 0.02): does a clean start get past 4's basin?
+7. the schedule trained from 1 on one *fixed* set of 24 noisy seeds (common random numbers: a
+   deterministic objective, 150 steps, lr 0.05), scored on the held-out seeds.
 
     python experiments/schedules_designs.py --out results/schedules_designs [--seeds 64]
 
-~15 min on 2 cores. Prints one line per configuration: lap time, max / RMS contour error, tracking
+~45 min on 2 cores (stages 1–4 ~25, 5–6 ~8, 7 ~15). Prints one line per configuration: lap time, max / RMS contour error, tracking
 RMS, the feed schedule's max |s̈|/A and |s⃛|/J.
 """
 
@@ -94,6 +99,28 @@ def main(argv=None) -> int:
         return {"gains": full(r.gains_after), "best_step": r.best_step}
 
     d4 = stage("4_schedules_300x16", s4)
+    sched = S.apply(base, kind="both", behind_px=BEHIND_PX)
+    quiet = ij.make_noise(sigma_px=0.0)
+
+    def s5():
+        sc = S.apply(with_gains(base, g1), kind="both", behind_px=BEHIND_PX).replace(noise=quiet)
+        r = tune(sc, 150, n_seeds=2, lr=0.05, val_seeds=2, test_seeds=2, val_every=5)
+        return {"gains": full(r.gains_after), "best_step": r.best_step}
+
+    d5 = stage("5_schedules_noise_free", s5)
+
+    def s6():
+        r = tune(with_gains(sched, d5["gains"]), 100, n_seeds=16, lr=0.02, val_seeds=32, val_every=10)
+        return {"gains": full(r.gains_after), "best_step": r.best_step}
+
+    d6 = stage("6_noise_free_then_noisy", s6)
+
+    def s7():
+        sc = S.apply(with_gains(base, g1), kind="both", behind_px=BEHIND_PX)
+        r = tune(sc, 150, n_seeds=24, lr=0.05, val_seeds=32, val_every=10, fresh_seeds=False)
+        return {"gains": full(r.gains_after), "best_step": r.best_step}
+
+    d7 = stage("7_schedules_fixed_seeds", s7)
 
     score("1 tuned constant gains, 60 px/s", with_gains(base, g1))
     score("2 tuned for 20 px/s, on the 20 px/s lap", with_gains(slow, g2))
@@ -105,6 +132,11 @@ def main(argv=None) -> int:
             score(f"3 CNC feed × {amp:g}, gains of {lab}", sc)
     sc4 = with_gains(S.apply(base, kind="both", behind_px=BEHIND_PX), d4["gains"])
     score(f"4 gain + feed schedule, 300 × 16 (best step {d4['best_step']})", sc4)
+    score(f"5 noise-free trained (best step {d5['best_step']}), noise-free", with_gains(sched, d5["gains"]).replace(noise=quiet))
+    score("1 tuned constant gains, noise-free", with_gains(base, g1).replace(noise=quiet))
+    score(f"5 noise-free trained (best step {d5['best_step']}), with noise", with_gains(sched, d5["gains"]))
+    score(f"6 then 100 × 16 with noise (best step {d6['best_step']})", with_gains(sched, d6["gains"]))
+    score(f"7 150 steps on 24 fixed seeds (best step {d7['best_step']})", with_gains(sched, d7["gains"]))
     _io.write_json(os.path.join(args.out, "scores.json"), {"n_seeds": args.seeds, "rows": rows})
     return 0
 
