@@ -95,9 +95,9 @@ def _nearest_knot(spline: PHSpline, f: jax.Array, s0: jax.Array, window: int | N
     """Nearest knot (as a parameter) to ``f`` among ``floor(s0) ± window`` (all
     knots when ``window`` is None), and whether it lies on the window's edge.
 
-    The window is scanned offset by offset with elementwise minima (no argmin
-    over a small minor axis, which XLA:CPU runs ~100× slower); the first
-    minimum wins, like ``argmin``. Under ``vmap`` over seeds ``s0`` (the
+    The window is scanned offset by offset (a ``fori_loop``) with elementwise
+    minima (no argmin over a small minor axis, which XLA:CPU runs ~100× slower);
+    the first minimum wins, like ``argmin``. Under ``vmap`` over seeds ``s0`` (the
     command's ξ) is not batched, so the knot lookups are shared by all seeds.
     """
     n = spline.n_segments
@@ -112,16 +112,23 @@ def _nearest_knot(spline: PHSpline, f: jax.Array, s0: jax.Array, window: int | N
         return s, jnp.zeros(s.shape, bool)
     base = jnp.floor(s0)
     fx, fy = f[..., 0], f[..., 1]
-    best = bj = None
-    for j in range(2 * window + 1):
-        c = base + (j - window)
+
+    def d2_at(j):
+        c = base + (j - window).astype(base.dtype)
         kn = spline.knots[(c - n * jnp.floor(c / n)).astype(jnp.int32) % n]
-        d2 = (kn[..., 0] - fx) ** 2 + (kn[..., 1] - fy) ** 2
-        if best is None:
-            best, bj = d2, jnp.zeros(d2.shape, jnp.int32)
-        else:
-            better = d2 < best
-            best, bj = jnp.where(better, d2, best), jnp.where(better, j, bj)
+        return (kn[..., 0] - fx) ** 2 + (kn[..., 1] - fy) ** 2
+
+    def offset(j, carry):
+        best, bj = carry
+        d2 = d2_at(j)
+        better = d2 < best
+        return jnp.where(better, d2, best), jnp.where(better, j, bj)
+
+    # A loop over the offsets, not a Python loop: unrolled, the 2·window + 1 lookups were one large
+    # fusion in every program that scores a rollout (compile ~0.05 s per offset; a B = 256 Monte
+    # Carlo compiled 0.5-1.4 s faster as a loop, bitwise the same numbers, equal run time).
+    init = (d2_at(jnp.int32(0)), jnp.zeros(fx.shape, jnp.int32))
+    _, bj = jax.lax.fori_loop(1, 2 * window + 1, offset, init)
     return base + (bj - window).astype(s0.dtype), (bj == 0) | (bj == 2 * window)
 
 
@@ -160,11 +167,10 @@ def closest_parameter(spline: PHSpline, f: jax.Array, s0: jax.Array, window: int
     for _ in range(newton_iters):
         left = u < 0
         t = jnp.where(left, u + 1.0, u)
-        (xa, x1a, x2a), (ya, y1a, y2a) = _xy_d1_d2(ca, t)
-        (xb, x1b, x2b), (yb, y1b, y2b) = _xy_d1_d2(cb, t)
-        sel = lambda a, b: jnp.where(left, a, b)  # noqa: E731
-        ex, ey = sel(xa, xb) - fx, sel(ya, yb) - fy
-        dx, dy, ddx, ddy = sel(x1a, x1b), sel(y1a, y1b), sel(x2a, x2b), sel(y2a, y2b)
+        # The segment's coefficients first, then one evaluation (not both segments' values,
+        # then a select: the same numbers, half the polynomial code to compile and run).
+        (x, dx, ddx), (y, dy, ddy) = _xy_d1_d2(jnp.where(left[..., None, None], ca, cb), t)
+        ex, ey = x - fx, y - fy
         g = ex * dx + ey * dy
         sp = dx * dx + dy * dy
         gp = sp + ex * ddx + ey * ddy
