@@ -163,8 +163,8 @@ def closest_parameter(spline: PHSpline, f: jax.Array, s0: jax.Array, window: int
     ca, cb = spline.coef[(k - 1) % n], spline.coef[k]  # segments (m−1, m) and (m, m+1)
     fx, fy = f[..., 0], f[..., 1]
     hi = 1.0 - 1e-6 if f.dtype == jnp.float32 else 1.0 - 1e-12
-    u = jnp.zeros_like(m)  # s = m + u, u ∈ [−1, hi]
-    for _ in range(newton_iters):
+
+    def newton(_, u):  # s = m + u, u ∈ [−1, hi]
         left = u < 0
         t = jnp.where(left, u + 1.0, u)
         # The segment's coefficients first, then one evaluation (not both segments' values,
@@ -175,7 +175,10 @@ def closest_parameter(spline: PHSpline, f: jax.Array, s0: jax.Array, window: int
         sp = dx * dx + dy * dy
         gp = sp + ex * ddx + ey * ddy
         gp = jnp.where(gp > 0, gp, sp)  # keep descending when curvature makes g' ≤ 0
-        u = jnp.clip(u - jnp.clip(g / gp, -0.5, 0.5), -1.0, hi)
+        return jnp.clip(u - jnp.clip(g / gp, -0.5, 0.5), -1.0, hi)
+
+    # A loop, not unrolled (like the offsets above): the same numbers, a smaller program.
+    u = jax.lax.fori_loop(0, newton_iters, newton, jnp.zeros_like(m))
     s = m + u
     return (s, far) if return_far else s
 
