@@ -21,6 +21,7 @@ import glob
 import json
 import os
 import sys
+import time
 
 _test = ["<collection>"]
 _out = []
@@ -46,6 +47,34 @@ def pytest_configure(config):
 
 def pytest_runtest_setup(item):
     _test[0] = item.nodeid
+    if _out:  # the worker's timeline: when each test file starts and the worker ends
+        _out[0].write(json.dumps([item.nodeid, "/pytest/test_start", time.time(), ""]) + "\n")
+
+
+def pytest_unconfigure(config):
+    if _out:
+        _out[0].write(json.dumps(["<end>", "/pytest/test_start", time.time(), ""]) + "\n")
+
+
+def _timeline(log_dir):
+    """Per worker: wall seconds spent in each test file (from test starts), in order."""
+    shown = False
+    for f in sorted(glob.glob(os.path.join(log_dir, "*.jsonl"))):
+        starts = [json.loads(line) for line in open(f) if '"/pytest/test_start"' in line]
+        if len(starts) < 2:
+            continue
+        shown = True
+        files = []
+        for (test, _, t, _), (_, _, t_next, _) in zip(starts, starts[1:]):
+            name = test.split("::")[0]
+            if files and files[-1][0] == name:
+                files[-1][1] += t_next - t
+            else:
+                files.append([name, t_next - t])
+        print(f"{os.path.basename(f)}: {starts[-1][2] - starts[0][2]:.0f} s, "
+              + ", ".join(f"{n.split('/')[-1]} {s:.0f}" for n, s in files))
+    if shown:
+        print()
 
 
 def main(argv=None) -> int:
@@ -58,6 +87,8 @@ def main(argv=None) -> int:
     if not rows:
         p.error(f"no *.jsonl events in {a.log_dir!r}")
     count, secs = collections.Counter(), collections.defaultdict(float)
+    _timeline(a.log_dir)
+    rows = [r for r in rows if r[1] != "/pytest/test_start"]
     for _, event, s, _ in rows:
         count[event] += 1
         secs[event] += s

@@ -37,7 +37,10 @@ def cpu_compiler_options() -> dict:
         return {}
     if level not in ("0", "1", "2", "3"):
         raise ValueError(f"IBVS_JAX_XLA_OPT_LEVEL must be 0, 1, 2, 3 or empty (XLA's default); got {level!r}.")
-    return {"xla_backend_optimization_level": int(level)}
+    # Pinned to XLA's default (on): the tests turn the fusion emitters off globally to compile their
+    # many small eager programs faster (tests/conftest.py); the closed loops must still be built the
+    # way users get them (off, the B = 256 forward runs ~1.5x slower).
+    return {"xla_backend_optimization_level": int(level), "xla_cpu_use_fusion_emitters": True}
 
 
 class _Jit:

@@ -21,6 +21,15 @@ import threading
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
+#: XLA:CPU flags of the test processes (and the CLI subprocesses they start, which inherit the
+#: environment), before JAX builds its backend. The fusion emitters off: the suite compiles ~2300
+#: small eager programs, each ~40 % faster this way (BENCHMARKS.md, seventh pass); the library's
+#: closed loops pin the emitters on (``ibvs_jax._compile.cpu_compiler_options``), so they are built
+#: as users get them. ``IBVS_JAX_TEST_XLA_FLAGS=""`` runs the tests with XLA's defaults.
+TEST_XLA_FLAGS = os.environ.get("IBVS_JAX_TEST_XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+if TEST_XLA_FLAGS and TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
+
 import jax  # noqa: E402
 import pytest  # noqa: E402
 

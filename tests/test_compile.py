@@ -25,7 +25,7 @@ from ibvs_jax import _compile, batch
 
 @pytest.mark.long  # ~13 s (two compiles of the loop); `pytest -m long` runs it
 def test_cpu_programs_get_the_options_and_equal_the_default_build():
-    assert _compile.cpu_compiler_options() == {"xla_backend_optimization_level": 1}
+    assert _compile.cpu_compiler_options() == {"xla_backend_optimization_level": 1, "xla_cpu_use_fusion_emitters": True}
     sc = ij.make_scenario(feed_rate=240.0, laps=1, n_steps=120, quantize_encoders=False)  # a short lap, scored
     keys = ij.seed_keys(3, 4)
     ours = batch._batched.lower(sc, keys)
@@ -38,7 +38,7 @@ def test_cpu_programs_get_the_options_and_equal_the_default_build():
     assert float(jnp.mean(a.contour_rms)) > 0
 
 
-@pytest.mark.parametrize("value, expected", [("", {}), ("2", {"xla_backend_optimization_level": 2})])
+@pytest.mark.parametrize("value, expected", [("", {}), ("2", {"xla_backend_optimization_level": 2, "xla_cpu_use_fusion_emitters": True})])
 def test_the_environment_switch(value, expected, monkeypatch):
     monkeypatch.setenv("IBVS_JAX_XLA_OPT_LEVEL", value)  # read when a program is first built
     assert _compile.cpu_compiler_options() == expected
