@@ -28,6 +28,7 @@ from . import _io
 from ._compile import jit as _jit
 from . import checks as _checks
 from . import cluster as _cluster
+from . import interpolator as _interp
 from . import metrics as _metrics
 from . import sim as _sim
 from . import stream as _stream
@@ -79,6 +80,12 @@ def rollout_metrics(sc: Scenario, key: jax.Array, window: int | None = 10) -> Me
     """
     if window is None or not ONLINE_METRICS:
         return _metrics._evaluate(sc, _sim._simulate(sc, key), window)
+    return _rollout_online(sc, key, window)[0]
+
+
+def _rollout_online(sc: Scenario, key: jax.Array, window: int) -> tuple[Metrics, jax.Array]:
+    """:func:`rollout_metrics` (metrics accumulated in the scan) and the tip's image
+    positions ``f`` [T, 2] px that its contour search scored."""
     loop = _sim._loop(sc, key)
     dtype = sc.fixed_depth.dtype
     T = sc.n_steps
@@ -96,28 +103,47 @@ def rollout_metrics(sc: Scenario, key: jax.Array, window: int | None = 10) -> Me
         step = jax.checkpoint(step)
     xs = (loop.xs, loop.cmd.f_star, lap, jnp.arange(T) == 0)
     (_, acc), (fx, fy) = jax.lax.scan(step, (loop.carry0, _metrics._online_init(dtype)), xs)
-    return _metrics._online_finalize(sc, acc, jnp.stack([fx, fy], -1), loop.cmd.xi, lap, window)
+    f = jnp.stack([fx, fy], -1)
+    return _metrics._online_finalize(sc, acc, f, loop.cmd.xi, lap, window), f
 
 
 _batched = _jit(jax.vmap(rollout_metrics, in_axes=(None, 0)), cache_key="batch._batched")
 
 
-def _rollout_metrics_global(sc: Scenario, key: jax.Array) -> Metrics:
-    return rollout_metrics(sc, key, None)
+def _rollout_metrics_tip(sc: Scenario, key: jax.Array) -> tuple[Metrics, jax.Array]:
+    """:func:`rollout_metrics` (window 10) and the tip positions ``f`` [T, 2] px it scored:
+    what :func:`monte_carlo` runs, so that a seed whose windowed search may have missed is
+    re-scored from *this* trajectory (:func:`_global_contour`) without simulating it again."""
+    if not ONLINE_METRICS:
+        roll = _sim._simulate(sc, key)
+        return _metrics._evaluate(sc, roll, 10), roll.f
+    return _rollout_online(sc, key, 10)
 
 
-_batched_global = _jit(jax.vmap(_rollout_metrics_global, in_axes=(None, 0)), cache_key="batch._batched_global")
+def _global_contour(sc: Scenario, f: jax.Array) -> _metrics.ContourStats:
+    """Lap-2 contour statistics of the tip positions ``f`` [T, 2] px with the global
+    closest-point search (as :func:`metrics.evaluate` with ``window=None``). The command's ξ
+    and the lap mask depend on the scenario only (the interpolator, not the noise)."""
+    sc = sc.replace(path=jax.lax.stop_gradient(sc.path))
+    T = sc.n_steps
+    t = jnp.arange(T, dtype=sc.fixed_depth.dtype) * sc.Tv
+    lap = _metrics.lap_mask_at(sc, t, min(2, sc.feed.laps))
+    xi = _interp.interpolate(sc.path, _sim.profile(sc), sc.Tv, T, sc.interp_method).xi
+    cont, far = _metrics.contour_distance(sc.path, f, xi, None, return_far=True)
+    c_mean, c_rms, c_max, _ = _metrics._masked_stats_fused(cont, lap, far)
+    return _metrics.ContourStats(c_mean, c_rms, c_max)
 
 
-def _global_contour_fallback(sc: Scenario, keys: jax.Array, mb: Metrics, devices=None) -> Metrics:
-    """Recompute, with a global closest-point search, the contour errors of the
-    seeds whose windowed search may have missed (``n_contour_far > 0``)."""
-    far = np.flatnonzero(np.asarray(mb.n_contour_far) > 0)
-    if far.size == 0:
-        return mb
-    mg = map_seeds(_batched_global, sc, keys[jnp.asarray(far)], devices=devices)
-    m = _metrics._with_global_contour(mb, mg, far)
-    return m._replace(**{f: jnp.asarray(getattr(m, f)) for f in _metrics.CONTOUR_FIELDS})
+_batched_tip = _jit(jax.vmap(_rollout_metrics_tip, in_axes=(None, 0)), cache_key="batch._batched_tip")
+# A few knots' worth of arithmetic per step instead of a second closed loop: compiles in ~1 s, not ~6.
+_batched_contour = _jit(jax.vmap(_global_contour, in_axes=(None, 0)), cache_key="batch._batched_contour")
+
+
+def _batched_scored(sc: Scenario, keys: jax.Array) -> Metrics:
+    """One chunk of :func:`monte_carlo` in memory: :data:`_batched_tip`, then the far seeds
+    re-scored from their own trajectories (host Metrics)."""
+    m, f = _batched_tip(sc, keys)
+    return _stream.rescore_far(sc, Metrics(*(np.asarray(x) for x in m)), f, _batched_contour)
 
 
 def seed_mesh(devices=None) -> Mesh:
@@ -270,7 +296,7 @@ def monte_carlo(
         if os.path.exists(out) and not os.path.isdir(out):
             raise ValueError(f"out must be a directory; {os.fspath(out)!r} is an existing file.")
         chunk = keys.shape[0] if chunk_size is None else min(keys.shape[0], _check_count("chunk_size", chunk_size))
-        return _stream.stream(_batched, _batched_global, sc, keys, seed=None if user_keys else int(seed), out=out,
+        return _stream.stream(_batched_tip, _batched_contour, sc, keys, seed=None if user_keys else int(seed), out=out,
                               resume=bool(resume), chunk_size=chunk, devices=devices, progress=progress)
     if resume:
         raise ValueError("resume=True needs out=DIR (the directory of the run to continue).")
@@ -279,12 +305,11 @@ def monte_carlo(
             raise ValueError("checkpoint_dir is for one process; with several processes use out=DIR (streamed, "
                              "resumable).")
         chunk = keys.shape[0] if chunk_size is None else min(keys.shape[0], _check_count("chunk_size", chunk_size))
-        return _stream.gather_in_memory(_batched, _batched_global, sc, keys, chunk, devices, progress)
-    mb = map_seeds(
-        _batched, sc, keys, chunk_size=chunk_size, devices=devices, progress=progress, desc="monte carlo",
+        return _stream.gather_in_memory(_batched_tip, _batched_contour, sc, keys, chunk, devices, progress)
+    return map_seeds(
+        _batched_scored, sc, keys, chunk_size=chunk_size, devices=devices, progress=progress, desc="monte carlo",
         checkpoint_dir=checkpoint_dir,
     )
-    return _global_contour_fallback(sc, keys, mb, devices)
 
 
 # --------------------------------------------------------------------------- checked mode

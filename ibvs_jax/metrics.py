@@ -71,6 +71,15 @@ class Metrics(NamedTuple):
     n_contour_far: jax.Array
 
 
+class ContourStats(NamedTuple):
+    """Lap-2 contour-error statistics alone, px (the global search's re-scoring of a seed:
+    ``ibvs_jax.batch._global_contour``); the fields of :data:`CONTOUR_FIELDS`."""
+
+    contour_mean: jax.Array
+    contour_rms: jax.Array
+    contour_max: jax.Array
+
+
 def _horner(cs, t):
     acc = cs[-1]
     for c in cs[-2::-1]:
@@ -397,7 +406,7 @@ def _online_finalize(sc, a: _Acc, f, xi, lap, window: int) -> Metrics:
 CONTOUR_FIELDS = ("contour_mean", "contour_rms", "contour_max")
 
 
-def _with_global_contour(m: Metrics, m_global: Metrics, idx=None) -> Metrics:
+def _with_global_contour(m: Metrics, m_global: Metrics | ContourStats, idx=None) -> Metrics:
     """``m`` with the contour errors of the global search (``n_contour_far`` kept):
     all of them, or (``idx`` given, per-seed Metrics) those of seeds ``idx``,
     ``m_global`` holding just those seeds."""

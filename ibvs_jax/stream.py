@@ -14,8 +14,8 @@ run equals an uninterrupted one. (In-memory ``monte_carlo`` in one process
 shards each chunk over its devices instead, one SPMD program, which XLA
 partitions differently: the same numbers to round-off, bit for bit only on one
 device.) Seeds whose tip left the contour-search window are re-evaluated with
-the global search per chunk (``_global_contour_fallback``), on the chunk's
-device, padded to a power of two so that a chunk's result depends on its own
+the global search per chunk, on the tip positions that chunk's program scored
+(:func:`rescore_far`: no second simulation), on the chunk's device, padded to a power of two so that a chunk's result depends on its own
 seeds only.
 
 **Files** in the output directory (one run per directory):
@@ -95,44 +95,56 @@ def chunk_range(cid: int, n: int, chunk_size: int) -> tuple[int, int]:
     return cid * chunk_size, min(n, (cid + 1) * chunk_size)
 
 
+def rescore_far(sc, m: Metrics, f, contour_fn) -> Metrics:
+    """``m`` (host Metrics of a batch) with the contour errors of the seeds whose windowed
+    search may have missed (``n_contour_far > 0``: the tip outside the ±window knots around ξ)
+    replaced by ``contour_fn(sc, f[far])`` — the global search on *their own* tip positions
+    ``f`` [B, T, 2], not a second simulation. The far seeds are padded to a power of two (few
+    compiled shapes; a result depends on its own seeds only)."""
+    far = np.flatnonzero(np.asarray(m.n_contour_far) > 0)
+    if far.size == 0:
+        return m
+    k = 1 << (far.size - 1).bit_length()
+    idx = np.concatenate([far, np.repeat(far[-1:], k - far.size)])
+    cg = contour_fn(sc, f[jnp.asarray(idx)])
+    return _metrics._with_global_contour(m, _metrics.ContourStats(*(np.asarray(x)[:far.size] for x in cg)), far)
+
+
 class _Runner:
     """Chunks of ``fn(sc, keys)`` (jitted, key-vmapped) on this process's devices: each
     chunk a whole one-device call with batch ``chunk_size``, one worker thread per device."""
 
-    def __init__(self, fn, fn_global, sc, keys, chunk_size: int, devices=None):
-        self.fn, self.fn_global = fn, fn_global
+    def __init__(self, fn, fn_contour, sc, keys, chunk_size: int, devices=None):
+        self.fn, self.fn_contour = fn, fn_contour
         self.rows, self.impl = _key_rows(keys)
         self.n, self.chunk = self.rows.shape[0], int(chunk_size)
         self.devices = list(jax.local_devices() if devices is None else devices)
         self.sc = {d: jax.device_put(sc, d) for d in self.devices}
         # Each device compiles its own program on its first chunk (and on its first
-        # global-search fallback): one at a time, so that peak memory is one compilation's
+        # global-search re-scoring): one at a time, so that peak memory is one compilation's
         # (two at once took a 2-device process from 0.79 to 1.27 GB; BENCHMARKS.md).
         self._compiling = threading.Lock()
         self._warm: set = set()
 
     def compute(self, cid: int, dev) -> Metrics:
-        """Chunk ``cid`` on ``dev`` → host Metrics of its seeds (contour errors exact)."""
+        """Chunk ``cid`` on ``dev`` → host Metrics of its seeds (contour errors exact: the
+        seeds whose windowed search may have missed are re-scored from their own tip
+        positions with the global search, ``batch.rescore_far``)."""
         a, b = chunk_range(cid, self.n, self.chunk)
         rows = self.rows[a:b]
         if b - a < self.chunk:  # the last chunk: the same program (batch shape) as the others
             rows = np.concatenate([rows, np.repeat(rows[-1:], self.chunk - (b - a), axis=0)])
-        m = Metrics(*(np.asarray(x)[:b - a] for x in self._call(self.fn, dev, rows)))
-        far = np.flatnonzero(m.n_contour_far > 0)
-        if far.size:
-            k = 1 << (far.size - 1).bit_length()
-            idx = np.concatenate([far, np.repeat(far[-1:], k - far.size)])
-            mg = self._call(self.fn_global, dev, self.rows[a + idx])
-            m = _metrics._with_global_contour(m, Metrics(*(np.asarray(x)[:far.size] for x in mg)), far)
-        return m
+        m, f = self._call(self.fn, dev, jax.device_put(_wrap(rows, self.impl), dev))
+        m = Metrics(*(np.asarray(x)[:b - a] for x in m))
+        return rescore_far(self.sc[dev], m, f, lambda sc, ff: self._call(self.fn_contour, dev, ff))
 
-    def _call(self, fn, dev, rows):
-        key = (fn, dev, rows.shape[0])
-        keys = jax.device_put(_wrap(rows, self.impl), dev)
+    def _call(self, fn, dev, x):
+        """``fn(sc, x)`` on ``dev`` (``x`` already there); a program's first call under the lock."""
+        key = (fn, dev, x.shape[0])
         if key in self._warm:
-            return fn(self.sc[dev], keys)
+            return fn(self.sc[dev], x)
         with self._compiling:
-            res = jax.block_until_ready(fn(self.sc[dev], keys))
+            res = jax.block_until_ready(fn(self.sc[dev], x))
             self._warm.add(key)
         return res
 
@@ -191,11 +203,11 @@ class _Runner:
 # --------------------------------------------------------------------------- in memory, several processes
 
 
-def gather_in_memory(fn, fn_global, sc, keys, chunk_size: int, devices=None, progress: bool = False) -> Metrics:
+def gather_in_memory(fn, fn_contour, sc, keys, chunk_size: int, devices=None, progress: bool = False) -> Metrics:
     """Per-seed Metrics of every seed, on every process: each process computes a
     contiguous block of chunks and the blocks are gathered (host-side). Same numbers
     as the streamed run with this ``chunk_size``, for any number of processes."""
-    runner = _Runner(fn, fn_global, sc, keys, chunk_size, devices)
+    runner = _Runner(fn, fn_contour, sc, keys, chunk_size, devices)
     C = n_chunks(runner.n, runner.chunk)
     lo, hi = _cluster.share(C)
     got: dict[int, Metrics] = {}
@@ -211,7 +223,7 @@ def gather_in_memory(fn, fn_global, sc, keys, chunk_size: int, devices=None, pro
     if mine:
         local = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *mine)
     else:  # fewer chunks than processes: an empty block of the right dtypes (traced, not compiled)
-        shapes = jax.eval_shape(runner.fn, sc, _wrap(runner.rows[:1], runner.impl))
+        shapes = jax.eval_shape(runner.fn, sc, _wrap(runner.rows[:1], runner.impl))[0]  # (Metrics, tips)
         local = Metrics(*(np.zeros((0,), x.dtype) for x in shapes))
     full = _cluster.concat(local, name="monte_carlo")
     return Metrics(*(jnp.asarray(x) for x in full))
@@ -362,12 +374,14 @@ def _on_all(fn, name: str):
     return got["ok"]
 
 
-def stream(fn, fn_global, sc, keys, *, seed, out, resume: bool = False, chunk_size: int = 256, devices=None,
+def stream(fn, fn_contour, sc, keys, *, seed, out, resume: bool = False, chunk_size: int = 256, devices=None,
            progress: bool = False) -> dict:
     """The streamed Monte Carlo run of :func:`ibvs_jax.monte_carlo` with ``out`` (see the module docstring).
 
     Args:
-      fn, fn_global: jitted key-vmapped ``(sc, keys) -> Metrics`` (windowed / global contour search).
+      fn: jitted key-vmapped ``(sc, keys) -> (Metrics, f [B, T, 2])`` (windowed contour search, and
+        the tip positions it scored); fn_contour: jitted ``(sc, f [k, T, 2]) -> ContourStats`` (the
+        global search, for the seeds whose windowed search may have missed).
       sc: the scenario (validated by the caller).
       keys: (n,) PRNG keys, seed i = keys[i]; ``seed``: the root seed they came from (None: user keys).
       out: the output directory (the same, shared, on every process).
@@ -402,7 +416,7 @@ def stream(fn, fn_global, sc, keys, *, seed, out, resume: bool = False, chunk_si
     # Every process sees the same list (process 0's listing), taken before anyone writes.
     missing = _on_all(lambda: sorted(set(range(C)) - _done_chunks(out)), "mc-missing")
     mine = missing[_cluster.process_index()::_cluster.process_count()]
-    runner = _Runner(fn, fn_global, sc, keys, chunk_size, devices)
+    runner = _Runner(fn, fn_contour, sc, keys, chunk_size, devices)
     seeds_done = n - sum(b - a for a, b in (chunk_range(c, n, chunk_size) for c in missing))
     t_work = time.perf_counter()
     computed = [0, 0]  # chunks, seeds (this process)
