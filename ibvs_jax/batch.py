@@ -135,7 +135,7 @@ def _global_contour(sc: Scenario, f: jax.Array) -> _metrics.ContourStats:
 
 
 _batched_tip = _jit(jax.vmap(_rollout_metrics_tip, in_axes=(None, 0)), cache_key="batch._batched_tip")
-# A few knots' worth of arithmetic per step instead of a second closed loop: compiles in ~1 s, not ~6.
+# The search alone instead of a second closed loop: ~1.3 s of compile, not ~5 (benchmarks/bench_fallback.py).
 _batched_contour = _jit(jax.vmap(_global_contour, in_axes=(None, 0)), cache_key="batch._batched_contour")
 
 

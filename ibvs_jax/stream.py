@@ -15,8 +15,8 @@ shards each chunk over its devices instead, one SPMD program, which XLA
 partitions differently: the same numbers to round-off, bit for bit only on one
 device.) Seeds whose tip left the contour-search window are re-evaluated with
 the global search per chunk, on the tip positions that chunk's program scored
-(:func:`rescore_far`: no second simulation), on the chunk's device, padded to a power of two so that a chunk's result depends on its own
-seeds only.
+(:func:`rescore_far`: no second simulation), on the chunk's device, padded to a
+power of two so that a chunk's result depends on its own seeds only.
 
 **Files** in the output directory (one run per directory):
 
@@ -129,7 +129,7 @@ class _Runner:
     def compute(self, cid: int, dev) -> Metrics:
         """Chunk ``cid`` on ``dev`` → host Metrics of its seeds (contour errors exact: the
         seeds whose windowed search may have missed are re-scored from their own tip
-        positions with the global search, ``batch.rescore_far``)."""
+        positions with the global search, :func:`rescore_far`)."""
         a, b = chunk_range(cid, self.n, self.chunk)
         rows = self.rows[a:b]
         if b - a < self.chunk:  # the last chunk: the same program (batch shape) as the others
