@@ -278,7 +278,8 @@ def monte_carlo(
       the summary dict written to ``out/montecarlo.json`` (``"metrics"``: mean, std,
       ci95, min, max per metric). Contour errors are exact: seeds with
       ``n_contour_far > 0`` (tip outside the search window around ξ) are
-      re-evaluated with a global search.
+      re-scored with a global search on the tip positions of their own run
+      (no second simulation).
     """
     _sim.validate_scenario(sc)
     user_keys = keys is not None
