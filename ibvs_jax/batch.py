@@ -65,6 +65,12 @@ def _check_count(name: str, n) -> int:
 ONLINE_METRICS = True
 
 
+def _lap2_mask(sc: Scenario) -> jax.Array:
+    """(T,) bool: the visual steps that are scored (lap 2, or lap 1 of a one-lap run)."""
+    t = jnp.arange(sc.n_steps, dtype=sc.fixed_depth.dtype) * sc.Tv
+    return _metrics.lap_mask_at(sc, t, min(2, sc.feed.laps))
+
+
 def rollout_metrics(sc: Scenario, key: jax.Array, window: int | None = 10) -> Metrics:
     """Simulate and evaluate one seed (pure, not jitted: compose freely).
     ``window``: contour-search window (knots around ξ; None: global).
@@ -89,8 +95,7 @@ def _rollout_online(sc: Scenario, key: jax.Array, window: int) -> tuple[Metrics,
     loop = _sim._loop(sc, key)
     dtype = sc.fixed_depth.dtype
     T = sc.n_steps
-    t = jnp.arange(T, dtype=dtype) * sc.Tv
-    lap = _metrics.lap_mask_at(sc, t, min(2, sc.feed.laps))
+    lap = _lap2_mask(sc)
 
     def step(c, xs):
         lc, acc = c
@@ -125,13 +130,8 @@ def _global_contour(sc: Scenario, f: jax.Array) -> _metrics.ContourStats:
     closest-point search (as :func:`metrics.evaluate` with ``window=None``). The command's ξ
     and the lap mask depend on the scenario only (the interpolator, not the noise)."""
     sc = sc.replace(path=jax.lax.stop_gradient(sc.path))
-    T = sc.n_steps
-    t = jnp.arange(T, dtype=sc.fixed_depth.dtype) * sc.Tv
-    lap = _metrics.lap_mask_at(sc, t, min(2, sc.feed.laps))
-    xi = _interp.interpolate(sc.path, _sim.profile(sc), sc.Tv, T, sc.interp_method).xi
-    cont, far = _metrics.contour_distance(sc.path, f, xi, None, return_far=True)
-    c_mean, c_rms, c_max, _ = _metrics._masked_stats_fused(cont, lap, far)
-    return _metrics.ContourStats(c_mean, c_rms, c_max)
+    xi = _interp.interpolate(sc.path, _sim.profile(sc), sc.Tv, sc.n_steps, sc.interp_method).xi
+    return _metrics.ContourStats(*_metrics._contour_stats(sc, f, xi, _lap2_mask(sc), None)[:3])
 
 
 _batched_tip = _jit(jax.vmap(_rollout_metrics_tip, in_axes=(None, 0)), cache_key="batch._batched_tip")

@@ -295,14 +295,20 @@ def _norm(v):
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, n2, 1.0)), jnp.where(jnp.isnan(n2), n2, 0.0))
 
 
+def _contour_stats(sc, f, xi, mask, window: int | None):
+    """Contour errors of the tip positions ``f`` [T, 2] px (search around ξ ``xi`` [T], ±``window``
+    knots; None: global) → masked (mean, RMS, max) px and the count of masked samples whose closest
+    point may lie outside the window. The contour is data: no gradient into the spline."""
+    cont, far = contour_distance(jax.lax.stop_gradient(sc.path), f, xi, window, return_far=True)
+    return _masked_stats_fused(cont, mask, far)
+
+
 def _evaluate(sc, roll, window: int | None = 10) -> Metrics:
     lap = min(2, sc.feed.laps)
     mask = lap_mask(sc, roll, lap)
     track = _norm(roll.f - roll.f_star)
-    # The contour is data: no gradient into the spline.
-    cont, far = contour_distance(jax.lax.stop_gradient(sc.path), roll.f, roll.xi, window, return_far=True)
     t_mean, t_rms, t_max = _masked_stats(track, mask)
-    c_mean, c_rms, c_max, n_far = _masked_stats_fused(cont, mask, far)
+    c_mean, c_rms, c_max, n_far = _contour_stats(sc, roll.f, roll.xi, mask, window)
     derr = jnp.abs(roll.z_hat - roll.z_true) / roll.z_true
     d_mean, _, d_max = _masked_stats(derr, mask)
     last = jnp.max(jnp.where(mask, jnp.arange(mask.shape[-1]), 0))
@@ -382,8 +388,7 @@ def _online_step(acc: _Acc, sig: dict, f_star, lap, first) -> _Acc:
 def _online_finalize(sc, a: _Acc, f, xi, lap, window: int) -> Metrics:
     """Metrics from the accumulators and the stored tip positions ``f`` (T, 2)
     (contour statistics as in :func:`_evaluate`)."""
-    cont, far = contour_distance(jax.lax.stop_gradient(sc.path), f, xi, window, return_far=True)
-    c_mean, c_rms, c_max, n_far = _masked_stats_fused(cont, lap, far)
+    c_mean, c_rms, c_max, n_far = _contour_stats(sc, f, xi, lap, window)
     n = jnp.maximum(a.n_lap, 1)
     any_ = a.n_lap > 0
 
