@@ -17,9 +17,20 @@ stage), every score on the same held-out seeds (``seed_keys(1000, n)`` as in the
    gradient has no seed noise; 150 steps on 2 seeds), scored with the noise;
 6. 5 fine-tuned with the noise (100 × 16, lr 0.02): does a clean start get past 4's basin?
 7. the schedule trained from 1 on one *fixed* set of 24 noisy seeds (common random numbers: a
-   deterministic objective, 150 steps, lr 0.05), scored on the held-out seeds.
+   deterministic objective, 150 steps, lr 0.05), scored on the held-out seeds;
+8. the low-pass feature filter (``feature_filter="lowpass"``: a first-order low-pass on the
+   controller's image error): its bandwidth chosen on a grid with the gains of 1, then the
+   gains, the observer and the bandwidth tuned together (150 × 16, lr 0.05);
+9. the same with the predictive feature filter (the default kind: the error's motion predicted
+   from the encoders through the controller's models, corrected by the camera) — the
+   constant-gain baseline *with* the filter;
+10. from 9, the gain + feed schedule with the filter's bandwidth scheduled too (150 × 16, lr 0.05);
+11. as 9 but trained under a per-seed calibration uncertainty (``UNCERTAINTY``: what a
+    visual servo must tolerate), from the gains of 1 and ω_f = 1/s;
+12. from 11, the gain + feed + filter schedule under the same uncertainty.
+Stages 9–12 are also scored with a calibration error (``CALIB``; not retuned) beside 1.
 
-    python experiments/schedules_designs.py --out results/schedules_designs [--seeds 64]
+    python experiments/schedules_designs.py --out results/schedules_designs [--seeds 64] [--only 1,8,9,10,11,12]
 
 ~45 min on 2 cores (stages 1–4 ~25, 5–6 ~8, 7 ~15). Prints one line per configuration: lap time, max / RMS contour error, tracking
 RMS, the feed schedule's max |s̈|/A and |s⃛|/J.
@@ -34,13 +45,27 @@ import time
 import numpy as np
 
 CNC_WEIGHTS = (0.3, 0.2, 0.0, -0.3, -0.6, -0.9)  # = studies.schedules.QUICK_FEED_WEIGHTS
+#: The calibration error the predictive filter's stages are also scored with (focal length +2 %,
+#: camera rotated by ~0.8°, links ±1 %): what its encoder prediction gets wrong.
+CALIB = dict(mu_scale=1.02, cam_rot=(0.01, -0.01, 0.005), l_scale=(1.01, 0.99))
+#: Per-seed calibration randomisation of stages 11–12 (std: focal length 2 %, camera rotation
+#: 0.01 rad per axis, link lengths 1 %): ``CALIB`` is about one standard deviation of it.
+UNCERTAINTY = dict(mu_scale=0.02, cam_rot=0.01, l_scale=0.01)
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--out", default="results/schedules_designs", metavar="DIR", help="stage results (JSON)")
     p.add_argument("--seeds", type=int, default=64, help="held-out seeds per score")
+    p.add_argument("--only", default=None, metavar="LIST",
+                   help="comma-separated stages to run and score (default: all; 1 always runs)")
     args = p.parse_args(argv)
+    try:
+        only = None if args.only is None else {int(x) for x in args.only.split(",")} | {1}
+    except ValueError:
+        p.error(f"--only must be comma-separated stage numbers; got {args.only!r}")
+    if only is not None and not only <= set(range(1, 13)):
+        p.error(f"--only: stages are 1-12; got {args.only!r}")
     if args.seeds < 2:
         p.error(f"--seeds must be >= 2; got {args.seeds}")
     import ibvs_jax as ij
@@ -66,6 +91,8 @@ def main(argv=None) -> int:
         rows.append(row)
 
     def stage(name, fn):
+        if only is not None and int(name.split("_")[0]) not in only:
+            return None
         path = os.path.join(args.out, f"{name}.json")
         if os.path.exists(path):
             return json.load(open(path))
@@ -122,7 +149,71 @@ def main(argv=None) -> int:
 
     d7 = stage("7_schedules_fixed_seeds", s7)
 
+    def filter_stage(kind, grid):
+        pick = {}
+        for bw in grid:  # on training seeds (not the held-out ones)
+            m = ij.monte_carlo(S.with_feature_filter(with_gains(base, g1), bw, kind), n_seeds=16, seed=0)
+            pick[bw] = float(np.mean(m.contour_max) + np.mean(m.contour_rms))
+        bw0 = min(pick, key=pick.get)
+        print(f"[{kind}] filter bandwidth on the gains of 1 (max + RMS, 16 seeds): {pick}; from {bw0:g} 1/s", flush=True)
+        r = tune(S.with_feature_filter(with_gains(base, g1), bw0, kind), 150, n_seeds=16, lr=0.05, val_seeds=32,
+                 val_every=10)
+        return {"gains": full(r.gains_after), "best_step": r.best_step, "grid": pick}
+
+    d8 = stage("8_feature_filter_lowpass", lambda: filter_stage("lowpass", (5.0, 10.0, 20.0, 40.0, 80.0)))
+    d9 = stage("9_feature_filter_predictive", lambda: filter_stage("predictive", (0.5, 1.0, 2.0, 5.0, 10.0)))
+
+    def s10():
+        sc = S.apply(with_gains(S.with_feature_filter(base, 1.0), d9["gains"]), kind="both", behind_px=BEHIND_PX)
+        r = tune(sc, 150, n_seeds=16, lr=0.05, val_seeds=32, val_every=10)
+        return {"gains": full(r.gains_after), "best_step": r.best_step}
+
+    d10 = stage("10_filter_schedules", s10)
+    unc = ij.sim.make_uncertainty(**UNCERTAINTY)
+
+    def s11():
+        sc = S.with_feature_filter(with_gains(base, g1), 1.0)
+        r = tune(sc, 150, n_seeds=16, lr=0.05, val_seeds=32, val_every=10, uncertainty=unc)
+        return {"gains": full(r.gains_after), "best_step": r.best_step}
+
+    d11 = stage("11_predictive_uncertain", s11)
+
+    def s12():
+        sc = S.apply(with_gains(S.with_feature_filter(base, 1.0), d11["gains"]), kind="both", behind_px=BEHIND_PX)
+        r = tune(sc, 150, n_seeds=16, lr=0.05, val_seeds=32, val_every=10, uncertainty=unc)
+        return {"gains": full(r.gains_after), "best_step": r.best_step}
+
+    d12 = stage("12_filter_schedules_uncertain", s12)
+
+    def on(i):
+        return only is None or i in only
+
     score("1 tuned constant gains, 60 px/s", with_gains(base, g1))
+    filt = S.with_feature_filter(base, 1.0)
+    sc9 = with_gains(filt, d9["gains"]) if d9 is not None else None
+    sc10 = with_gains(S.apply(filt, kind="both", behind_px=BEHIND_PX), d10["gains"]) if d10 is not None else None
+    if d8 is not None:
+        score(f"8 tuned constant gains + low-pass filter (best step {d8['best_step']})",
+              with_gains(S.with_feature_filter(base, 1.0, "lowpass"), d8["gains"]))
+    if sc9 is not None:
+        score(f"9 tuned constant gains + predictive filter (best step {d9['best_step']})", sc9)
+    if sc10 is not None:
+        score(f"10 gain + feed + filter schedule (best step {d10['best_step']})", sc10)
+    sc11 = with_gains(filt, d11["gains"]) if d11 is not None else None
+    sc12 = with_gains(S.apply(filt, kind="both", behind_px=BEHIND_PX), d12["gains"]) if d12 is not None else None
+    if sc11 is not None:
+        score(f"11 predictive filter, trained under calibration uncertainty (best step {d11['best_step']})", sc11)
+    if sc12 is not None:
+        score(f"12 filter schedules, trained under calibration uncertainty (best step {d12['best_step']})", sc12)
+    cal = ij.make_calibration(**CALIB)
+    score("1 with the calibration error", with_gains(base, g1).replace(calib=cal))
+    for i, x in ((9, sc9), (10, sc10), (11, sc11), (12, sc12)):
+        if x is not None:
+            score(f"{i} with the calibration error", x.replace(calib=cal))
+    if not on(2):
+        _io.write_json(os.path.join(args.out, "scores_" + "_".join(map(str, sorted(only))) + ".json"),
+                       {"n_seeds": args.seeds, "rows": rows})
+        return 0
     score("2 tuned for 20 px/s, on the 20 px/s lap", with_gains(slow, g2))
     score("2 tuned for 20 px/s, on the 60 px/s lap", with_gains(base, g2))
     for amp in (1.0, 2.0, 3.0):

@@ -44,13 +44,19 @@ def flatten_carry(c, d: int, measured_obs: bool) -> tuple:
     if measured_obs:
         for i in range(d):
             flat += [c.vc_buf[i, 0], c.vc_buf[i, 1], c.vc_buf[i, 2]]
+    if c.p_buf is not None:
+        for i in range(d + 1):
+            flat += [c.p_buf[i, 0], c.p_buf[i, 1]]
+    if c.e_hat is not None:
+        flat += [c.e_hat[0], c.e_hat[1]]
     return tuple(flat)
 
 
-def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool):
+def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool, filtered: bool = False):
     """``step(flat, xs) -> (flat, signals)`` for ``lax.scan``; ``xs`` =
-    ``(f_star, f_star_dot, f_ref, draws[, gain multipliers])`` of one visual step, as in the
-    readable loop; ``signals``: the dict of ``sim._SIGNAL_SIZES`` (two-component
+    ``(f_star, f_star_dot, f_ref, draws, gain multipliers, filter inputs (α, Δf_ref or None)
+    or None)`` of one visual step, as in the readable loop (``filtered``: the feature filter is
+    on; its state, the predictive filter's d + 1 encoder image points then ê, ends the carry); ``signals``: the dict of ``sim._SIGNAL_SIZES`` (two-component
     signals as pairs of scalars; ``sim._pack`` packs them)."""
     dtype = sc.fixed_depth.dtype
     cam, rob, noise = sc.camera, sc.robot, sc.noise
@@ -67,6 +73,34 @@ def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool):
     og = sc.observer
     kind = sc.controller
     n_meas = max(d, 1)
+    predictive = filtered and sc.feature_filter == "predictive"
+    n_filter = (2 + (2 * (d + 1) if predictive else 0)) if filtered else 0
+
+    def depth_estimate(xh3, Z):
+        if sc.depth_mode == "observer":
+            ok = xh3 > _observer.INV_DEPTH_MIN
+            return jnp.where(ok, 1.0 / jnp.where(ok, xh3, 1.0), 1.0 / _observer.INV_DEPTH_MIN)
+        if sc.depth_mode == "true":
+            return Z
+        return sc.fixed_depth
+
+    tm = cam_m.t_wc
+
+    def model_image(x, y):
+        # Π̂(x, y, 0): the model camera's projection of a planar point, px.
+        dx, dy, dz = x - tm[0], y - tm[1], 0.0 - tm[2]
+        X = dx * Rm[0, 0] + dy * Rm[1, 0] + dz * Rm[2, 0]
+        Y = dx * Rm[0, 1] + dy * Rm[1, 1] + dz * Rm[2, 1]
+        iz = 1.0 / (dx * Rm[0, 2] + dy * Rm[1, 2] + dz * Rm[2, 2])
+        return mu_m * X * iz + u0m, mu_m * Y * iz + v0m
+
+    def image_jacobian(uu, uv, z_hat):
+        # J_I = L(ū, v̄, Ẑ) R_cw[:, :2] on the model camera (eq. 28).
+        ub, vb = uu - u0m, uv - v0m
+        izh = 1.0 / z_hat
+        L00, L02, L12 = mu_m * izh, -ub * izh, -vb * izh
+        return (L00 * Rm[0, 0] + L02 * Rm[0, 2], L00 * Rm[1, 0] + L02 * Rm[1, 2],
+                L00 * Rm[0, 1] + L12 * Rm[0, 2], L00 * Rm[1, 1] + L12 * Rm[1, 2])
 
     def enc(q, r):
         if not sc.quantize_encoders:
@@ -91,8 +125,7 @@ def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool):
         return fsd - k * e - gain(sc.smc.Ks[j], "Ks") * jnp.tanh(gain(sc.smc.Kb[j], "Kb") * S)  # eq. 27
 
     def step(c, xs):
-        f_star, f_star_dot, f_ref, draw = xs[:4]
-        g = xs[4] if len(xs) > 4 else {}
+        f_star, f_star_dot, f_ref, draw, g, fx = xs
         # A 1.0 that XLA cannot fold (see _fusion.stage), from this step's noise draw: the
         # scenario may be a compile-time constant (the tuner closes over it), the draws never are.
         one = runtime_one(draw.drop_u + 1.0).astype(dtype) if STAGES else None
@@ -101,7 +134,7 @@ def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool):
         qe1, qe2 = joint[6], joint[7]
         vi1, vi2, xh1, xh2, xh3, fl1, fl2 = c[12:19]
         buf = c[19:19 + 2 * n_meas]
-        vcb = c[19 + 2 * n_meas:]
+        vcb = c[19 + 2 * n_meas:len(c) - n_filter]
         # Encoders and true tip (SPEC §2.7, §2.4).
         qm1, qm2 = enc(q1, res[0]), enc(q2, res[1])
         s1, c1 = sincos(q1)
@@ -135,24 +168,26 @@ def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool):
         e1, e2 = uu - f_ref[0], uv - f_ref[1]
         vi1 = jnp.clip(vi1 + e1 * Tv, -lim, lim)
         vi2 = jnp.clip(vi2 + e2 * Tv, -lim, lim)
+        ftail = ()
+        if filtered:  # the feature filter (sim.filtered_error): the controller sees ê, ∫ keeps e
+            a, dref = fx
+            p1, p2 = c[-2], c[-1]
+            if predictive:  # ê⁻ = ê + (f̂_{k−d} − f̂_{k−d−1}) − Δf_ref, f̂ the encoders' model image point
+                pb = c[len(c) - n_filter:-2]
+                sq1, cq1 = sincos(qm1)
+                sq12, cq12 = sincos(qm1 + qm2)
+                full = tuple(pb) + model_image(lm1 * cq1 + lm2 * cq12, lm1 * sq1 + lm2 * sq12)
+                p1 = p1 + (full[2] - full[0]) - dref[0]
+                p2 = p2 + (full[3] - full[1]) - dref[1]
+                ftail = full[2:]
+            e1, e2 = p1 + a * (e1 - p1), p2 + a * (e2 - p2)
+            ftail = ftail + (e1, e2)
         vc1, vc2 = control(e1, vi1, f_star_dot[0], 0, g), control(e2, vi2, f_star_dot[1], 1, g)
         if STAGES:
             uu, uv, mu_, mv_, vi1, vi2, vc1, vc2 = _stage((uu, uv, mu_, mv_, vi1, vi2, vc1, vc2), one)
-        if sc.depth_mode == "observer":
-            ok = xh3 > _observer.INV_DEPTH_MIN
-            z_hat = jnp.where(ok, 1.0 / jnp.where(ok, xh3, 1.0), 1.0 / _observer.INV_DEPTH_MIN)
-        elif sc.depth_mode == "true":
-            z_hat = Z
-        else:
-            z_hat = sc.fixed_depth
+        z_hat = depth_estimate(xh3, Z)
         # ṙ = J_I⁻¹ v_c (eq. 28), J_I = L(ū, v̄, Ẑ) R_cw[:, :2] on the model camera.
-        ub, vb = uu - u0m, uv - v0m
-        izh = 1.0 / z_hat
-        L00, L02, L12 = mu_m * izh, -ub * izh, -vb * izh
-        a11 = L00 * Rm[0, 0] + L02 * Rm[0, 2]
-        a12 = L00 * Rm[1, 0] + L02 * Rm[1, 2]
-        a21 = L00 * Rm[0, 1] + L12 * Rm[0, 2]
-        a22 = L00 * Rm[1, 1] + L12 * Rm[1, 2]
+        a11, a12, a21, a22 = image_jacobian(uu, uv, z_hat)
         det = a11 * a22 - a12 * a21
         rx, ry = (a22 * vc1 - a12 * vc2) / det, (a11 * vc2 - a21 * vc1) / det
         # q̇_cmd = J_R(q_m)⁻¹ ṙ by damped least squares (controllers.dls_solve).
@@ -214,7 +249,7 @@ def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool):
             tau=(ts1 / n_sub, ts2 / n_sub), tau_peak=(pk1, pk2), dtau=dtau, z_hat=f(z_hat), z_true=Z,
             dropped=dropped, outlier=outlier & ~hold, out_of_view=~visible, near_singular=near_sing, saturated=nsat,
             finite=fin)
-        new = tuple(nj) + (vi1, vi2, xh1, xh2, xh3, mu_, mv_) + tuple(buf) + tuple(vcb)
+        new = tuple(nj) + (vi1, vi2, xh1, xh2, xh3, mu_, mv_) + tuple(buf) + tuple(vcb) + ftail
         return new, sig
 
     return step

@@ -36,6 +36,8 @@ class Schedule:
 
     Leaves:
       k, Ks, Kb, Kp, Ki: (n_basis,) multipliers ``exp(w_j)`` of each gain's schedule (1: constant gain).
+      filter: (n_basis,) multipliers of the feature filter's bandwidth ``feature_filter_bw``
+        (scheduled with the gains when the scenario has the filter on; 1: constant).
       feed: (n_basis,) multipliers ``exp(c_j)`` of the feed-rate shape ρ (1: constant feed).
       kappa: (grid,) smoothed |κ| of the attached path on a uniform arc grid over one lap, 1/px (data).
       kappa_behind: (grid,) |κ| of the path the command has just passed (causal exponential
@@ -53,6 +55,7 @@ class Schedule:
     Kb: jax.Array
     Kp: jax.Array
     Ki: jax.Array
+    filter: jax.Array
     feed: jax.Array
     kappa: jax.Array
     kappa_behind: jax.Array
@@ -113,14 +116,21 @@ def _on_grid(schedule: Schedule, log_mult: jax.Array, s: jax.Array, L: jax.Array
     return jnp.interp(s, sg, phi, period=L)
 
 
+def scheduled_names(sc) -> tuple[str, ...]:
+    """The ``Schedule`` leaves a gain schedule of ``sc`` acts on: the controller's gains, and
+    ``filter`` when the feature filter is on."""
+    return GAIN_NAMES[sc.controller] + (("filter",) if getattr(sc, "feature_filter_bw", None) is not None else ())
+
+
 def gain_multipliers(sc, s: jax.Array) -> dict:
-    """``exp(Σ_j w_j B_j(u(s)))`` for each scheduled gain of ``sc.controller`` at the command
-    arc lengths ``s`` (T,) px: name → (T,). Empty without a gain schedule."""
+    """``exp(Σ_j w_j B_j(u(s)))`` for each scheduled gain of ``sc.controller`` (and the feature
+    filter's bandwidth, ``"filter"``, when it is on) at the command arc lengths ``s`` (T,) px:
+    name → (T,). Empty without a gain schedule."""
     sch = sc.schedule
     if sch is None or not sch.on_gains:
         return {}
     L = jax.lax.stop_gradient(sc.path.length)
-    return {g: jnp.exp(_on_grid(sch, jnp.log(getattr(sch, g)), s, L)) for g in GAIN_NAMES[sc.controller]}
+    return {g: jnp.exp(_on_grid(sch, jnp.log(getattr(sch, g)), s, L)) for g in scheduled_names(sc)}
 
 
 def feed_shape(sc):

@@ -159,7 +159,8 @@ _RULES: dict[str, tuple[str, str]] = {
     "calib.mu_scale": ("pos", ""), "calib.cam_rot": ("finite", "rad"), "calib.cam_pos": ("finite", "m"),
     "calib.l_scale": ("pos", ""),
     "smc.k": ("pos", "1/s"), "smc.Ks": ("pos", "px/s"), "smc.Kb": ("pos", "1/px"),
-    **{f"schedule.{n}": ("pos", "(multiplier exp(w))") for n in ("k", "Ks", "Kb", "Kp", "Ki", "feed")},
+    **{f"schedule.{n}": ("pos", "(multiplier exp(w))") for n in ("k", "Ks", "Kb", "Kp", "Ki", "filter", "feed")},
+    "feature_filter_bw": ("pos", "1/s"),
     "schedule.kappa": ("nonneg", "1/px"), "schedule.kappa_behind": ("nonneg", "1/px"),
     "schedule.eps": ("pos", "1/px"),
     "pi.Kp": ("pos", "1/s"), "pi.Ki": ("nonneg", "1/s²"), "p_gain": ("pos", "1/s"),
@@ -189,7 +190,7 @@ def _schedule_shapes(sch) -> dict[str, tuple]:
         return {}
     nb = (sch.n_weights,)
     g = (int(np.shape(sch.kappa)[0]),)
-    return {**{f"schedule.{n}": nb for n in ("k", "Ks", "Kb", "Kp", "Ki", "feed")},
+    return {**{f"schedule.{n}": nb for n in ("k", "Ks", "Kb", "Kp", "Ki", "filter", "feed")},
             "schedule.kappa": g, "schedule.kappa_behind": g}
 
 

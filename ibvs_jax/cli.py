@@ -118,6 +118,11 @@ def _shared(p: argparse.ArgumentParser, seeds_default: int):
                    help="image noise std, px (default 0.5)")
     p.add_argument("--delay", type=_int_at_least("--delay", 0, 50), default=None, metavar="STEPS",
                    help="measurement delay in visual steps (default 1)")
+    p.add_argument("--feature-filter", type=_positive_float("--feature-filter"), default=None, metavar="BW",
+                   help="feature filter on the controller's image error, bandwidth 1/s (default: none, the paper)")
+    p.add_argument("--filter-kind", choices=("predictive", "lowpass"), default="predictive",
+                   help="predictive: the error's motion predicted from the encoders, corrected by the camera; "
+                        "lowpass: a first-order low-pass (default predictive)")
     p.add_argument("--seeds", type=_int_at_least("--seeds", 1), default=seeds_default, metavar="N",
                    help=f"number of noise seeds (default {seeds_default})")
     p.add_argument("--seed", type=_int_at_least("--seed", 0), default=0, help="root PRNG seed (default 0)")
@@ -201,6 +206,8 @@ def _scenario(args, **extra):
         )
     if args.image is not None:
         kw["path"] = _image_path(args.image)
+    if args.feature_filter is not None:
+        kw.update(feature_filter_bw=args.feature_filter, feature_filter=args.filter_kind)
     sc = ij.default_scenario(**kw)
     checks.check_scenario(sc)
     return sc

@@ -79,11 +79,14 @@ __all__ = [
     "lap_time",
     "horizon_shortfall",
     "schedule_names",
+    "scheduled_names",
+    "with_feature_filter",
 ]
 
 from ._schedule_core import (  # noqa: F401  (the traced part; re-exported)
     ACCEL_TOL, EPS, GAIN_NAMES, GRID, KAPPA_RANGE, KINDS, PENALTY_WEIGHT, SMOOTH_PX, Schedule, WarpedProfile,
-    _grid_basis, _on_grid, basis, feed_shape, gain_multipliers, limit_ratios, penalty, warped_profile,
+    _grid_basis, _on_grid, basis, feed_shape, gain_multipliers, limit_ratios, penalty, scheduled_names,
+    warped_profile,
 )
 
 
@@ -144,7 +147,7 @@ def make_schedule(path, *, kind: str = "gains", n_basis: int = 6, weights: dict 
       kind: which schedules act, one of :data:`KINDS`.
       n_basis: number of basis functions, 1–32.
       weights: optional name → (n_basis,) finite weights ``w`` (names: ``k, Ks, Kb, Kp, Ki,
-        feed``); missing names are 0 (constant gain / constant feed).
+        filter, feed``); missing names are 0 (constant gain / constant feed).
       kappa_range: (κ_lo, κ_hi) curvature range spanned by the basis, 1/px, 0 ≤ κ_lo < κ_hi.
       eps: () ε > 0 of ``u = log(ε + κ̄)``, 1/px.
       smooth_px: Gaussian smoothing of |κ| along the arc, px (≥ 0; 0: none).
@@ -177,7 +180,7 @@ def make_schedule(path, *, kind: str = "gains", n_basis: int = 6, weights: dict 
         raise ValueError(f"schedule behind_px must be >= 0 px; got {behind_px!r}.")
     n_w = n_basis * (2 if behind_px > 0 else 1)
     weights = dict(weights or {})
-    known = ("k", "Ks", "Kb", "Kp", "Ki", "feed")
+    known = ("k", "Ks", "Kb", "Kp", "Ki", "filter", "feed")
     for name in weights:
         if name not in known:
             raise ValueError(f"schedule weights: unknown name {name!r}; allowed: {', '.join(known)}.")
@@ -250,12 +253,24 @@ def apply(sc, schedule: Schedule | None = None, *, kind: str = "gains", settle_s
     return _sim.validate_scenario(sc)
 
 
+def with_feature_filter(sc, bw, kind: str = "predictive"):
+    """``sc`` with the feature filter (:func:`ibvs_jax.sim.filtered_error`) of bandwidth ``bw``
+    (() > 0, 1/s; the scenario's dtype) and ``kind`` (one of :data:`ibvs_jax.sim.FEATURE_FILTERS`),
+    or without it for ``bw=None``; validated. With a gain schedule attached, the bandwidth is
+    scheduled too (``schedule.filter``, 1 = constant)."""
+    if bw is None:
+        return _sim.validate_scenario(sc.replace(feature_filter_bw=None))
+    v = check_positive("feature_filter_bw", bw, "1/s")
+    return _sim.validate_scenario(sc.replace(feature_filter_bw=as_float(v).astype(sc.fixed_depth.dtype),
+                                             feature_filter=kind))
+
+
 def schedule_names(sc) -> tuple[str, ...]:
     """The tunable schedule leaves of ``sc`` (dotted paths for ``ij.tune``), () without a schedule."""
     s = getattr(sc, "schedule", None)
     if s is None:
         return ()
-    names = tuple(f"schedule.{g}" for g in GAIN_NAMES.get(sc.controller, ())) if s.on_gains else ()
+    names = tuple(f"schedule.{g}" for g in scheduled_names(sc)) if s.on_gains and sc.controller in GAIN_NAMES else ()
     return names + (("schedule.feed",) if s.on_feed else ())
 
 

@@ -155,7 +155,11 @@ class Scenario:
       dls_w0 () manipulability below which DLS damping starts, m²; dls_lambda () m;
       schedule: None (the paper: constant gains, constant feed) or a
       :class:`~ibvs_jax.schedules.Schedule` (curvature-scheduled gains and/or feed
-      rate; attach it with :func:`ibvs_jax.schedules.apply`).
+      rate; attach it with :func:`ibvs_jax.schedules.apply`),
+      feature_filter_bw: None (the paper: the controller sees the raw image error) or
+      () bandwidth ω_f of the feature filter on the image error the controller's
+      proportional and sliding terms see, 1/s (issue 15; :func:`filtered_error`; a
+      gain schedule with the filter on schedules ω_f too).
 
     Static:
       controller ∈ CONTROLLERS, depth_mode ∈ DEPTH_MODES, observer_input ∈
@@ -165,7 +169,9 @@ class Scenario:
       command), p_feedforward, elbow ("up"/"down"), Tv, Tj (s), n_steps
       (visual steps simulated), truncated (n_steps deliberately shorter than
       the profile), joint_substeps (dynamics substeps per joint
-      step), observer_substeps, loss_w_tracking, loss_w_chatter.
+      step), observer_substeps, loss_w_tracking, loss_w_chatter, feature_filter ∈
+      FEATURE_FILTERS (with ``feature_filter_bw``: ``"predictive"``, the error predicted
+      from the encoders and corrected by the camera, or ``"lowpass"``).
     """
 
     robot: RobotParams
@@ -185,6 +191,8 @@ class Scenario:
     dls_w0: jax.Array
     dls_lambda: jax.Array
     schedule: Any = None
+    feature_filter_bw: Any = None
+    feature_filter: str = static_field(default="predictive")
     controller: str = static_field(default="smc_tanh")
     depth_mode: str = static_field(default="observer")
     observer_input: str = static_field(default="command")
@@ -306,6 +314,8 @@ def make_scenario(
     observer_substeps: int = 1,
     loss_w_tracking: float = 0.0,
     loss_w_chatter: float = 0.0,
+    feature_filter_bw: float | None = None,
+    feature_filter: str = "predictive",
 ) -> Scenario:
     """Build and validate a :class:`Scenario` (every check runs here, before tracing).
 
@@ -367,6 +377,9 @@ def make_scenario(
       observer_substeps: observer substeps per visual step, 1–100.
       loss_w_tracking: weight of the RMS tracking error in :func:`~ibvs_jax.batch.loss`.
       loss_w_chatter: weight of the chattering index in :func:`~ibvs_jax.batch.loss`.
+      feature_filter_bw: None (default, the paper) or the bandwidth ω_f > 0 of the
+        feature filter on the controller's image error, 1/s (:func:`filtered_error`).
+      feature_filter: its kind, one of :data:`FEATURE_FILTERS` (:func:`filtered_error`).
     Returns:
       The validated :class:`Scenario`.
     Raises:
@@ -463,6 +476,9 @@ def make_scenario(
         e_int_limit=as_float(math.inf if e_int_limit == math.inf else check_positive("e_int_limit", e_int_limit, "px·s")),
         dls_w0=as_float(check_positive("dls_w0", dls_w0, "m²")),
         dls_lambda=as_float(check_nonnegative("dls_lambda", dls_lambda, "m")),
+        feature_filter_bw=None if feature_filter_bw is None else as_float(
+            check_positive("feature_filter_bw", feature_filter_bw, "1/s")),
+        feature_filter=feature_filter,
         controller=controller,
         depth_mode=depth_mode,
         observer_input=observer_input,
@@ -532,6 +548,7 @@ def validate_scenario(sc: Scenario) -> Scenario:
     check_choice("controller", sc.controller, CONTROLLERS)
     check_choice("depth_mode", sc.depth_mode, DEPTH_MODES)
     check_choice("observer_input", sc.observer_input, OBSERVER_INPUTS)
+    check_choice("feature_filter", sc.feature_filter, FEATURE_FILTERS)
     check_choice("interp_method", sc.interp_method, _interp.METHODS)
     check_choice("integrator", sc.integrator, INTEGRATORS)
     check_choice("profile", sc.feed.profile, PROFILES)
@@ -658,6 +675,44 @@ class _Carry(NamedTuple):
     f_last: jax.Array
     meas_buf: jax.Array
     vc_buf: jax.Array
+    e_hat: Any = None  # the filtered image error (2,) px, with ``feature_filter_bw``
+    p_buf: Any = None  # the encoders' image positions of the last d + 1 steps (d+1, 2) px, predictive filter
+
+
+#: Kinds of feature filter (``Scenario.feature_filter``; :func:`filtered_error`).
+FEATURE_FILTERS = ("predictive", "lowpass")
+
+
+def filter_alpha(bw: jax.Array, Tv: float) -> jax.Array:
+    """Gain ``α = 1 − exp(−ω_f T_v)`` of the feature filter (the exact discretisation of
+    ``ê̇ = ω_f (e − ê)`` with ``e`` held over the visual period); ω_f 1/s, any shape."""
+    return -jnp.expm1(-bw * Tv)
+
+
+def filtered_error(e_hat: jax.Array, e: jax.Array, alpha: jax.Array, pred: jax.Array | None = None) -> jax.Array:
+    """One step of the feature filter on the image error ``e = f_meas − f_ref`` (px; issue 15):
+
+        ê_k = ê⁻ + α_k (e_k − ê⁻),   ê⁻ = ê_{k−1} + Δ_k
+
+    ``"lowpass"`` (``pred=None``, Δ = 0): a first-order low-pass. ``"predictive"``: Δ_k the
+    error's change predicted from the encoders, ``(f̂_{k−d} − f̂_{k−d−1}) − (f_ref,k −
+    f_ref,k−1)`` with ``f̂ = Π̂(FK̂(q_enc))`` the encoder reading projected through the
+    controller's models of the arm and the camera (:func:`model_robot`, :func:`model_camera`),
+    over the interval the (d-frame delayed) measurement covers — so the camera corrects only
+    what the encoders do not explain (a complementary filter: encoders at high frequency,
+    camera at low frequency). Calibration errors (``calib``) make the predicted motion wrong
+    in proportion; the camera removes that at the rate ω_f. Pixel noise reaches the velocity
+    command attenuated by ~√(α/(2−α)) (white noise); the lag is ~1/ω_f on the low-pass's whole
+    error but only on the prediction's error with the predictive filter. (Predicting through
+    the interaction matrix with the observer's depth instead was measured first: the tuned
+    observer's depth is too far off for a low ω_f, docs/schedules.md.) The integral ``∫e``
+    keeps the raw error. With the gain schedule on, ω_f is scheduled along the path like the
+    gains (``schedule.filter``).
+
+    Shapes: (…, 2) px (``pred``: Δ_k, (…, 2) px); ``alpha`` broadcasts.
+    """
+    prior = e_hat if pred is None else e_hat + pred
+    return prior + alpha * (e - prior)
 
 
 def command_trajectory(sc: Scenario) -> _interp.InterpolatedPath:
@@ -679,6 +734,15 @@ def initial_joint_angles(sc: Scenario) -> jax.Array:
     """IK of the world point under the first contour pixel (+ ``init_offset_px``)."""
     start_px = sc.path.point(jnp.zeros((), sc.init_offset_px.dtype)) + sc.init_offset_px
     return _robot.inverse_kinematics(sc.robot, _camera.back_project(sc.camera, start_px), elbow=sc.elbow)
+
+
+def _z_estimate(sc: Scenario, x_hat: jax.Array, z_true: jax.Array) -> jax.Array:
+    """The depth the controller uses, m: the observer's, the true one (oracle) or the fixed one."""
+    if sc.depth_mode == "observer":
+        return _observer.depth_estimate(x_hat)
+    if sc.depth_mode == "true":  # oracle, for reference runs and tests
+        return z_true
+    return sc.fixed_depth
 
 
 class _Loop(NamedTuple):
@@ -713,6 +777,15 @@ def _loop(sc: Scenario, key: jax.Array) -> _Loop:
     if sc.compare_delayed and d > 0:
         f_ref_all = jnp.concatenate([jnp.repeat(cmd.f_star[:1], d, axis=0), cmd.f_star[:-d]], axis=0)
 
+    # The feature filter's per-step gain α_k (T,), scheduled like the gains (or None: no filter).
+    alpha = filt = None
+    if sc.feature_filter_bw is not None:
+        bw = sc.feature_filter_bw * gmul.pop("filter", jnp.ones((T,), dtype))
+        alpha = filter_alpha(bw, sc.Tv)
+        predictive = sc.feature_filter == "predictive"
+        # The predictive filter's reference increment f_ref,k − f_ref,k−1 (data of the scan).
+        filt = (alpha, jnp.concatenate([jnp.zeros((1, 2), dtype), f_ref_all[1:] - f_ref_all[:-1]], 0)
+                if predictive else None)
     cam_m = model_camera(sc)
     rob_m = model_robot(sc)
     c0m = jnp.stack([cam_m.u0, cam_m.v0])
@@ -733,6 +806,9 @@ def _loop(sc: Scenario, key: jax.Array) -> _Loop:
         # Camera velocities of the last d steps: the measured-input observer pairs the
         # delayed feature with the velocity of the same instant (the arm starts at rest).
         vc_buf=jnp.zeros((max(d, 1) if measured_obs else 1, 3), dtype),
+        e_hat=None if alpha is None else f0 - f_ref_all[0],
+        p_buf=(jnp.repeat(_camera.project(cam_m, _robot.forward_kinematics(rob_m, js0.q_meas_prev))[None], d + 1, axis=0)
+               if filt is not None and filt[1] is not None else None),
     )
 
     def inner(js, tau_prev, qd_cmd):
@@ -752,8 +828,8 @@ def _loop(sc: Scenario, key: jax.Array) -> _Loop:
         inner = jax.checkpoint(inner)
 
     def outer(c: _Carry, xs):
-        f_star, f_star_dot, f_ref, draw = xs[:4]
-        smc, pi = _scheduled_gains(sc, xs[4] if len(xs) > 4 else {})
+        f_star, f_star_dot, f_ref, draw, g, fx = xs
+        smc, pi = _scheduled_gains(sc, g)
         js = c.joint
         q_m = _robot.quantize(sc.robot, js.q) if sc.quantize_encoders else js.q
         p_tip = _robot.forward_kinematics(sc.robot, js.q)
@@ -768,16 +844,21 @@ def _loop(sc: Scenario, key: jax.Array) -> _Loop:
             meas_buf = c.meas_buf
         e = f_used - f_ref
         e_int = jnp.clip(c.e_int + e * sc.Tv, -sc.e_int_limit, sc.e_int_limit)
+        e_hat, p_buf = c.e_hat, c.p_buf
+        if fx is not None:
+            a, dref = fx
+            pred = None
+            if dref is not None:  # predictive: the encoders' motion over the measurement's interval
+                f_enc = _camera.project(cam_m, _robot.forward_kinematics(rob_m, q_m))
+                full = jnp.concatenate([p_buf, f_enc[None]], axis=0)
+                p_buf = full[1:]
+                pred = (full[1] - full[0]) - dref
+            e_hat = filtered_error(c.e_hat, e, a, pred)
         v_c = _ctrl.visual_control(
-            sc.controller, e, e_int, f_star_dot, smc=smc, pi=pi, p_gain=sc.p_gain,
+            sc.controller, e if fx is None else e_hat, e_int, f_star_dot, smc=smc, pi=pi, p_gain=sc.p_gain,
             feedforward=sc.p_feedforward,
         )
-        if sc.depth_mode == "observer":
-            z_hat = _observer.depth_estimate(c.x_hat)
-        elif sc.depth_mode == "true":  # oracle, for reference runs and tests
-            z_hat = z_true
-        else:
-            z_hat = sc.fixed_depth
+        z_hat = _z_estimate(sc, c.x_hat, z_true)
         r_dot = _ctrl.feature_to_tip_velocity(cam_m, f_used, z_hat, v_c)
         J_m = _robot.jacobian(rob_m, q_m)
         qd_cmd, near_sing = _ctrl.dls_solve(J_m, r_dot, sc.dls_w0, sc.dls_lambda)
@@ -808,13 +889,13 @@ def _loop(sc: Scenario, key: jax.Array) -> _Loop:
             near_singular=near_sing, saturated=nsat, finite=finite,
         )
         new = _Carry(joint=js_new, tau_prev=tau_last, e_int=e_int, x_hat=x_hat, f_last=m.f_meas, meas_buf=meas_buf,
-                     vc_buf=vc_buf)
+                     vc_buf=vc_buf, e_hat=e_hat, p_buf=p_buf)
         return new, out
 
-    xs = (cmd.f_star, cmd.f_star_dot, f_ref_all, draws) + ((gmul,) if gmul else ())
+    xs = (cmd.f_star, cmd.f_star_dot, f_ref_all, draws, gmul, filt)
     if LEAN_STEP and sc.integrator == "euler" and sc.joint_substeps == 1 and FUSED_JOINT_LOOP:
         # The same step on per-component scalars (ibvs_jax._lean; equal to round-off).
-        step = _lean.make_step(sc, cam_m, rob_m, n_sub, d, measured_obs)
+        step = _lean.make_step(sc, cam_m, rob_m, n_sub, d, measured_obs, filtered=filt is not None)
         return _Loop(step, _lean.flatten_carry(carry0, d, measured_obs), xs, cmd, f_ref_all)
     return _Loop(outer, carry0, xs, cmd, f_ref_all)
 

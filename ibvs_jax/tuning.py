@@ -77,7 +77,9 @@ GAINS = {
     # Curvature schedules (ibvs_jax.schedules; need a scenario with a schedule attached): each
     # leaf holds exp(w_j) per basis function, so the tuner's log-parametrisation trains w itself.
     "schedule.k": "exp(w)", "schedule.Ks": "exp(w)", "schedule.Kb": "exp(w)", "schedule.Kp": "exp(w)",
-    "schedule.Ki": "exp(w)", "schedule.feed": "exp(c)",
+    "schedule.Ki": "exp(w)", "schedule.filter": "exp(w)", "schedule.feed": "exp(c)",
+    # The feature filter's bandwidth (a scenario built with feature_filter_bw=...).
+    "feature_filter_bw": "1/s",
     # The feed rate: tuned only with max_contour_error (minimum lap time under an error bound).
     "feed.v": "px/s",
 }
@@ -114,11 +116,14 @@ _USED_GAINS = {"smc_tanh": ("smc.k", "smc.Ks", "smc.Kb"), "smc_sign": ("smc.k", 
 
 def default_gains(sc: Scenario) -> tuple[str, ...]:
     """Gains tuned by default: the visual controller's, plus the observer's
-    when ``depth_mode == "observer"``, plus the weights of an attached curvature
+    when ``depth_mode == "observer"``, plus the feature filter's bandwidth when it is on,
+    plus the weights of an attached curvature
     schedule (:func:`ibvs_jax.schedules.schedule_names`)."""
     names = _USED_GAINS[sc.controller]
     if sc.depth_mode == "observer":
         names += ("observer.k1", "observer.k2", "observer.k3")
+    if sc.feature_filter_bw is not None:
+        names += ("feature_filter_bw",)
     return names + _schedules.schedule_names(sc)
 
 
@@ -733,7 +738,7 @@ def tune(
                          "bound); any contour loss alone would just slow the feed down.")
     unused = [n for n in names if n not in _USED_GAINS[sc.controller] and not (
         n.startswith("observer.") and sc.depth_mode == "observer") and n not in _schedules.schedule_names(sc)
-        and n != "feed.v"]
+        and n != "feed.v" and not (n == "feature_filter_bw" and sc.feature_filter_bw is not None)]
     if unused:
         raise ValueError(f"gain(s) {unused} have no effect with controller={sc.controller!r}, "
                          f"depth_mode={sc.depth_mode!r} (their gradient is zero); tunable here: "

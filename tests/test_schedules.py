@@ -115,12 +115,14 @@ def test_feed_schedule_keeps_the_lap_time_and_integrates_consistently(sc):
 
 @pytest.mark.long  # ~30 s (a float64 closed-loop gradient); CI: the lap-time gradient below and test_sim's closed-loop FD checks; pytest -m long
 def test_gradients_wrt_schedule_weights_match_central_differences(sc):
-    """float64, encoder quantisation off, a short run: d(loss)/d(log-multiplier) = d/dw."""
+    """float64, encoder quantisation off, a short run: d(loss)/d(log-multiplier) = d/dw, for the
+    gain, feed and feature-filter schedules and the filter's base bandwidth."""
     base = ij.default_scenario(quantize_encoders=False, feed_rate=150.0)
-    w = {"k": np.linspace(-0.3, 0.3, 6), "Ks": np.linspace(0.2, -0.2, 6), "feed": np.linspace(-0.4, 0.4, 6)}
-    s2 = S.apply(base, kind="both", weights=w, n_steps=60)
+    w = {"k": np.linspace(-0.3, 0.3, 6), "Ks": np.linspace(0.2, -0.2, 6), "feed": np.linspace(-0.4, 0.4, 6),
+         "filter": np.linspace(0.5, -0.5, 6)}
+    s2 = S.with_feature_filter(S.apply(base, kind="both", weights=w, n_steps=60), 15.0)
     key = jax.random.key(3)
-    names = ("schedule.k", "schedule.Ks", "schedule.feed")
+    names = ("schedule.k", "schedule.Ks", "schedule.feed", "schedule.filter", "feature_filter_bw")
 
     def f(theta):
         x = s2
@@ -139,10 +141,11 @@ def test_gradients_wrt_schedule_weights_match_central_differences(sc):
 
     h = 1e-5
     for n in names:
-        for j in (1, 4):
-            e = jnp.zeros(6).at[j].set(h)
+        for j in ((1, 4) if th[n].ndim else (None,)):
+            e = jnp.zeros(6).at[j].set(h) if j is not None else jnp.asarray(h, th[n].dtype)
             fd = (fj({**th, n: th[n] + e}) - fj({**th, n: th[n] - e})) / (2 * h)
-            np.testing.assert_allclose(float(g[n][j]), float(fd), rtol=1e-5, atol=1e-9, err_msg=f"{n}[{j}]")
+            gj = g[n][j] if j is not None else g[n]
+            np.testing.assert_allclose(float(gj), float(fd), rtol=1e-5, atol=1e-9, err_msg=f"{n}[{j}]")
         assert float(jnp.max(jnp.abs(g[n]))) > 0, n
 
 

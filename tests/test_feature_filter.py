@@ -1,0 +1,107 @@
+"""The feature filter on the controller's image error (sim.filtered_error, issue 15).
+
+References: the continuous first-order step response 1 − exp(−ω t) (closed form), the
+white-noise variance ratio α/(2 − α) (closed form, checked by brute force), a numpy
+recursion of the filter over a rollout's raw error and the SMC law (eq. 27) evaluated on it.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ibvs_jax as ij
+from ibvs_jax import schedules as S
+from ibvs_jax import sim, tuning
+
+
+def test_step_response_is_the_continuous_first_order_lag():
+    bw, Tv = 7.5, 0.02
+    a = sim.filter_alpha(jnp.asarray(bw), Tv)
+    e_hat, out = jnp.zeros(2), []
+    for _ in range(40):
+        e_hat = sim.filtered_error(e_hat, jnp.array([1.0, -2.0]), a)
+        out.append(np.asarray(e_hat))
+    t = Tv * np.arange(1, 41)
+    ref = 1.0 - np.exp(-bw * t)
+    np.testing.assert_allclose(np.array(out), np.stack([ref, -2.0 * ref], -1), rtol=1e-12, atol=1e-14)
+
+
+def test_white_noise_variance_ratio():
+    a = float(sim.filter_alpha(jnp.asarray(10.0), 0.02))
+    x = np.random.default_rng(0).standard_normal(200_000)
+    y = np.asarray(jax.lax.scan(lambda h, e: (sim.filtered_error(h, e, a),) * 2, jnp.zeros(()), jnp.asarray(x))[1])
+    ratio = np.var(y[1000:]) / np.var(x[1000:])
+    assert abs(ratio - a / (2.0 - a)) < 0.02 * a / (2.0 - a)
+
+
+def _model_image(sc, q):
+    """The encoder reading through the model arm's planar FK and the model camera's pinhole (numpy)."""
+    l1, l2 = np.asarray(sim.model_robot(sc).l)
+    p = np.stack([l1 * np.cos(q[:, 0]) + l2 * np.cos(q[:, 0] + q[:, 1]),
+                  l1 * np.sin(q[:, 0]) + l2 * np.sin(q[:, 0] + q[:, 1]), np.zeros(len(q))], -1)
+    cam = sim.model_camera(sc)
+    pc = (p - np.asarray(cam.t_wc)) @ np.asarray(cam.R_wc)  # world → camera: R_wcᵀ (p − t)
+    mu = float(cam.mu)
+    return np.stack([mu * pc[:, 0] / pc[:, 2] + float(cam.u0), mu * pc[:, 1] / pc[:, 2] + float(cam.v0)], -1)
+
+
+@pytest.mark.parametrize("kind, delay", [("lowpass", 1), ("predictive", 1), ("predictive", 2)])
+def test_the_loop_feeds_the_smc_law_the_filtered_error(kind, delay):
+    """v_c of a float64 rollout equals eq. 27 on a numpy recursion of the filter over the
+    rollout's raw error e (the integral keeps the raw error); the predictive filter's
+    increment: the encoder reading through the *model* arm and camera (a calibration error
+    on both, numpy), over the delayed measurement's interval."""
+    sc = ij.make_scenario(feed_rate=150.0, laps=1, n_steps=80, quantize_encoders=False, feature_filter_bw=9.0,
+                          feature_filter=kind, noise=ij.make_noise(sigma_px=0.5, delay_steps=delay),
+                          calib=sim.make_calibration(mu_scale=1.03, cam_rot=(0.01, 0.0, -0.02), l_scale=(1.01, 0.99)))
+    roll = jax.jit(sim._simulate)(sc, jax.random.key(2))
+    e = np.asarray(roll.e)
+    a = 1.0 - np.exp(-9.0 * sc.Tv)
+    e_hat = np.empty_like(e)
+    p = _model_image(sc, np.asarray(roll.q))  # q at each step's start (no quantisation: the encoder reading)
+    p_past = lambda i: p[max(i, 0)]  # noqa: E731  (the arm is at rest before the start)
+    f_ref = np.asarray(roll.f_ref)
+    h = np.asarray(roll.f[0] - roll.f_ref[0])  # the filter starts at the noise-free first error
+    for i in range(e.shape[0]):
+        if kind == "predictive":
+            dref = f_ref[i] - f_ref[i - 1] if i > 0 else 0.0
+            h = h + (p_past(i - delay) - p_past(i - delay - 1)) - dref
+        h = h + a * (e[i] - h)
+        e_hat[i] = h
+    e_int = np.cumsum(e, axis=0) * sc.Tv
+    k, Ks, Kb = float(sc.smc.k), np.asarray(sc.smc.Ks), np.asarray(sc.smc.Kb)
+    v_ref = np.asarray(roll.f_star_dot) - k * e_hat - Ks * np.tanh(Kb * (e_hat + k * e_int))
+    np.testing.assert_allclose(np.asarray(roll.v_c), v_ref, rtol=1e-9, atol=1e-9)
+    # and it is not the unfiltered law
+    v_raw = np.asarray(roll.f_star_dot) - k * e - Ks * np.tanh(Kb * (e + k * e_int))
+    assert np.max(np.abs(v_raw - v_ref)) > 1e-2
+
+
+def test_no_filter_is_todays_loop_and_a_wide_filter_is_nearly_it():
+    sc = ij.make_scenario(feed_rate=150.0, laps=1, n_steps=60, quantize_encoders=False)
+    key = jax.random.key(5)
+    r0 = jax.jit(sim._simulate)(sc, key)
+    r1 = jax.jit(sim._simulate)(S.with_feature_filter(sc, 1e9), key)
+    np.testing.assert_allclose(np.asarray(r1.f), np.asarray(r0.f), rtol=0, atol=1e-9)
+    assert S.with_feature_filter(S.with_feature_filter(sc, 3.0), None).feature_filter_bw is None
+
+
+@pytest.mark.parametrize("bw", [0.0, -1.0, float("nan"), float("inf")])
+def test_bad_bandwidth_names_the_field(bw):
+    with pytest.raises(ValueError, match="feature_filter_bw"):
+        ij.make_scenario(feature_filter_bw=bw)
+    with pytest.raises(ValueError, match="feature_filter_bw"):
+        S.with_feature_filter(ij.default_scenario(), bw)
+
+
+def test_tuner_names_the_filter_only_when_it_is_on():
+    sc = ij.default_scenario()
+    assert "feature_filter_bw" not in tuning.default_gains(sc)
+    with pytest.raises(ValueError, match="feature_filter_bw"):
+        ij.tune(sc, gains=("smc.k", "feature_filter_bw"), steps=1)
+    scf = S.with_feature_filter(S.apply(sc, kind="gains"), 20.0)
+    names = tuning.default_gains(scf)
+    assert "feature_filter_bw" in names and "schedule.filter" in names
