@@ -27,10 +27,12 @@ stage), every score on the same held-out seeds (``seed_keys(1000, n)`` as in the
 10. from 9, the gain + feed schedule with the filter's bandwidth scheduled too (150 × 16, lr 0.05);
 11. as 9 but trained under a per-seed calibration uncertainty (``UNCERTAINTY``: what a
     visual servo must tolerate), from the gains of 1 and ω_f = 1/s;
-12. from 11, the gain + feed + filter schedule under the same uncertainty.
-Stages 9–12 are also scored with a calibration error (``CALIB``; not retuned) beside 1.
+12. from 11, the gain + feed + filter schedule under the same uncertainty;
+13. the baseline for 11–12: the constant gains of 1, no filter, tuned further (150 × 16) under the
+    same uncertainty.
+Stages 9–13 are also scored with a calibration error (``CALIB``; not retuned) beside 1.
 
-    python experiments/schedules_designs.py --out results/schedules_designs [--seeds 64] [--only 1,8,9,10,11,12]
+    python experiments/schedules_designs.py --out results/schedules_designs [--seeds 64] [--only 1,8,9,10,11,12,13]
 
 ~45 min on 2 cores (stages 1–4 ~25, 5–6 ~8, 7 ~15). Prints one line per configuration: lap time, max / RMS contour error, tracking
 RMS, the feed schedule's max |s̈|/A and |s⃛|/J.
@@ -64,8 +66,8 @@ def main(argv=None) -> int:
         only = None if args.only is None else {int(x) for x in args.only.split(",")} | {1}
     except ValueError:
         p.error(f"--only must be comma-separated stage numbers; got {args.only!r}")
-    if only is not None and not only <= set(range(1, 13)):
-        p.error(f"--only: stages are 1-12; got {args.only!r}")
+    if only is not None and not only <= set(range(1, 14)):
+        p.error(f"--only: stages are 1-13; got {args.only!r}")
     if args.seeds < 2:
         p.error(f"--seeds must be >= 2; got {args.seeds}")
     import ibvs_jax as ij
@@ -185,6 +187,12 @@ def main(argv=None) -> int:
 
     d12 = stage("12_filter_schedules_uncertain", s12)
 
+    def s13():
+        r = tune(with_gains(base, g1), 150, n_seeds=16, lr=0.05, val_seeds=32, val_every=10, uncertainty=unc)
+        return {"gains": full(r.gains_after), "best_step": r.best_step}
+
+    d13 = stage("13_constant_uncertain", s13)
+
     def on(i):
         return only is None or i in only
 
@@ -205,11 +213,35 @@ def main(argv=None) -> int:
         score(f"11 predictive filter, trained under calibration uncertainty (best step {d11['best_step']})", sc11)
     if sc12 is not None:
         score(f"12 filter schedules, trained under calibration uncertainty (best step {d12['best_step']})", sc12)
+    sc13 = with_gains(base, d13["gains"]) if d13 is not None else None
+    if sc13 is not None:
+        score(f"13 constant gains, no filter, tuned under the uncertainty (best step {d13['best_step']})", sc13)
+    def score_uncertain(label, sc):
+        # Held-out noise seeds, each with its own calibration draw of UNCERTAINTY (as the tuner
+        # draws them, sim.perturb_scenario): the mean over calibrations, not one error.
+        import jax
+        from ibvs_jax import batch, sim
+        keys, ukeys = batch.seed_keys(EVAL_SEED, args.seeds), batch.seed_keys(EVAL_SEED + 7, args.seeds)
+        run = jax.jit(jax.vmap(lambda k, u: batch.rollout_metrics(sim.perturb_scenario(sc, unc, u), k, 10)))
+        m = run(keys, ukeys)
+        x = np.asarray(m.contour_max, np.float64)
+        row = {"config": label + " [random calibration]", "lap_time_s": float(S.lap_time(sc)),
+               "contour_max_px": float(x.mean()), "ci95_px": float(1.96 * x.std(ddof=1) / np.sqrt(x.size)),
+               "contour_rms_px": float(np.mean(m.contour_rms)), "tracking_rms_px": float(np.mean(m.tracking_rms))}
+        print(f"{row['config']:58s} lap {row['lap_time_s']:6.2f} s  max {row['contour_max_px']:.3f} ± "
+              f"{row['ci95_px']:.3f} px  RMS {row['contour_rms_px']:.3f}  tracking {row['tracking_rms_px']:.3f}",
+              flush=True)
+        rows.append(row)
+
+    for i, x in ((1, with_gains(base, g1)), (9, sc9), (10, sc10), (11, sc11), (12, sc12), (13, sc13)):
+        if x is not None:
+            score_uncertain(f"{i}", x)
     cal = ij.make_calibration(**CALIB)
     score("1 with the calibration error", with_gains(base, g1).replace(calib=cal))
-    for i, x in ((9, sc9), (10, sc10), (11, sc11), (12, sc12)):
+    for i, x in ((9, sc9), (10, sc10), (11, sc11), (12, sc12), (13, sc13)):
         if x is not None:
             score(f"{i} with the calibration error", x.replace(calib=cal))
+    _filter_figure(rows, os.path.join(args.out, "filter_designs.png"))
     if not on(2):
         _io.write_json(os.path.join(args.out, "scores_" + "_".join(map(str, sorted(only))) + ".json"),
                        {"n_seeds": args.seeds, "rows": rows})
@@ -230,6 +262,44 @@ def main(argv=None) -> int:
     score(f"7 150 steps on 24 fixed seeds (best step {d7['best_step']})", with_gains(sched, d7["gains"]))
     _io.write_json(os.path.join(args.out, "scores.json"), {"n_seeds": args.seeds, "rows": rows})
     return 0
+
+
+def _filter_figure(rows, path):
+    """Bars: lap-2 max contour error of designs 1, 9–13, perfectly calibrated vs a random
+    calibration error per seed (the rows ``score`` and ``score_uncertain`` printed)."""
+    exact = {r["config"].split()[0]: r for r in rows
+             if not r["config"].endswith("[random calibration]") and "with the calibration error" not in r["config"]}
+    rand = {r["config"].split()[0]: r for r in rows if r["config"].endswith("[random calibration]")}
+    ids = [i for i in ("1", "13", "9", "10", "11", "12") if i in exact and i in rand]
+    if len(ids) < 2:
+        return
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = {"1": "constant gains\n(paper loop)", "13": "constant gains\ntuned under\ncalib. uncertainty",
+             "9": "+ predictive filter\n(exact calib.)", "10": "+ gain, feed, filter\nschedules (exact)",
+             "11": "+ predictive filter\n(tuned under\nuncertainty)", "12": "+ schedules\n(tuned under\nuncertainty)"}
+    x = np.arange(len(ids))
+    fig, ax = plt.subplots(figsize=(9, 4.8))
+    for off, d, lab, col in ((-0.2, exact, "perfectly calibrated (the default scenario)", "tab:blue"),
+                             (0.2, rand, "random calibration error per seed (2 % μ, 0.01 rad, 1 % links)", "tab:red")):
+        v = [d[i]["contour_max_px"] for i in ids]
+        ax.bar(x + off, v, 0.4, yerr=[d[i]["ci95_px"] for i in ids], color=col, label=lab, capsize=3)
+        for xi, vi, ci in zip(x + off, v, [d[i]["ci95_px"] for i in ids]):
+            ax.text(xi, 1.45 if vi > 1.5 else vi + ci + 0.02, f"{vi:.2f}", ha="center", fontsize=8,
+                    color="w" if vi > 1.5 else "k")
+    ax.set_ylim(0, 1.6)
+    ax.axhline(0.7 * exact["1"]["contour_max_px"], color="k", ls=":", lw=1,
+               label="the issue's goal: 30 % below the paper loop's tuned constant gains")
+    ax.set_xticks(x, [names[i] for i in ids], fontsize=8)
+    ax.set_ylabel("lap-2 max contour error (px)")
+    ax.set_title("Feature filter at the paper's 60 px/s lap: the gain needs a perfect calibration "
+                 "(bars above 1.6 px are cut)", fontsize=9)
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=2, frameon=False)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

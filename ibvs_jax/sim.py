@@ -707,7 +707,8 @@ def filtered_error(e_hat: jax.Array, e: jax.Array, alpha: jax.Array, pred: jax.A
     the interaction matrix with the observer's depth instead was measured first: the tuned
     observer's depth is too far off for a low ω_f, docs/schedules.md.) The integral ``∫e``
     keeps the raw error. With the gain schedule on, ω_f is scheduled along the path like the
-    gains (``schedule.filter``).
+    gains (``schedule.filter``). In the loop ê starts at the arm's first error ``f₀ − f_ref,0``
+    (noise-free: the arm is at rest, where a real system would average a few frames).
 
     Shapes: (…, 2) px (``pred``: Δ_k, (…, 2) px); ``alpha`` broadcasts.
     """
