@@ -29,10 +29,14 @@ stage), every score on the same held-out seeds (``seed_keys(1000, n)`` as in the
     visual servo must tolerate), from the gains of 1 and ω_f = 1/s;
 12. from 11, the gain + feed + filter schedule under the same uncertainty;
 13. the baseline for 11–12: the constant gains of 1, no filter, tuned further (150 × 16) under the
-    same uncertainty.
-Stages 9–13 are also scored with a calibration error (``CALIB``; not retuned) beside 1.
+    same uncertainty;
+14. the calibrating feature filter (the encoders' position, corrected by an online estimate of the
+    camera-vs-encoder calibration error) tuned under the uncertainty, from the gains of 1 and
+    ω_f = 1/s;
+15. from 14, the gain + feed + filter schedules under the uncertainty.
+Stages 9–15 are also scored with a calibration error (``CALIB``; not retuned) beside 1.
 
-    python experiments/schedules_designs.py --out results/schedules_designs [--seeds 64] [--only 1,8,9,10,11,12,13]
+    python experiments/schedules_designs.py --out results/schedules_designs [--seeds 64] [--only 1,8,9,...,15]
 
 ~45 min on 2 cores (stages 1–4 ~25, 5–6 ~8, 7 ~15). Prints one line per configuration: lap time, max / RMS contour error, tracking
 RMS, the feed schedule's max |s̈|/A and |s⃛|/J.
@@ -66,8 +70,8 @@ def main(argv=None) -> int:
         only = None if args.only is None else {int(x) for x in args.only.split(",")} | {1}
     except ValueError:
         p.error(f"--only must be comma-separated stage numbers; got {args.only!r}")
-    if only is not None and not only <= set(range(1, 14)):
-        p.error(f"--only: stages are 1-13; got {args.only!r}")
+    if only is not None and not only <= set(range(1, 16)):
+        p.error(f"--only: stages are 1-15; got {args.only!r}")
     if args.seeds < 2:
         p.error(f"--seeds must be >= 2; got {args.seeds}")
     import ibvs_jax as ij
@@ -193,6 +197,21 @@ def main(argv=None) -> int:
 
     d13 = stage("13_constant_uncertain", s13)
 
+    def s14():
+        sc = S.with_feature_filter(with_gains(base, g1), 1.0, "calibrating")
+        r = tune(sc, 150, n_seeds=16, lr=0.05, val_seeds=32, val_every=10, uncertainty=unc)
+        return {"gains": full(r.gains_after), "best_step": r.best_step}
+
+    d14 = stage("14_calibrating_uncertain", s14)
+
+    def s15():
+        sc = S.apply(with_gains(S.with_feature_filter(base, 1.0, "calibrating"), d14["gains"]), kind="both",
+                     behind_px=BEHIND_PX)
+        r = tune(sc, 150, n_seeds=16, lr=0.05, val_seeds=32, val_every=10, uncertainty=unc)
+        return {"gains": full(r.gains_after), "best_step": r.best_step}
+
+    d15 = stage("15_calibrating_schedules_uncertain", s15)
+
     def on(i):
         return only is None or i in only
 
@@ -216,6 +235,14 @@ def main(argv=None) -> int:
     sc13 = with_gains(base, d13["gains"]) if d13 is not None else None
     if sc13 is not None:
         score(f"13 constant gains, no filter, tuned under the uncertainty (best step {d13['best_step']})", sc13)
+    cfilt = S.with_feature_filter(base, 1.0, "calibrating")
+    sc14 = with_gains(cfilt, d14["gains"]) if d14 is not None else None
+    sc15 = (with_gains(S.apply(cfilt, kind="both", behind_px=BEHIND_PX), d15["gains"])
+            if d15 is not None else None)
+    if sc14 is not None:
+        score(f"14 calibrating filter, tuned under the uncertainty (best step {d14['best_step']})", sc14)
+    if sc15 is not None:
+        score(f"15 calibrating filter + schedules, under the uncertainty (best step {d15['best_step']})", sc15)
     def score_uncertain(label, sc):
         # Held-out noise seeds, each with its own calibration draw of UNCERTAINTY (as the tuner
         # draws them, sim.perturb_scenario): the mean over calibrations, not one error.
@@ -233,12 +260,13 @@ def main(argv=None) -> int:
               flush=True)
         rows.append(row)
 
-    for i, x in ((1, with_gains(base, g1)), (9, sc9), (10, sc10), (11, sc11), (12, sc12), (13, sc13)):
+    for i, x in ((1, with_gains(base, g1)), (9, sc9), (10, sc10), (11, sc11), (12, sc12), (13, sc13), (14, sc14),
+                 (15, sc15)):
         if x is not None:
             score_uncertain(f"{i}", x)
     cal = ij.make_calibration(**CALIB)
     score("1 with the calibration error", with_gains(base, g1).replace(calib=cal))
-    for i, x in ((9, sc9), (10, sc10), (11, sc11), (12, sc12), (13, sc13)):
+    for i, x in ((9, sc9), (10, sc10), (11, sc11), (12, sc12), (13, sc13), (14, sc14), (15, sc15)):
         if x is not None:
             score(f"{i} with the calibration error", x.replace(calib=cal))
     _filter_figure(rows, os.path.join(args.out, "filter_designs.png"))

@@ -120,9 +120,10 @@ def _shared(p: argparse.ArgumentParser, seeds_default: int):
                    help="measurement delay in visual steps (default 1)")
     p.add_argument("--feature-filter", type=_positive_float("--feature-filter"), default=None, metavar="BW",
                    help="feature filter on the controller's image error, bandwidth 1/s (default: none, the paper)")
-    p.add_argument("--filter-kind", choices=("predictive", "lowpass"), default="predictive",
+    p.add_argument("--filter-kind", choices=("predictive", "lowpass", "calibrating"), default="predictive",
                    help="predictive: the error's motion predicted from the encoders, corrected by the camera; "
-                        "lowpass: a first-order low-pass (default predictive)")
+                        "lowpass: a first-order low-pass; calibrating: the encoders' position with the camera-vs-"
+                        "encoder calibration error estimated online (RLS, memory ~1/BW) (default predictive)")
     p.add_argument("--seeds", type=_int_at_least("--seeds", 1), default=seeds_default, metavar="N",
                    help=f"number of noise seeds (default {seeds_default})")
     p.add_argument("--seed", type=_int_at_least("--seed", 0), default=0, help="root PRNG seed (default 0)")

@@ -171,7 +171,9 @@ class Scenario:
       the profile), joint_substeps (dynamics substeps per joint
       step), observer_substeps, loss_w_tracking, loss_w_chatter, feature_filter ∈
       FEATURE_FILTERS (with ``feature_filter_bw``: ``"predictive"``, the error predicted
-      from the encoders and corrected by the camera, or ``"lowpass"``).
+      from the encoders and corrected by the camera; ``"lowpass"``; ``"calibrating"``, the
+      encoders' position corrected by an online estimate of the calibration error,
+      :func:`calibrating_update`).
     """
 
     robot: RobotParams
@@ -677,10 +679,15 @@ class _Carry(NamedTuple):
     vc_buf: jax.Array
     e_hat: Any = None  # the filtered image error (2,) px, with ``feature_filter_bw``
     p_buf: Any = None  # the encoders' image positions of the last d + 1 steps (d+1, 2) px, predictive filter
+    cal: Any = None  # the calibrating filter's (θ (2, 3) px, P (3, 3)), see calibrating_update
 
 
 #: Kinds of feature filter (``Scenario.feature_filter``; :func:`filtered_error`).
-FEATURE_FILTERS = ("predictive", "lowpass")
+FEATURE_FILTERS = ("predictive", "lowpass", "calibrating")
+#: The calibrating filter's residual model: regressor scale (px) and prior covariance P₀ = CAL_P0·I
+#: (px²: a prior std of 5 px per coefficient, against the filter's nominal 1 px² of frame noise).
+CAL_REGRESSOR_PX = 100.0
+CAL_P0 = 25.0
 
 
 def filter_alpha(bw: jax.Array, Tv: float) -> jax.Array:
@@ -710,10 +717,39 @@ def filtered_error(e_hat: jax.Array, e: jax.Array, alpha: jax.Array, pred: jax.A
     gains (``schedule.filter``). In the loop ê starts at the arm's first error ``f₀ − f_ref,0``
     (noise-free: the arm is at rest, where a real system would average a few frames).
 
+    The third kind, ``"calibrating"``, does not filter the error: see :func:`calibrating_update`.
+
     Shapes: (…, 2) px (``pred``: Δ_k, (…, 2) px); ``alpha`` broadcasts.
     """
     prior = e_hat if pred is None else e_hat + pred
     return prior + alpha * (e - prior)
+
+
+def calibrating_update(theta: jax.Array, P: jax.Array, x: jax.Array, r: jax.Array, q: jax.Array):
+    """One Kalman step of the ``"calibrating"`` feature filter's calibration estimate (issue 15).
+
+    The camera and the encoders disagree by the calibration error; locally that is an affine map
+    of the image, ``r = f_meas − f̂_enc ≈ θ x + noise`` with ``x = ((f̂_enc − c)/CAL_REGRESSOR_PX,
+    1)``, ``f̂_enc`` the encoder reading (of the frame's instant) through the model arm and camera
+    and ``c`` the contour's start point. θ is estimated as a random walk (process noise ``q I``
+    per frame, measurement noise 1 px²; a recursive least squares that cannot wind up while the
+    arm rests):
+
+        P⁻ = P + q I,   g = P⁻ x / (1 + xᵀ P⁻ x),   θ ← θ + (r − θ x) gᵀ,   P ← P⁻ − g xᵀ P⁻
+
+    with ``q = α²`` (α of ``feature_filter_bw`` = ω_f: the steady gain ≈ α, the memory ≈ 1/ω_f),
+    and the controller sees ``f̂ = f̂_enc(now) + θ x(now)``: the encoders' position, corrected by
+    the camera — the pixel noise averaged over ~1/ω_f and no frame delay. (A held frame, dropped
+    or out of view, is regressed like a new one.)
+
+    Args: theta (2, 3) px; P (3, 3) px²; x (3,); r (2,) px; q () px².
+    Returns: (theta, P).
+    """
+    Pm = P + q * jnp.eye(3, dtype=P.dtype)
+    Px = Pm @ x
+    g = Px / (1.0 + x @ Px)
+    theta = theta + (r - theta @ x)[:, None] * g[None, :]
+    return theta, Pm - g[:, None] * Px[None, :]
 
 
 def command_trajectory(sc: Scenario) -> _interp.InterpolatedPath:
@@ -787,6 +823,7 @@ def _loop(sc: Scenario, key: jax.Array) -> _Loop:
         # The predictive filter's reference increment f_ref,k − f_ref,k−1 (data of the scan).
         filt = (alpha, jnp.concatenate([jnp.zeros((1, 2), dtype), f_ref_all[1:] - f_ref_all[:-1]], 0)
                 if predictive else None)
+    calibrating = filt is not None and sc.feature_filter == "calibrating"
     cam_m = model_camera(sc)
     rob_m = model_robot(sc)
     c0m = jnp.stack([cam_m.u0, cam_m.v0])
@@ -809,7 +846,8 @@ def _loop(sc: Scenario, key: jax.Array) -> _Loop:
         vc_buf=jnp.zeros((max(d, 1) if measured_obs else 1, 3), dtype),
         e_hat=None if alpha is None else f0 - f_ref_all[0],
         p_buf=(jnp.repeat(_camera.project(cam_m, _robot.forward_kinematics(rob_m, js0.q_meas_prev))[None], d + 1, axis=0)
-               if filt is not None and filt[1] is not None else None),
+               if filt is not None and (filt[1] is not None or calibrating) else None),
+        cal=(jnp.zeros((2, 3), dtype), CAL_P0 * jnp.eye(3, dtype=dtype)) if calibrating else None,
     )
 
     def inner(js, tau_prev, qd_cmd):
@@ -845,8 +883,17 @@ def _loop(sc: Scenario, key: jax.Array) -> _Loop:
             meas_buf = c.meas_buf
         e = f_used - f_ref
         e_int = jnp.clip(c.e_int + e * sc.Tv, -sc.e_int_limit, sc.e_int_limit)
-        e_hat, p_buf = c.e_hat, c.p_buf
-        if fx is not None:
+        e_hat, p_buf, cal = c.e_hat, c.p_buf, c.cal
+        if calibrating:  # RLS of the camera-vs-encoder residual; the controller sees f̂ − f* (now)
+            a, _ = fx
+            f_enc = _camera.project(cam_m, _robot.forward_kinematics(rob_m, q_m))
+            full = jnp.concatenate([p_buf, f_enc[None]], axis=0)
+            p_buf = full[1:]
+            one = jnp.ones((1,), dtype)
+            reg = lambda f: jnp.concatenate([(f - f_ref_all[0]) / CAL_REGRESSOR_PX, one])  # noqa: E731
+            cal = calibrating_update(c.cal[0], c.cal[1], reg(full[1]), f_used - full[1], a * a)
+            e_hat = f_enc + cal[0] @ reg(f_enc) - f_star
+        elif fx is not None:
             a, dref = fx
             pred = None
             if dref is not None:  # predictive: the encoders' motion over the measurement's interval
@@ -890,11 +937,11 @@ def _loop(sc: Scenario, key: jax.Array) -> _Loop:
             near_singular=near_sing, saturated=nsat, finite=finite,
         )
         new = _Carry(joint=js_new, tau_prev=tau_last, e_int=e_int, x_hat=x_hat, f_last=m.f_meas, meas_buf=meas_buf,
-                     vc_buf=vc_buf, e_hat=e_hat, p_buf=p_buf)
+                     vc_buf=vc_buf, e_hat=e_hat, p_buf=p_buf, cal=cal)
         return new, out
 
     xs = (cmd.f_star, cmd.f_star_dot, f_ref_all, draws, gmul, filt)
-    if LEAN_STEP and sc.integrator == "euler" and sc.joint_substeps == 1 and FUSED_JOINT_LOOP:
+    if LEAN_STEP and sc.integrator == "euler" and sc.joint_substeps == 1 and FUSED_JOINT_LOOP and not calibrating:
         # The same step on per-component scalars (ibvs_jax._lean; equal to round-off).
         step = _lean.make_step(sc, cam_m, rob_m, n_sub, d, measured_obs, filtered=filt is not None)
         return _Loop(step, _lean.flatten_carry(carry0, d, measured_obs), xs, cmd, f_ref_all)

@@ -105,3 +105,55 @@ def test_tuner_names_the_filter_only_when_it_is_on():
     scf = S.with_feature_filter(S.apply(sc, kind="gains"), 20.0)
     names = tuning.default_gains(scf)
     assert "feature_filter_bw" in names and "schedule.filter" in names
+
+
+def test_the_calibrating_filter_is_its_kalman_recursion_and_learns_the_calibration():
+    """float64: v_c equals eq. 27 on a numpy run of the calibration estimate (random-walk Kalman
+    filter of the camera-vs-encoder residual, sim.calibrating_update) over the rollout's signals;
+    and that estimate removes most of the calibration error from the encoders' image position."""
+    calib = sim.make_calibration(mu_scale=1.03, cam_rot=(0.01, 0.0, -0.02), l_scale=(1.01, 0.99))
+    bw, delay = 2.0, 2
+    sc = ij.make_scenario(feed_rate=150.0, laps=1, n_steps=300, quantize_encoders=False, feature_filter_bw=bw,
+                          feature_filter="calibrating", noise=ij.make_noise(sigma_px=0.5, delay_steps=delay),
+                          calib=calib)
+    roll = jax.jit(sim._simulate)(sc, jax.random.key(2))
+    f_enc = _model_image(sc, np.asarray(roll.q))
+    f_meas, f_star, f_true = np.asarray(roll.f_meas), np.asarray(roll.f_star), np.asarray(roll.f)
+    c0 = np.asarray(roll.f_ref[0])
+    reg = lambda f: np.concatenate([(f - c0) / sim.CAL_REGRESSOR_PX, [1.0]])  # noqa: E731
+    q = (1.0 - np.exp(-bw * sc.Tv)) ** 2
+    theta, P = np.zeros((2, 3)), sim.CAL_P0 * np.eye(3)
+    e_ctrl, f_hat = np.empty_like(f_meas), np.empty_like(f_meas)
+    for i in range(f_meas.shape[0]):
+        x = reg(f_enc[max(i - delay, 0)])  # the frame's instant (the arm rests before the start)
+        Pm = P + q * np.eye(3)
+        g = Pm @ x / (1.0 + x @ Pm @ x)
+        theta = theta + np.outer(f_meas[i] - f_enc[max(i - delay, 0)] - theta @ x, g)
+        P = Pm - np.outer(g, Pm @ x)
+        f_hat[i] = f_enc[i] + theta @ reg(f_enc[i])
+        e_ctrl[i] = f_hat[i] - f_star[i]
+    e_int = np.cumsum(np.asarray(roll.e), axis=0) * sc.Tv
+    k, Ks, Kb = float(sc.smc.k), np.asarray(sc.smc.Ks), np.asarray(sc.smc.Kb)
+    v_ref = np.asarray(roll.f_star_dot) - k * e_ctrl - Ks * np.tanh(Kb * (e_ctrl + k * e_int))
+    np.testing.assert_allclose(np.asarray(roll.v_c), v_ref, rtol=1e-8, atol=1e-8)
+    err_enc = np.linalg.norm(f_enc - f_true, axis=-1)[-100:].mean()
+    err_hat = np.linalg.norm(f_hat - f_true, axis=-1)[-100:].mean()
+    assert err_enc > 1.0 and err_hat < 0.1 * err_enc, (err_enc, err_hat)  # measured: 5.9 → 0.20 px
+
+
+def test_gradient_wrt_the_calibrating_bandwidth_matches_central_differences():
+    sc = ij.make_scenario(feed_rate=150.0, laps=1, n_steps=60, quantize_encoders=False, feature_filter_bw=3.0,
+                          feature_filter="calibrating", calib=sim.make_calibration(mu_scale=1.03))
+    key = jax.random.key(1)
+
+    def f(log_bw):
+        roll = sim._simulate(tuning.set_path(sc, "feature_filter_bw", jnp.exp(log_bw)), key)
+        return jnp.mean(jnp.sum((roll.f - roll.f_star) ** 2, -1))
+
+    vg = jax.jit(jax.value_and_grad(f))
+    x0 = jnp.log(3.0)
+    g = float(vg(x0)[1])
+    h = 1e-5
+    fd = (float(vg(x0 + h)[0]) - float(vg(x0 - h)[0])) / (2 * h)
+    assert abs(g) > 1e-6
+    np.testing.assert_allclose(g, fd, rtol=1e-5)
