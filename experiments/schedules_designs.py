@@ -65,7 +65,16 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=int, default=64, help="held-out seeds per score")
     p.add_argument("--only", default=None, metavar="LIST",
                    help="comma-separated stages to run and score (default: all; 1 always runs)")
+    p.add_argument("--replot", action="store_true",
+                   help="only redraw filter_designs.png from the scores JSON in --out (no simulation)")
     args = p.parse_args(argv)
+    if args.replot:
+        import glob
+        files = sorted(glob.glob(os.path.join(args.out, "scores*.json")), key=os.path.getmtime)
+        if not files:
+            p.error(f"--replot: no scores*.json in {args.out!r}")
+        _filter_figure(json.load(open(files[-1]))["rows"], os.path.join(args.out, "filter_designs.png"))
+        return 0
     try:
         only = None if args.only is None else {int(x) for x in args.only.split(",")} | {1}
     except ValueError:
@@ -269,6 +278,8 @@ def main(argv=None) -> int:
     for i, x in ((9, sc9), (10, sc10), (11, sc11), (12, sc12), (13, sc13), (14, sc14), (15, sc15)):
         if x is not None:
             score(f"{i} with the calibration error", x.replace(calib=cal))
+    if sc14 is not None:
+        _front_and_transfer(args, rows, score, base, g1, d14, d15)
     _filter_figure(rows, os.path.join(args.out, "filter_designs.png"))
     if not on(2):
         _io.write_json(os.path.join(args.out, "scores_" + "_".join(map(str, sorted(only))) + ".json"),
@@ -292,13 +303,58 @@ def main(argv=None) -> int:
     return 0
 
 
+FRONT_FEEDS = (60.0, 75.0, 90.0, 105.0, 120.0)
+
+
+def _front_and_transfer(args, rows, score, base, g1, d14, d15):
+    """The calibrating filter's designs (14, 15) along the lap-time front (constant feed rates
+    ``FRONT_FEEDS``, not retuned) and on the schedules study's two transfer plates, beside the
+    tuned constant gains of 1; the lap time at which 14 and 15 reach 1's max error at 60 px/s."""
+    import ibvs_jax as ij
+    from ibvs_jax import schedules as S
+    from ibvs_jax.studies.base import with_gains
+    from ibvs_jax.studies.schedules import BEHIND_PX, TRANSFER_SHAPES, transfer_image
+
+    def variants(sc):
+        filt = S.with_feature_filter(sc, 1.0, "calibrating")
+        out = {"1": with_gains(sc, g1), "14": with_gains(filt, d14["gains"])}
+        if d15 is not None:
+            out["15"] = with_gains(S.apply(filt, kind="both", behind_px=BEHIND_PX), d15["gains"])
+        return out
+
+    eps = next(r["contour_max_px"] for r in rows if r["config"].startswith("1 tuned constant gains"))
+    front = {}
+    for V in FRONT_FEEDS:
+        for i, sc in variants(ij.default_scenario(feed_rate=V)).items():
+            score(f"front {i} at {V:g} px/s", sc)
+            front.setdefault(i, []).append((rows[-1]["lap_time_s"], rows[-1]["contour_max_px"]))
+    lap60 = front["1"][0][0]
+    for i, pts in front.items():
+        lap, err = np.array(pts).T  # lap time falls, the error grows with the feed rate
+        ok = err <= eps
+        if not ok.any():
+            print(f"front {i}: no feed rate reaches {eps:.3f} px", flush=True)
+            continue
+        j = int(np.flatnonzero(ok)[-1])
+        t = lap[j] if j + 1 == len(lap) or err[j + 1] <= err[j] else lap[j] + (eps - err[j]) / (
+            err[j + 1] - err[j]) * (lap[j + 1] - lap[j])
+        print(f"front {i}: max error {eps:.3f} px at a {t:.2f} s lap: {lap60 / t:.2f}x the 60 px/s lap"
+              + (" (at least: the fastest feed rate tried)" if j + 1 == len(lap) else ""), flush=True)
+        rows.append({"config": f"front {i} equal-error speedup", "eps_px": eps, "lap_time_s": float(t),
+                     "speedup": float(lap60 / t)})
+    for shape in TRANSFER_SHAPES:
+        plate = ij.make_scenario(image=transfer_image(shape, base.camera))
+        for i, sc in variants(plate).items():
+            score(f"transfer {shape}: {i}", sc)
+
+
 def _filter_figure(rows, path):
     """Bars: lap-2 max contour error of designs 1, 9–13, perfectly calibrated vs a random
     calibration error per seed (the rows ``score`` and ``score_uncertain`` printed)."""
     exact = {r["config"].split()[0]: r for r in rows
              if not r["config"].endswith("[random calibration]") and "with the calibration error" not in r["config"]}
     rand = {r["config"].split()[0]: r for r in rows if r["config"].endswith("[random calibration]")}
-    ids = [i for i in ("1", "13", "9", "10", "11", "12") if i in exact and i in rand]
+    ids = [i for i in ("1", "13", "9", "10", "11", "12", "14", "15") if i in exact and i in rand]
     if len(ids) < 2:
         return
     import matplotlib
@@ -307,9 +363,10 @@ def _filter_figure(rows, path):
 
     names = {"1": "constant gains\n(paper loop)", "13": "constant gains\ntuned under\ncalib. uncertainty",
              "9": "+ predictive filter\n(exact calib.)", "10": "+ gain, feed, filter\nschedules (exact)",
-             "11": "+ predictive filter\n(tuned under\nuncertainty)", "12": "+ schedules\n(tuned under\nuncertainty)"}
+             "11": "+ predictive filter\n(tuned under\nuncertainty)", "12": "+ schedules\n(tuned under\nuncertainty)",
+             "14": "+ calibrating filter\n(tuned under\nuncertainty)", "15": "+ gain, feed, filter\nschedules (tuned\nunder uncertainty)"}
     x = np.arange(len(ids))
-    fig, ax = plt.subplots(figsize=(9, 4.8))
+    fig, ax = plt.subplots(figsize=(11, 4.8))
     for off, d, lab, col in ((-0.2, exact, "perfectly calibrated (the default scenario)", "tab:blue"),
                              (0.2, rand, "random calibration error per seed (2 % μ, 0.01 rad, 1 % links)", "tab:red")):
         v = [d[i]["contour_max_px"] for i in ids]
@@ -322,8 +379,8 @@ def _filter_figure(rows, path):
                label="the issue's goal: 30 % below the paper loop's tuned constant gains")
     ax.set_xticks(x, [names[i] for i in ids], fontsize=8)
     ax.set_ylabel("lap-2 max contour error (px)")
-    ax.set_title("Feature filter at the paper's 60 px/s lap: the gain needs a perfect calibration "
-                 "(bars above 1.6 px are cut)", fontsize=9)
+    ax.set_title("Feature filters at the paper's 60 px/s lap: the predictive one needs a perfect calibration, "
+                 "the calibrating one learns it (bars above 1.6 px are cut)", fontsize=9)
     ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=2, frameon=False)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
