@@ -54,7 +54,7 @@ CNC_WEIGHTS = (0.3, 0.2, 0.0, -0.3, -0.6, -0.9)  # = studies.schedules.QUICK_FEE
 #: The calibration error the predictive filter's stages are also scored with (focal length +2 %,
 #: camera rotated by ~0.8°, links ±1 %): what its encoder prediction gets wrong.
 CALIB = dict(mu_scale=1.02, cam_rot=(0.01, -0.01, 0.005), l_scale=(1.01, 0.99))
-#: Per-seed calibration randomisation of stages 11–12 (std: focal length 2 %, camera rotation
+#: Per-seed calibration randomisation of stages 11–15 (std: focal length 2 %, camera rotation
 #: 0.01 rad per axis, link lengths 1 %): ``CALIB`` is about one standard deviation of it.
 UNCERTAINTY = dict(mu_scale=0.02, cam_rot=0.01, l_scale=0.01)
 
@@ -105,12 +105,17 @@ def main(argv=None) -> int:
               f"RMS {row['contour_rms_px']:.3f}  tracking {row['tracking_rms_px']:.3f}{lim}", flush=True)
         rows.append(row)
 
-    def stage(name, fn):
-        if only is not None and int(name.split("_")[0]) not in only:
-            return None
+    def stage(name, fn, needs=()):
+        # A finished stage is read back whatever --only says (later stages start from it); an
+        # unfinished one runs only when --only names it and the stages it starts from exist.
         path = os.path.join(args.out, f"{name}.json")
         if os.path.exists(path):
             return json.load(open(path))
+        if only is not None and int(name.split("_")[0]) not in only:
+            return None
+        if any(x is None for x in needs):
+            print(f"[{name}] skipped: it starts from a stage that has not run (add it to --only)", flush=True)
+            return None
         t = time.perf_counter()
         print(f"[{name}] ...", flush=True)
         out = fn()
@@ -155,7 +160,7 @@ def main(argv=None) -> int:
         r = tune(with_gains(sched, d5["gains"]), 100, n_seeds=16, lr=0.02, val_seeds=32, val_every=10)
         return {"gains": full(r.gains_after), "best_step": r.best_step}
 
-    d6 = stage("6_noise_free_then_noisy", s6)
+    d6 = stage("6_noise_free_then_noisy", s6, needs=(d5,))
 
     def s7():
         sc = S.apply(with_gains(base, g1), kind="both", behind_px=BEHIND_PX)
@@ -183,7 +188,7 @@ def main(argv=None) -> int:
         r = tune(sc, 150, n_seeds=16, lr=0.05, val_seeds=32, val_every=10)
         return {"gains": full(r.gains_after), "best_step": r.best_step}
 
-    d10 = stage("10_filter_schedules", s10)
+    d10 = stage("10_filter_schedules", s10, needs=(d9,))
     unc = ij.sim.make_uncertainty(**UNCERTAINTY)
 
     def s11():
@@ -198,7 +203,7 @@ def main(argv=None) -> int:
         r = tune(sc, 150, n_seeds=16, lr=0.05, val_seeds=32, val_every=10, uncertainty=unc)
         return {"gains": full(r.gains_after), "best_step": r.best_step}
 
-    d12 = stage("12_filter_schedules_uncertain", s12)
+    d12 = stage("12_filter_schedules_uncertain", s12, needs=(d11,))
 
     def s13():
         r = tune(with_gains(base, g1), 150, n_seeds=16, lr=0.05, val_seeds=32, val_every=10, uncertainty=unc)
@@ -219,7 +224,7 @@ def main(argv=None) -> int:
         r = tune(sc, 150, n_seeds=16, lr=0.05, val_seeds=32, val_every=10, uncertainty=unc)
         return {"gains": full(r.gains_after), "best_step": r.best_step}
 
-    d15 = stage("15_calibrating_schedules_uncertain", s15)
+    d15 = stage("15_calibrating_schedules_uncertain", s15, needs=(d14,))
 
     def on(i):
         return only is None or i in only
@@ -349,7 +354,7 @@ def _front_and_transfer(args, rows, score, base, g1, d14, d15):
 
 
 def _filter_figure(rows, path):
-    """Bars: lap-2 max contour error of designs 1, 9–13, perfectly calibrated vs a random
+    """Bars: lap-2 max contour error of designs 1, 9–15, perfectly calibrated vs a random
     calibration error per seed (the rows ``score`` and ``score_uncertain`` printed)."""
     exact = {r["config"].split()[0]: r for r in rows
              if not r["config"].endswith("[random calibration]") and "with the calibration error" not in r["config"]}

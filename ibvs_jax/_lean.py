@@ -15,7 +15,9 @@ the in-loop metrics of ``batch.rollout_metrics`` read them directly).
 
 Equality with the readable step: ``tests/test_fused.py`` (float64, encoder
 quantisation off: every Rollout field to 1e-10 relative, for every
-controller, depth mode, observer input and delays 0–2).
+controller, depth mode, observer input and delays 0–2; the low-pass and the
+predictive feature filters with delays 0 and 2, the measured-input observer
+and a gain schedule on the filter; the calibrating filter runs on the readable step).
 """
 
 from __future__ import annotations

@@ -217,6 +217,8 @@ def _check_static(sc) -> None:
     check_choice("scenario.controller", sc.controller, CONTROLLERS)
     check_choice("scenario.depth_mode", sc.depth_mode, DEPTH_MODES)
     check_choice("scenario.observer_input", sc.observer_input, OBSERVER_INPUTS)
+    from .sim import FEATURE_FILTERS
+    check_choice("scenario.feature_filter", sc.feature_filter, FEATURE_FILTERS)
     check_choice("scenario.interp_method", sc.interp_method, _interp.METHODS)
     check_choice("scenario.integrator", sc.integrator, INTEGRATORS)
     check_choice("scenario.elbow", sc.elbow, ("up", "down"))

@@ -209,6 +209,8 @@ def _scenario(args, **extra):
         kw["path"] = _image_path(args.image)
     if args.feature_filter is not None:
         kw.update(feature_filter_bw=args.feature_filter, feature_filter=args.filter_kind)
+    elif args.filter_kind != "predictive":
+        raise ValueError(f"--filter-kind {args.filter_kind} needs --feature-filter BW (the filter's bandwidth, 1/s)")
     sc = ij.default_scenario(**kw)
     checks.check_scenario(sc)
     return sc

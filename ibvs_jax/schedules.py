@@ -258,8 +258,9 @@ def with_feature_filter(sc, bw, kind: str = "predictive"):
     (() > 0, 1/s; the scenario's dtype) and ``kind`` (one of :data:`ibvs_jax.sim.FEATURE_FILTERS`),
     or without it for ``bw=None``; validated. With a gain schedule attached, the bandwidth is
     scheduled too (``schedule.filter``, 1 = constant)."""
-    if bw is None:
-        return _sim.validate_scenario(sc.replace(feature_filter_bw=None))
+    if bw is None:  # the kind back to the default too: one static configuration for "no filter"
+        return _sim.validate_scenario(sc.replace(feature_filter_bw=None, feature_filter=_sim.FEATURE_FILTERS[0]))
+    _sim.check_choice("feature_filter", kind, _sim.FEATURE_FILTERS)
     v = check_positive("feature_filter_bw", bw, "1/s")
     return _sim.validate_scenario(sc.replace(feature_filter_bw=as_float(v).astype(sc.fixed_depth.dtype),
                                              feature_filter=kind))

@@ -391,6 +391,10 @@ def make_scenario(
     check_choice("controller", controller, CONTROLLERS)
     check_choice("depth_mode", depth_mode, DEPTH_MODES)
     check_choice("observer_input", observer_input, OBSERVER_INPUTS)
+    check_choice("feature_filter", feature_filter, FEATURE_FILTERS)
+    if feature_filter != FEATURE_FILTERS[0] and feature_filter_bw is None:
+        raise ValueError(f"feature_filter={feature_filter!r} needs feature_filter_bw=... (the filter's bandwidth, "
+                         f"1/s > 0); without a bandwidth there is no filter.")
     check_choice("interp_method", interp_method, _interp.METHODS)
     check_choice("integrator", integrator, INTEGRATORS)
     check_choice("profile", profile, PROFILES)
@@ -714,7 +718,8 @@ def filtered_error(e_hat: jax.Array, e: jax.Array, alpha: jax.Array, pred: jax.A
     the interaction matrix with the observer's depth instead was measured first: the tuned
     observer's depth is too far off for a low ω_f, docs/schedules.md.) The integral ``∫e``
     keeps the raw error. With the gain schedule on, ω_f is scheduled along the path like the
-    gains (``schedule.filter``). In the loop ê starts at the arm's first error ``f₀ − f_ref,0``
+    gains (``schedule.filter``). A held frame (dropped, out of view) repeats the last measurement,
+    which the predictive filter compares with the prediction for the new instant. In the loop ê starts at the arm's first error ``f₀ − f_ref,0``
     (noise-free: the arm is at rest, where a real system would average a few frames).
 
     The third kind, ``"calibrating"``, does not filter the error: see :func:`calibrating_update`.
@@ -739,10 +744,13 @@ def calibrating_update(theta: jax.Array, P: jax.Array, x: jax.Array, r: jax.Arra
 
     with ``q = α²`` (α of ``feature_filter_bw`` = ω_f: the steady gain ≈ α, the memory ≈ 1/ω_f),
     and the controller sees ``f̂ = f̂_enc(now) + θ x(now)``: the encoders' position, corrected by
-    the camera — the pixel noise averaged over ~1/ω_f and no frame delay. (A held frame, dropped
-    or out of view, is regressed like a new one.)
+    the camera — the pixel noise averaged over ~1/ω_f and no frame delay. The filter assumes a
+    nominal frame noise of 1 px² (not the scenario's ``sigma_px``: the controller does not know it),
+    so ``q`` is relative to it and "memory ≈ 1/ω_f" holds for that nominal noise. (A held frame,
+    dropped or out of view, is regressed like a new one, paired with the encoders of the instant it
+    stands for.)
 
-    Args: theta (2, 3) px; P (3, 3) px²; x (3,); r (2,) px; q () px².
+    Args: theta (2, 3) px; P (3, 3) px²; x (3,); r (2,) px; q () px² (relative to the nominal 1 px²).
     Returns: (theta, P).
     """
     Pm = P + q * jnp.eye(3, dtype=P.dtype)

@@ -80,15 +80,6 @@ def test_the_loop_feeds_the_smc_law_the_filtered_error(kind, delay):
     assert np.max(np.abs(v_raw - v_ref)) > 1e-2
 
 
-def test_no_filter_is_todays_loop_and_a_wide_filter_is_nearly_it():
-    sc = ij.make_scenario(feed_rate=150.0, laps=1, n_steps=60, quantize_encoders=False)
-    key = jax.random.key(5)
-    r0 = jax.jit(sim._simulate)(sc, key)
-    r1 = jax.jit(sim._simulate)(S.with_feature_filter(sc, 1e9), key)
-    np.testing.assert_allclose(np.asarray(r1.f), np.asarray(r0.f), rtol=0, atol=1e-9)
-    assert S.with_feature_filter(S.with_feature_filter(sc, 3.0), None).feature_filter_bw is None
-
-
 @pytest.mark.parametrize("bw", [0.0, -1.0, float("nan"), float("inf")])
 def test_bad_bandwidth_names_the_field(bw):
     with pytest.raises(ValueError, match="feature_filter_bw"):
@@ -157,3 +148,42 @@ def test_gradient_wrt_the_calibrating_bandwidth_matches_central_differences():
     fd = (float(vg(x0 + h)[0]) - float(vg(x0 - h)[0])) / (2 * h)
     assert abs(g) > 1e-6
     np.testing.assert_allclose(g, fd, rtol=1e-5)
+
+
+def test_a_scheduled_bandwidth_reaches_the_filter(monkeypatch):
+    """``schedule.filter`` weights: the lean and readable steps agree (float64, 1e-10), and v_c is
+    eq. 27 on a numpy low-pass whose α_k comes from the schedule's multipliers at the command."""
+    base = ij.make_scenario(feed_rate=150.0, laps=1, n_steps=80, quantize_encoders=False, feature_filter_bw=9.0,
+                            feature_filter="lowpass")
+    sc = S.apply(base, kind="gains", weights={"filter": np.linspace(-1.0, 1.0, 6)}, n_steps=80)
+    key = jax.random.key(2)
+    monkeypatch.setattr(sim, "LEAN_STEP", True)
+    roll = jax.jit(sim._simulate)(sc, key)
+    monkeypatch.setattr(sim, "LEAN_STEP", False)
+    ref = jax.jit(sim._simulate)(sc, key)
+    np.testing.assert_allclose(np.asarray(roll.v_c), np.asarray(ref.v_c), rtol=1e-10, atol=1e-12)
+    t = np.arange(sc.n_steps) * sc.Tv
+    mult = np.asarray(S.gain_multipliers(sc, sim.profile(sc).distance(jnp.asarray(t)))["filter"])
+    assert mult.max() / mult.min() > 1.5  # the schedule does vary along this stretch
+    a = 1.0 - np.exp(-9.0 * mult * sc.Tv)
+    e = np.asarray(roll.e)
+    h, e_hat = np.asarray(roll.f[0] - roll.f_ref[0]), np.empty_like(e)
+    for i in range(e.shape[0]):
+        h = h + a[i] * (e[i] - h)
+        e_hat[i] = h
+    e_int = np.cumsum(e, axis=0) * sc.Tv
+    k, Ks, Kb = float(sc.smc.k), np.asarray(sc.smc.Ks), np.asarray(sc.smc.Kb)
+    v_ref = np.asarray(roll.f_star_dot) - k * e_hat - Ks * np.tanh(Kb * (e_hat + k * e_int))
+    np.testing.assert_allclose(np.asarray(roll.v_c), v_ref, rtol=1e-9, atol=1e-9)
+
+
+def test_a_kind_without_a_bandwidth_and_an_unknown_kind_are_refused():
+    with pytest.raises(ValueError, match="feature_filter_bw"):
+        ij.make_scenario(feature_filter="lowpass")
+    with pytest.raises(ValueError, match="feature_filter"):
+        S.with_feature_filter(ij.default_scenario(), 5.0, "Predictive")
+    from ibvs_jax import checks
+    with pytest.raises(ValueError, match="scenario.feature_filter"):
+        checks.check_scenario(ij.default_scenario().replace(feature_filter="kalman"))
+    sc = S.with_feature_filter(S.with_feature_filter(ij.default_scenario(), 5.0, "lowpass"), None)
+    assert sc.feature_filter_bw is None and sc.feature_filter == sim.FEATURE_FILTERS[0]

@@ -70,6 +70,8 @@ LEAN_CASES = {
     "filter-predictive": dict(feature_filter_bw=12.0, noise=ij.make_noise(sigma_px=0.5, delay_steps=2),
                               calib=sim.make_calibration(mu_scale=1.05, l_scale=(1.01, 0.99))),
     "filter-lowpass": dict(feature_filter_bw=12.0, feature_filter="lowpass", controller="pi"),
+    "filter-predictive-delay0": dict(feature_filter_bw=12.0, noise=ij.make_noise(sigma_px=0.5, delay_steps=0)),
+    "filter-predictive-measured": dict(feature_filter_bw=12.0, observer_input="measured", controller="smc_sign"),
     "faults": dict(noise=ij.make_noise(sigma_px=0.5, drop_prob=0.1, outlier_prob=0.05, outlier_px=20.0),
                    calib=sim.make_calibration(mu_scale=1.05, cam_rot=(0.01, -0.02, 0.005), l_scale=(1.01, 0.99)),
                    e_int_limit=0.5, observer_substeps=2),

@@ -221,6 +221,8 @@ def test_bad_use_is_refused_before_tracing(sc):
 @pytest.mark.parametrize("argv, what", [
     (["--schedule", "speed"], "argument --schedule: invalid choice: 'speed'"),
     (["--max-contour-error", "0"], "--max-contour-error"),
+    (["--feature-filter", "-2"], "--feature-filter"),
+    (["--filter-kind", "lowpass"], "--filter-kind lowpass needs --feature-filter"),
 ])
 def test_cli_tune_schedule_options_bad_input(argv, what, capsys):
     rc, err = run_cli(["tune", *argv], capsys)
