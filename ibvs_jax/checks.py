@@ -53,6 +53,8 @@ MAX_VISUAL_STEPS = 500_000
 #: The scenario's choices (``sim`` re-exports them: defined here because sim imports this module).
 DEPTH_MODES = ("fixed", "observer", "true")
 OBSERVER_INPUTS = ("command", "measured")
+#: Kinds of feature filter (``Scenario.feature_filter``; :func:`ibvs_jax.sim.filtered_error`).
+FEATURE_FILTERS = ("predictive", "lowpass", "calibrating")
 INTEGRATORS = ("euler", "rk4")
 PROFILES = ("scurve", "trapezoid")
 
@@ -217,7 +219,6 @@ def _check_static(sc) -> None:
     check_choice("scenario.controller", sc.controller, CONTROLLERS)
     check_choice("scenario.depth_mode", sc.depth_mode, DEPTH_MODES)
     check_choice("scenario.observer_input", sc.observer_input, OBSERVER_INPUTS)
-    from .sim import FEATURE_FILTERS
     check_choice("scenario.feature_filter", sc.feature_filter, FEATURE_FILTERS)
     check_choice("scenario.interp_method", sc.interp_method, _interp.METHODS)
     check_choice("scenario.integrator", sc.integrator, INTEGRATORS)

@@ -49,7 +49,9 @@ from ._pytree import (
     static_field,
 )
 from .camera import CameraParams, NoiseParams
-from .checks import DEPTH_MODES, INTEGRATORS, OBSERVER_INPUTS, PROFILES  # the choices live with the validation
+from .checks import (  # the choices live with the validation
+    DEPTH_MODES, FEATURE_FILTERS, INTEGRATORS, OBSERVER_INPUTS, PROFILES,
+)
 from .controllers import CONTROLLERS, PIGains, SMCGains
 from .observer import ObserverGains
 from .robot import RobotParams
@@ -686,8 +688,6 @@ class _Carry(NamedTuple):
     cal: Any = None  # the calibrating filter's (θ (2, 3) px, P (3, 3)), see calibrating_update
 
 
-#: Kinds of feature filter (``Scenario.feature_filter``; :func:`filtered_error`).
-FEATURE_FILTERS = ("predictive", "lowpass", "calibrating")
 #: The calibrating filter's residual model: regressor scale (px) and prior covariance P₀ = CAL_P0·I
 #: (px²: a prior std of 5 px per coefficient, against the filter's nominal 1 px² of frame noise).
 CAL_REGRESSOR_PX = 100.0
