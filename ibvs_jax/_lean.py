@@ -17,7 +17,7 @@ Equality with the readable step: ``tests/test_fused.py`` (float64, encoder
 quantisation off: every Rollout field to 1e-10 relative, for every
 controller, depth mode, observer input and delays 0–2; the low-pass and the
 predictive feature filters with delays 0 and 2, the measured-input observer
-and a gain schedule on the filter; the calibrating filter runs on the readable step).
+and a gain schedule on the filter; the calibrating filter with delay 2).
 """
 
 from __future__ import annotations
@@ -30,6 +30,9 @@ from . import robot as _robot
 from ._fusion import runtime_one
 from ._fusion import stage as _stage
 from ._trig import sincos
+
+#: The calibrating filter's regressor scale, px (= sim.CAL_REGRESSOR_PX; sim imports this module).
+_sim_cal_regressor_px = 100.0
 
 #: Materialise the values the parts of the step share (:func:`ibvs_jax._fusion.stage`).
 STAGES = True
@@ -51,14 +54,19 @@ def flatten_carry(c, d: int, measured_obs: bool) -> tuple:
             flat += [c.p_buf[i, 0], c.p_buf[i, 1]]
     if c.e_hat is not None:
         flat += [c.e_hat[0], c.e_hat[1]]
+    if c.cal is not None:
+        th, P = c.cal
+        flat += [th[i, j] for i in range(2) for j in range(3)] + [P[i, j] for i in range(3) for j in range(i, 3)]
     return tuple(flat)
 
 
-def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool, filtered: bool = False):
+def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool, filtered: bool = False, c_reg=None):
     """``step(flat, xs) -> (flat, signals)`` for ``lax.scan``; ``xs`` =
     ``(f_star, f_star_dot, f_ref, draws, gain multipliers, filter inputs (α, Δf_ref or None)
     or None)`` of one visual step, as in the readable loop (``filtered``: the feature filter is
-    on; its state, the predictive filter's d + 1 encoder image points then ê, ends the carry); ``signals``: the dict of ``sim._SIGNAL_SIZES`` (two-component
+    on; its state ends the carry: the predictive filter's d + 1 encoder image points then ê, the
+    calibrating filter's d + 1 encoder image points then θ (6, row-major) and the upper triangle of
+    P (6); ``c_reg``: the calibrating filter's regressor centre, px); ``signals``: the dict of ``sim._SIGNAL_SIZES`` (two-component
     signals as pairs of scalars; ``sim._pack`` packs them)."""
     dtype = sc.fixed_depth.dtype
     cam, rob, noise = sc.camera, sc.robot, sc.noise
@@ -76,7 +84,8 @@ def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool, filtered
     kind = sc.controller
     n_meas = max(d, 1)
     predictive = filtered and sc.feature_filter == "predictive"
-    n_filter = (2 + (2 * (d + 1) if predictive else 0)) if filtered else 0
+    calibrating = filtered and sc.feature_filter == "calibrating"
+    n_filter = (2 * (d + 1) + 12 if calibrating else 2 + (2 * (d + 1) if predictive else 0)) if filtered else 0
 
     def depth_estimate(xh3, Z):
         if sc.depth_mode == "observer":
@@ -171,7 +180,33 @@ def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool, filtered
         vi1 = jnp.clip(vi1 + e1 * Tv, -lim, lim)
         vi2 = jnp.clip(vi2 + e2 * Tv, -lim, lim)
         ftail = ()
-        if filtered:  # the feature filter (sim.filtered_error): the controller sees ê, ∫ keeps e
+        if calibrating:  # sim.calibrating_update on scalars; the controller sees f̂ − f* (now)
+            a, _ = fx
+            tail = c[len(c) - n_filter:]
+            pb, (t00, t01, t02, t10, t11, t12, p00, p01, p02, p11, p12, p22) = tail[:-12], tail[-12:]
+            sq1, cq1 = sincos(qm1)
+            sq12, cq12 = sincos(qm1 + qm2)
+            full = tuple(pb) + model_image(lm1 * cq1 + lm2 * cq12, lm1 * sq1 + lm2 * sq12)
+            ox, oy = full[2], full[3]  # the encoders at the frame's instant
+            sreg = _sim_cal_regressor_px
+            x0, x1 = (ox - c_reg[0]) / sreg, (oy - c_reg[1]) / sreg
+            q = a * a
+            m00, m11, m22 = p00 + q, p11 + q, p22 + q
+            P0, P1, P2 = m00 * x0 + p01 * x1 + p02, p01 * x0 + m11 * x1 + p12, p02 * x0 + p12 * x1 + m22
+            den = 1.0 + (x0 * P0 + x1 * P1 + P2)
+            g0, g1, g2 = P0 / den, P1 / den, P2 / den
+            ru = (uu - ox) - (t00 * x0 + t01 * x1 + t02)
+            rv = (uv - oy) - (t10 * x0 + t11 * x1 + t12)
+            t00, t01, t02 = t00 + ru * g0, t01 + ru * g1, t02 + ru * g2
+            t10, t11, t12 = t10 + rv * g0, t11 + rv * g1, t12 + rv * g2
+            p00, p01, p02 = m00 - g0 * P0, p01 - g0 * P1, p02 - g0 * P2
+            p11, p12, p22 = m11 - g1 * P1, p12 - g1 * P2, m22 - g2 * P2
+            fe1, fe2 = full[-2], full[-1]
+            n0, n1 = (fe1 - c_reg[0]) / sreg, (fe2 - c_reg[1]) / sreg
+            e1 = fe1 + (t00 * n0 + t01 * n1 + t02) - f_star[0]
+            e2 = fe2 + (t10 * n0 + t11 * n1 + t12) - f_star[1]
+            ftail = full[2:] + (t00, t01, t02, t10, t11, t12, p00, p01, p02, p11, p12, p22)
+        elif filtered:  # the feature filter (sim.filtered_error): the controller sees ê, ∫ keeps e
             a, dref = fx
             p1, p2 = c[-2], c[-1]
             if predictive:  # ê⁻ = ê + (f̂_{k−d} − f̂_{k−d−1}) − Δf_ref, f̂ the encoders' model image point

@@ -690,7 +690,7 @@ class _Carry(NamedTuple):
 
 #: The calibrating filter's residual model: regressor scale (px) and prior covariance P₀ = CAL_P0·I
 #: (px²: a prior std of 5 px per coefficient, against the filter's nominal 1 px² of frame noise).
-CAL_REGRESSOR_PX = 100.0
+CAL_REGRESSOR_PX = _lean._sim_cal_regressor_px  # 100 px (one number, for both loop steps)
 CAL_P0 = 25.0
 
 
@@ -852,7 +852,7 @@ def _loop(sc: Scenario, key: jax.Array) -> _Loop:
         # Camera velocities of the last d steps: the measured-input observer pairs the
         # delayed feature with the velocity of the same instant (the arm starts at rest).
         vc_buf=jnp.zeros((max(d, 1) if measured_obs else 1, 3), dtype),
-        e_hat=None if alpha is None else f0 - f_ref_all[0],
+        e_hat=None if alpha is None or calibrating else f0 - f_ref_all[0],
         p_buf=(jnp.repeat(_camera.project(cam_m, _robot.forward_kinematics(rob_m, js0.q_meas_prev))[None], d + 1, axis=0)
                if filt is not None and (filt[1] is not None or calibrating) else None),
         cal=(jnp.zeros((2, 3), dtype), CAL_P0 * jnp.eye(3, dtype=dtype)) if calibrating else None,
@@ -900,7 +900,7 @@ def _loop(sc: Scenario, key: jax.Array) -> _Loop:
             one = jnp.ones((1,), dtype)
             reg = lambda f: jnp.concatenate([(f - f_ref_all[0]) / CAL_REGRESSOR_PX, one])  # noqa: E731
             cal = calibrating_update(c.cal[0], c.cal[1], reg(full[1]), f_used - full[1], a * a)
-            e_hat = f_enc + cal[0] @ reg(f_enc) - f_star
+            e_ctl = f_enc + cal[0] @ reg(f_enc) - f_star
         elif fx is not None:
             a, dref = fx
             pred = None
@@ -909,9 +909,11 @@ def _loop(sc: Scenario, key: jax.Array) -> _Loop:
                 full = jnp.concatenate([p_buf, f_enc[None]], axis=0)
                 p_buf = full[1:]
                 pred = (full[1] - full[0]) - dref
-            e_hat = filtered_error(c.e_hat, e, a, pred)
+            e_hat = e_ctl = filtered_error(c.e_hat, e, a, pred)
+        else:
+            e_ctl = e
         v_c = _ctrl.visual_control(
-            sc.controller, e if fx is None else e_hat, e_int, f_star_dot, smc=smc, pi=pi, p_gain=sc.p_gain,
+            sc.controller, e_ctl, e_int, f_star_dot, smc=smc, pi=pi, p_gain=sc.p_gain,
             feedforward=sc.p_feedforward,
         )
         z_hat = _z_estimate(sc, c.x_hat, z_true)
@@ -949,9 +951,10 @@ def _loop(sc: Scenario, key: jax.Array) -> _Loop:
         return new, out
 
     xs = (cmd.f_star, cmd.f_star_dot, f_ref_all, draws, gmul, filt)
-    if LEAN_STEP and sc.integrator == "euler" and sc.joint_substeps == 1 and FUSED_JOINT_LOOP and not calibrating:
+    if LEAN_STEP and sc.integrator == "euler" and sc.joint_substeps == 1 and FUSED_JOINT_LOOP:
         # The same step on per-component scalars (ibvs_jax._lean; equal to round-off).
-        step = _lean.make_step(sc, cam_m, rob_m, n_sub, d, measured_obs, filtered=filt is not None)
+        step = _lean.make_step(sc, cam_m, rob_m, n_sub, d, measured_obs, filtered=filt is not None,
+                               c_reg=f_ref_all[0] if calibrating else None)
         return _Loop(step, _lean.flatten_carry(carry0, d, measured_obs), xs, cmd, f_ref_all)
     return _Loop(outer, carry0, xs, cmd, f_ref_all)
 

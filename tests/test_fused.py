@@ -71,6 +71,9 @@ LEAN_CASES = {
                               calib=sim.make_calibration(mu_scale=1.05, l_scale=(1.01, 0.99))),
     "filter-lowpass": dict(feature_filter_bw=12.0, feature_filter="lowpass", controller="pi"),
     "filter-predictive-delay0": dict(feature_filter_bw=12.0, noise=ij.make_noise(sigma_px=0.5, delay_steps=0)),
+    "filter-calibrating": dict(feature_filter_bw=2.0, feature_filter="calibrating",
+                               noise=ij.make_noise(sigma_px=0.5, delay_steps=2),
+                               calib=sim.make_calibration(mu_scale=1.03, cam_rot=(0.01, 0.0, -0.02), l_scale=(1.01, 0.99))),
     "filter-predictive-measured": dict(feature_filter_bw=12.0, observer_input="measured", controller="smc_sign"),
     "faults": dict(noise=ij.make_noise(sigma_px=0.5, drop_prob=0.1, outlier_prob=0.05, outlier_px=20.0),
                    calib=sim.make_calibration(mu_scale=1.05, cam_rot=(0.01, -0.02, 0.005), l_scale=(1.01, 0.99)),
@@ -84,10 +87,13 @@ def test_lean_visual_step_equals_the_readable_step(case, monkeypatch):
     functions: every Rollout field, float64, quantisation off, to 1e-10."""
     sc = ij.make_scenario(feed_rate=240.0, laps=1, n_steps=90, quantize_encoders=False, **LEAN_CASES[case])
     key = jax.random.key(4)
+    # A fresh function object per jit: jax.jit(sim._simulate) twice would share one trace cache and
+    # the second call would reuse the first's program (LEAN_STEP is read while tracing).
     monkeypatch.setattr(sim, "LEAN_STEP", True)
-    lean = jax.jit(sim._simulate)(sc, key)
+    lean = jax.jit(lambda s, k: sim._simulate(s, k))(sc, key)
     monkeypatch.setattr(sim, "LEAN_STEP", False)
-    ref = jax.jit(sim._simulate)(sc, key)
+    ref = jax.jit(lambda s, k: sim._simulate(s, k))(sc, key)
+    assert not np.array_equal(np.asarray(lean.v_c), np.asarray(ref.v_c)) or sc.n_steps == 0  # two programs ran
     for name in sim.Rollout._fields:
         a, b = np.asarray(getattr(lean, name)), np.asarray(getattr(ref, name))
         if a.dtype.kind in "biu":
