@@ -180,13 +180,14 @@ def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool, filtered
         vi1 = jnp.clip(vi1 + e1 * Tv, -lim, lim)
         vi2 = jnp.clip(vi2 + e2 * Tv, -lim, lim)
         ftail = ()
-        if calibrating:  # sim.calibrating_update on scalars; the controller sees f̂ − f* (now)
-            a, _ = fx
-            tail = c[len(c) - n_filter:]
-            pb, (t00, t01, t02, t10, t11, t12, p00, p01, p02, p11, p12, p22) = tail[:-12], tail[-12:]
+        if predictive or calibrating:  # the encoders' image points f̂ of steps k−d−1 … k
             sq1, cq1 = sincos(qm1)
             sq12, cq12 = sincos(qm1 + qm2)
+            pb = c[len(c) - n_filter:len(c) - n_filter + 2 * (d + 1)]
             full = tuple(pb) + model_image(lm1 * cq1 + lm2 * cq12, lm1 * sq1 + lm2 * sq12)
+        if calibrating:  # sim.calibrating_update on scalars; the controller sees f̂ − f* (now)
+            a, _ = fx
+            t00, t01, t02, t10, t11, t12, p00, p01, p02, p11, p12, p22 = c[-12:]
             ox, oy = full[2], full[3]  # the encoders at the frame's instant
             sreg = _sim_cal_regressor_px
             x0, x1 = (ox - c_reg[0]) / sreg, (oy - c_reg[1]) / sreg
@@ -209,11 +210,7 @@ def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool, filtered
         elif filtered:  # the feature filter (sim.filtered_error): the controller sees ê, ∫ keeps e
             a, dref = fx
             p1, p2 = c[-2], c[-1]
-            if predictive:  # ê⁻ = ê + (f̂_{k−d} − f̂_{k−d−1}) − Δf_ref, f̂ the encoders' model image point
-                pb = c[len(c) - n_filter:-2]
-                sq1, cq1 = sincos(qm1)
-                sq12, cq12 = sincos(qm1 + qm2)
-                full = tuple(pb) + model_image(lm1 * cq1 + lm2 * cq12, lm1 * sq1 + lm2 * sq12)
+            if predictive:  # ê⁻ = ê + (f̂_{k−d} − f̂_{k−d−1}) − Δf_ref
                 p1 = p1 + (full[2] - full[0]) - dref[0]
                 p2 = p2 + (full[3] - full[1]) - dref[1]
                 ftail = full[2:]

@@ -892,11 +892,12 @@ def _loop(sc: Scenario, key: jax.Array) -> _Loop:
         e = f_used - f_ref
         e_int = jnp.clip(c.e_int + e * sc.Tv, -sc.e_int_limit, sc.e_int_limit)
         e_hat, p_buf, cal = c.e_hat, c.p_buf, c.cal
-        if calibrating:  # RLS of the camera-vs-encoder residual; the controller sees f̂ − f* (now)
-            a, _ = fx
+        if p_buf is not None:  # the encoders' image points f̂ of steps k−d−1 … k (predictive, calibrating)
             f_enc = _camera.project(cam_m, _robot.forward_kinematics(rob_m, q_m))
             full = jnp.concatenate([p_buf, f_enc[None]], axis=0)
             p_buf = full[1:]
+        if calibrating:  # RLS of the camera-vs-encoder residual; the controller sees f̂ − f* (now)
+            a, _ = fx
             one = jnp.ones((1,), dtype)
             reg = lambda f: jnp.concatenate([(f - f_ref_all[0]) / CAL_REGRESSOR_PX, one])  # noqa: E731
             cal = calibrating_update(c.cal[0], c.cal[1], reg(full[1]), f_used - full[1], a * a)
@@ -905,9 +906,6 @@ def _loop(sc: Scenario, key: jax.Array) -> _Loop:
             a, dref = fx
             pred = None
             if dref is not None:  # predictive: the encoders' motion over the measurement's interval
-                f_enc = _camera.project(cam_m, _robot.forward_kinematics(rob_m, q_m))
-                full = jnp.concatenate([p_buf, f_enc[None]], axis=0)
-                p_buf = full[1:]
                 pred = (full[1] - full[0]) - dref
             e_hat = e_ctl = filtered_error(c.e_hat, e, a, pred)
         else:
