@@ -92,8 +92,7 @@ def main(argv=None) -> int:
     os.makedirs(args.out, exist_ok=True)
     rows = []
 
-    def score(label, sc):
-        m = ij.monte_carlo(sc, n_seeds=args.seeds, seed=EVAL_SEED)
+    def emit(label, sc, m):
         x = np.asarray(m.contour_max, np.float64)
         row = {"config": label, "lap_time_s": float(S.lap_time(sc)), "contour_max_px": float(x.mean()),
                "ci95_px": float(1.96 * x.std(ddof=1) / np.sqrt(x.size)),
@@ -104,6 +103,9 @@ def main(argv=None) -> int:
         print(f"{label:58s} lap {row['lap_time_s']:6.2f} s  max {row['contour_max_px']:.3f} ± {row['ci95_px']:.3f} px  "
               f"RMS {row['contour_rms_px']:.3f}  tracking {row['tracking_rms_px']:.3f}{lim}", flush=True)
         rows.append(row)
+
+    def score(label, sc):
+        emit(label, sc, ij.monte_carlo(sc, n_seeds=args.seeds, seed=EVAL_SEED))
 
     def stage(name, fn, needs=()):
         # A finished stage is read back whatever --only says (later stages start from it); an
@@ -264,15 +266,7 @@ def main(argv=None) -> int:
         from ibvs_jax import batch, sim
         keys, ukeys = batch.seed_keys(EVAL_SEED, args.seeds), batch.seed_keys(EVAL_SEED + 7, args.seeds)
         run = jax.jit(jax.vmap(lambda k, u: batch.rollout_metrics(sim.perturb_scenario(sc, unc, u), k, 10)))
-        m = run(keys, ukeys)
-        x = np.asarray(m.contour_max, np.float64)
-        row = {"config": label + " [random calibration]", "lap_time_s": float(S.lap_time(sc)),
-               "contour_max_px": float(x.mean()), "ci95_px": float(1.96 * x.std(ddof=1) / np.sqrt(x.size)),
-               "contour_rms_px": float(np.mean(m.contour_rms)), "tracking_rms_px": float(np.mean(m.tracking_rms))}
-        print(f"{row['config']:58s} lap {row['lap_time_s']:6.2f} s  max {row['contour_max_px']:.3f} ± "
-              f"{row['ci95_px']:.3f} px  RMS {row['contour_rms_px']:.3f}  tracking {row['tracking_rms_px']:.3f}",
-              flush=True)
-        rows.append(row)
+        emit(label + " [random calibration]", sc, run(keys, ukeys))
 
     for i, x in ((1, with_gains(base, g1)), (9, sc9), (10, sc10), (11, sc11), (12, sc12), (13, sc13), (14, sc14),
                  (15, sc15)):
