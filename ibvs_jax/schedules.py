@@ -78,6 +78,7 @@ __all__ = [
     "limit_ratios",
     "lap_time",
     "horizon_shortfall",
+    "enforce_limits",
     "schedule_names",
     "scheduled_names",
     "with_feature_filter",
@@ -312,3 +313,47 @@ def horizon_shortfall(sc) -> jax.Array:
     if isinstance(prof, WarpedProfile):
         return jax.nn.relu(1.0 - prof.s[-1] / prof.total)
     return jax.nn.relu(1.0 - (sc.n_steps * sc.Tv) / prof.duration)
+
+
+def enforce_limits(sc, tol: float = ACCEL_TOL, *, iters: int = 24):
+    """``sc`` with its feed schedule shrunk onto the S-curve's limits: the feed multipliers raised
+    to the largest power ``λ ∈ [0, 1]`` (the weights ``c_j`` scaled by λ, the shape kept, the lap
+    time kept by the normalisation of ``r``) for which ``max |s̈|/A`` and ``max |s⃛|/J``
+    (:func:`limit_ratios`) are ≤ ``1 + tol``; and ``λ``.
+
+    The tuner's limit penalty is soft (:func:`penalty`), so a trained schedule can end a few
+    per cent over the tolerance, and a schedule moved to a sharper contour (:func:`attach`)
+    further; this is the hard limit a feed planner applies before running. ``λ = 1`` (``sc``
+    unchanged) when the limits already hold, ``λ = 0`` is the constant feed (the S-curve, within
+    its limits by construction). Bisection on λ (``iters`` halvings) of one compiled
+    :func:`limit_ratios`; ``n_steps`` is re-derived (:func:`apply`) when λ < 1.
+
+    Raises:
+      ValueError: ``tol`` not a finite number ≥ 0, ``iters`` not an integer ≥ 1.
+    """
+    tol = float(check_nonnegative("tol", tol))
+    if isinstance(iters, bool) or not isinstance(iters, (int, np.integer)) or iters < 1:
+        raise ValueError(f"iters must be an integer >= 1; got {iters!r}.")
+    sch = getattr(sc, "schedule", None)
+    if sch is None or not sch.on_feed:
+        return sc, 1.0
+    log_feed = jnp.log(sch.feed)
+
+    @jax.jit
+    def worst(lam):
+        ra, rj = limit_ratios(sc.replace(schedule=sch.replace(feed=jnp.exp(lam * log_feed))))
+        return jnp.maximum(jnp.max(ra), jnp.max(rj))
+
+    bound = 1.0 + tol
+    dtype = log_feed.dtype
+    if float(worst(jnp.asarray(1.0, dtype))) <= bound:
+        return sc, 1.0
+    lo, hi = 0.0, 1.0  # worst(lo) <= bound < worst(hi)
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        if float(worst(jnp.asarray(mid, dtype))) <= bound:
+            lo = mid
+        else:
+            hi = mid
+    out = sc.replace(schedule=sch.replace(feed=jnp.exp(lo * log_feed).astype(dtype)))
+    return apply(out, out.schedule, n_steps=None), lo

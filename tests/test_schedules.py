@@ -113,6 +113,33 @@ def test_feed_schedule_keeps_the_lap_time_and_integrates_consistently(sc):
     assert float(S.penalty(s2)) > 0.0
 
 
+def test_enforce_limits_is_the_largest_weight_scale_within_the_tolerance(sc):
+    w = np.array([0.3, 0.1, -0.2, -0.6, -0.9, -1.0])
+    s2 = S.apply(sc, kind="feed", weights={"feed": w})
+    log_feed = jnp.log(s2.schedule.feed)
+    worst = jax.jit(lambda lam: jnp.max(jnp.concatenate(S.limit_ratios(
+        s2.replace(schedule=s2.schedule.replace(feed=jnp.exp(lam * log_feed)))))))
+    bound = 1.0 + S.ACCEL_TOL
+    assert float(worst(1.0)) > bound  # the test needs a schedule over the limits
+    out, lam = S.enforce_limits(s2)
+    assert 0.0 < lam < 1.0
+    ra, rj = S.limit_ratios(out)
+    assert max(float(ra.max()), float(rj.max())) <= bound + 1e-6
+    np.testing.assert_allclose(np.log(np.asarray(out.schedule.feed)), lam * np.asarray(log_feed), rtol=1e-6, atol=1e-9)
+    # brute force over a λ grid: λ lies between the last grid point within the bound and the first beyond it
+    grid = np.linspace(0.0, 1.0, 41)
+    ok = np.array([float(worst(x)) <= bound for x in grid])
+    first_bad = grid[np.argmin(ok)]
+    assert grid[np.argmin(ok) - 1] - 1e-9 <= lam <= first_bad
+    assert abs(float(S.lap_time(out)) - float(S.lap_time(s2))) < 0.3  # the lap time is the normalisation's
+    # within the limits already (a tolerance above the schedule's excess), or no feed schedule: unchanged
+    same, one = S.enforce_limits(s2, tol=float(worst(1.0)))
+    assert one == 1.0 and same is s2
+    assert S.enforce_limits(sc) == (sc, 1.0)
+    with pytest.raises(ValueError, match="tol"):
+        S.enforce_limits(s2, tol=-0.1)
+
+
 @pytest.mark.long  # ~30 s (a float64 closed-loop gradient); CI: the lap-time gradient below and test_sim's closed-loop FD checks; pytest -m long
 def test_gradients_wrt_schedule_weights_match_central_differences(sc):
     """float64, encoder quantisation off, a short run: d(loss)/d(log-multiplier) = d/dw, for the
