@@ -326,7 +326,8 @@ def enforce_limits(sc, tol: float = ACCEL_TOL, *, iters: int = 24):
     further; this is the hard limit a feed planner applies before running. ``λ = 1`` (``sc``
     unchanged) when the limits already hold, ``λ = 0`` is the constant feed (the S-curve, within
     its limits by construction). Bisection on λ (``iters`` halvings) of one compiled
-    :func:`limit_ratios`; ``n_steps`` is re-derived (:func:`apply`) when λ < 1.
+    :func:`limit_ratios`; ``n_steps`` is kept unless the new profile no longer fits it (then
+    re-derived by :func:`apply`). :func:`ibvs_jax.tune` applies it to its result.
 
     Raises:
       ValueError: ``tol`` not a finite number ≥ 0, ``iters`` not an integer ≥ 1.
@@ -356,4 +357,7 @@ def enforce_limits(sc, tol: float = ACCEL_TOL, *, iters: int = 24):
         else:
             hi = mid
     out = sc.replace(schedule=sch.replace(feed=jnp.exp(lo * log_feed).astype(dtype)))
-    return apply(out, out.schedule, n_steps=None), lo
+    try:  # the lap time is kept, so the horizon almost always still fits (same program: same n_steps)
+        return _sim.validate_scenario(out), lo
+    except ValueError:
+        return apply(out, out.schedule), lo

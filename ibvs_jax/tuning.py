@@ -165,7 +165,9 @@ class TuneResult:
       gains_before, gains_after: name → value.
       best_step: step whose gains were returned (0: the starting gains); steps_done;
         stopped_early; wall_s.
-      settings: the tuning options (names, steps, seeds, optimiser, ...), JSON-ready.
+      settings: the tuning options (names, steps, seeds, optimiser, ...), JSON-ready;
+        ``feed_limit_scale``: the λ of :func:`ibvs_jax.schedules.enforce_limits` applied to a
+        tuned feed schedule (1: within the limits as tuned; None: no feed schedule tuned).
       starts: multi-start runs only (``starts > 1``): one dict per start — ``gains_start``,
         ``gains_best`` (its best-by-validation gains), ``best_val``, ``last_val``,
         ``eliminated_at`` (the step successive halving dropped it, None if it survived).
@@ -671,7 +673,8 @@ def tune(
         the bound allows). With a curvature schedule attached
         (:func:`ibvs_jax.schedules.apply`), its weights are tuned by default, and with a feed
         schedule the S-curve limit penalty (:func:`ibvs_jax.schedules.penalty`) is added to
-        every loss. Multi-start draws only the gains; schedule weights and ``feed.v`` start
+        every loss, and the tuned schedule is shrunk onto the limits
+        (:func:`ibvs_jax.schedules.enforce_limits`; λ in ``settings["feed_limit_scale"]``). Multi-start draws only the gains; schedule weights and ``feed.v`` start
         where they are.
     Returns:
       :class:`TuneResult`.
@@ -911,6 +914,12 @@ def _result(sc, names, theta0, best_theta, best_step, history, steps_done, stopp
     test_keys, u_test = test
     # best_step 0: hand back the input gains exactly (not exp(log g), an ulp off).
     tuned = sc if best_step == 0 else with_log_gains(sc, {n: best_theta[n] for n in names})
+    limit_scale = None
+    if "schedule.feed" in names and best_step != 0:
+        # The limit penalty is soft: the result is shrunk onto the S-curve's limits (hard).
+        tuned, limit_scale = _schedules.enforce_limits(tuned)
+        if limit_scale < 1.0:
+            best_theta = dict(best_theta, **{"schedule.feed": jnp.log(tuned.schedule.feed)})
 
     def heldout(theta):
         """Test-seed metrics with exact contour errors: seeds whose windowed
@@ -926,7 +935,8 @@ def _result(sc, names, theta0, best_theta, best_step, history, steps_done, stopp
 
     before, after = heldout(theta0), heldout(best_theta)
     settings = dict(meta, checkpoint_every=checkpoint_every, devices=len(_batch.seed_mesh(devices).devices.flat),
-                    uncertainty=None if uncertainty is None else _io.to_jsonable(dataclasses.asdict(uncertainty)))
+                    uncertainty=None if uncertainty is None else _io.to_jsonable(dataclasses.asdict(uncertainty)),
+                    feed_limit_scale=limit_scale)
     return TuneResult(
         scenario=tuned, history=history, before=before, after=after,
         gains_before=gains_of(sc, names), gains_after=gains_of(tuned, names), best_step=best_step,

@@ -340,10 +340,14 @@ def test_quick_run_writes_report_results_and_figures(quick_run):
     assert doc["studies"]["robustness"]["robust_vs_hand"] == {}
     assert "Which basin each start ended in" in report
     assert doc["meta"]["runtime_s"] > 0 and doc["meta"]["versions"]["jax"]
-    # the schedules study (issue 15) at its quick level: the hand gains and an untrained feed
-    # schedule, on the same held-out seeds; its JSON also in DIR/schedules.json
+    # the schedules study (issue 15) at its quick level: the hand gains, an untrained feed
+    # schedule and the calibrating filter on the hand gains, on the same held-out seeds; its JSON
+    # also in DIR/schedules.json
     sch = doc["studies"]["schedules"]
-    assert [p["variant"] for p in sch["pareto"]] == ["hand", "gain + feed schedule"]
+    assert [p["variant"] for p in sch["pareto"]] == ["hand", "gain + feed schedule", "calibrating filter"]
+    # untrained, the filter already halves the hand gains' lap-2 max error (measured 1.29 -> 0.53 px)
+    pts = {p["variant"]: p for p in sch["pareto"]}
+    assert pts["calibrating filter"]["contour_max_px"] < 0.6 * pts["hand"]["contour_max_px"]
     for p in sch["pareto"]:
         assert p["n_seeds"] == R.LEVELS["quick"].sched_eval and p["n_nonfinite"] == 0
         assert 17.3 < p["lap_time_s"] < 17.7 and p["contour_max_px"] >= p["contour_rms_px"] > 0  # the same lap time

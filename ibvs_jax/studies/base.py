@@ -74,8 +74,9 @@ class Settings:
       tuning steps / seeds per step / learning rate, starts of the constant-gain
       tuning, held-out evaluation seeds, steps of the minimum-lap-time tuning (0:
       skipped) and its learning rate (0.1 made every parameter jump at once and the
-      multiplier run away: docs/schedules.md), transfer check on/off, all four variants (False: hand gains and the
-      gain + feed schedule only).
+      multiplier run away: docs/schedules.md), transfer check on/off, all variants (False: hand gains, untrained, beside an
+      untrained feed schedule and calibrating filter), tuning steps of the calibrating-filter
+      variants 5 and 6 (0: not built; their other settings: ``schedules.FILTER_TUNE``).
     """
 
     level: str
@@ -109,6 +110,7 @@ class Settings:
     sched_min_time_lr: float = 0.02
     sched_transfer: bool = False
     sched_full: bool = False
+    sched_filter_steps: int = 0
 
 
 LEVELS = {
@@ -123,6 +125,7 @@ LEVELS = {
         tune_robust=("smc_tanh", "pi"),
         sched_feeds=(60.0, 90.0, 120.0), sched_steps=120, sched_seeds=8, sched_lr=0.1, sched_starts=4,
         sched_eval=128, sched_min_time_steps=60, sched_transfer=True, sched_full=True,
+        sched_filter_steps=150,
     ),
     "quick": Settings(
         level="quick", chunk=32, n_main=64, n_sweep=32,

@@ -10,9 +10,21 @@ same held-out seeds:
    RMS contour error);
 3. a tuned gain schedule (k, K_s, K_b as functions of the curvature; starts from 2);
 4. a tuned gain + feed schedule (the feed rate as a function of the curvature at the same
-   mean speed, i.e. the same lap time; starts from 3).
+   mean speed, i.e. the same lap time; starts from 3);
+5. the calibrating feature filter (:func:`ibvs_jax.sim.calibrating_update`: the encoders'
+   image position through the model, corrected by an online estimate of the camera-vs-encoder
+   calibration residual) on the constant gains of 2, tuned with its bandwidth under a per-seed
+   calibration uncertainty (:data:`CALIB_UNCERTAINTY`; it can lean on the encoders only as far
+   as it learns the calibration);
+6. from 5, the gain + feed + filter-bandwidth schedules, under the same uncertainty.
 
-Then objective (b): from 4 at 60 px/s, the minimum lap time subject to the lap-2 max
+Every tuned feed schedule runs within the S-curve's limits (the tuner's result is shrunk onto
+them, :func:`ibvs_jax.schedules.enforce_limits`; so is a schedule moved to another feed rate or
+contour). 5 and 6 are tuned at the paper's 60 px/s only; at the other lap times they run with
+those gains and weights, not retuned (a lower bound on what retuning would give). Variants 2, 5
+and 6 are also scored with a random calibration error per held-out seed.
+
+Then objective (b): from 6 at 60 px/s (4 without the filter stage), the minimum lap time subject to the lap-2 max
 contour error of 2 at 60 px/s (``tune(max_contour_error=...)``); and the transfer check:
 the schedules learned at 60 px/s on the built-in object, run without retuning on two
 generated contours with sharper and rounder corners.
@@ -21,15 +33,17 @@ generated contours with sharper and rounder corners.
 from __future__ import annotations
 
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .. import _io
+from .. import batch as _batch
 from .. import contour as _contour
 from .. import schedules as _sch
 from .. import sim as _sim
 from .. import tuning as _tune
-from .base import EVAL_SEED, TUNE_SEED, Context, StudyResult, gains_jsonable
+from .base import EVAL_SEED, TUNE_SEED, Context, StudyResult, gains_jsonable, with_gains
 from .corners import path_info
 from .figures import colors, pyplot, save, style
 from .stats import ci95, paired
@@ -45,7 +59,16 @@ BEHIND_PX = 60.0
 #: The quick level's untrained feed-schedule weights (local curvature, lowest κ first).
 QUICK_FEED_WEIGHTS = [0.3, 0.2, 0.0, -0.3, -0.6, -0.9]
 
-VARIANTS = ("hand", "tuned constant", "gain schedule", "gain + feed schedule")
+VARIANTS = ("hand", "tuned constant", "gain schedule", "gain + feed schedule", "calibrating filter",
+            "calibrating filter + schedules")
+#: Per-seed calibration randomisation variants 5 and 6 are tuned under, and 2, 5, 6 also scored
+#: with (std: focal length 2 %, camera rotation 0.01 rad per axis, link lengths 1 %).
+CALIB_UNCERTAINTY = dict(mu_scale=0.02, cam_rot=0.01, l_scale=0.01)
+#: The calibrating filter's starting bandwidth ω_f, 1/s (tuned with the gains).
+FILTER_BW = 1.0
+#: Tuning of variants 5 and 6 (steps, seeds per step, lr, validation seeds, validation every):
+#: more seeds and a smaller step than 2–4, since every seed also draws a calibration.
+FILTER_TUNE = dict(steps=150, n_seeds=16, lr=0.05, val_seeds=32, val_every=10)
 #: Generated contours of the transfer check: rounded plates ("belt around pulleys", m,
 #: relative to the built-in object's centre) with sharper and rounder corners than the built-in one.
 TRANSFER_SHAPES = {
@@ -69,6 +92,34 @@ def _fit(ctx: Context, sc, *, starts: int = 1, steps: int | None = None, **kw):
                       progress=False, **kw)
 
 
+def _fit_uncertain(ctx: Context, sc, steps: int):
+    kw = dict(FILTER_TUNE, steps=steps)
+    return _tune.tune(sc, loss="max+rms", test_seeds=kw["val_seeds"], seed=TUNE_SEED, progress=False,
+                      uncertainty=_sim.make_uncertainty(**CALIB_UNCERTAINTY), **kw)
+
+
+def evaluate_uncertain(sc, n: int, seed: int = EVAL_SEED) -> dict:
+    """Lap-2 metrics (name → (n,) numpy) of ``n`` held-out noise seeds, each with its own random
+    calibration error (:data:`CALIB_UNCERTAINTY`, drawn as the tuner draws it:
+    :func:`ibvs_jax.sim.perturb_scenario`; draw keys from ``seed + 7``)."""
+    unc = _sim.make_uncertainty(**CALIB_UNCERTAINTY)
+    keys, ukeys = _batch.seed_keys(seed, n), _batch.seed_keys(seed + 7, n)
+    run = jax.jit(jax.vmap(lambda k, u: _batch.rollout_metrics(_sim.perturb_scenario(sc, unc, u), k, 10)))
+    return {k: np.asarray(v) for k, v in run(keys, ukeys)._asdict().items()}
+
+
+def _moved(src, dst):
+    """``dst`` (another feed rate or contour) with the gains, filter and schedule of ``src``; a
+    feed schedule shrunk onto the limits there (:func:`ibvs_jax.schedules.enforce_limits`)."""
+    names = [n for n in _tune.default_gains(src) if not n.startswith("schedule.")]
+    if src.feature_filter_bw is not None:
+        dst = _sch.with_feature_filter(dst, float(src.feature_filter_bw), src.feature_filter)
+    out = with_gains(dst, _tune.gains_of(src, names))
+    if src.schedule is not None:
+        out = _sch.apply(out, src.schedule)
+    return _sch.enforce_limits(out)[0]
+
+
 def _carry_gain_schedule(src, dst):
     """``dst`` (a schedule of another kind) with the gain weights of ``src``."""
     return dst.replace(**{g: getattr(src, g) for g in ("k", "Ks", "Kb", "Kp", "Ki")})
@@ -88,6 +139,14 @@ def _limits(sc) -> dict:
         return {}
     ra, rj = (float(x.max()) for x in _sch.limit_ratios(sc))
     return {"max_accel_ratio": ra, "max_jerk_ratio": rj, "penalty": float(_sch.penalty(sc)), "tolerance": _sch.ACCEL_TOL}
+
+
+def _uncertain_point(variant: str, sc, n: int) -> dict:
+    m = evaluate_uncertain(sc, n)
+    st_max, st_rms = ci95(m["contour_max"]), ci95(m["contour_rms"])
+    return {"variant": variant, "contour_max_px": st_max["mean"], "contour_rms_px": st_rms["mean"],
+            "ci95": {"contour_max_px": st_max["ci95"], "contour_rms_px": st_rms["ci95"]}, "n_seeds": n,
+            "n_nonfinite": st_max["n_nonfinite"]}
 
 
 def _schedule_json(sc) -> dict:
@@ -118,11 +177,14 @@ def run(ctx: Context) -> StudyResult:
         f"(exponential window of {BEHIND_PX:g} px). Scores: mean over {n_eval} held-out seeds (95 % CI)."),
         "pareto": []}
     runs: dict = {}
-    for V in s.sched_feeds:
+    V0 = _sim.DEFAULTS["feed_rate"] if _sim.DEFAULTS["feed_rate"] in s.sched_feeds else s.sched_feeds[0]
+    filt: dict = {}  # variants 5, 6 as tuned at V0
+    for V in [V0] + [v for v in s.sched_feeds if v != V0]:
         ctx.status(f"schedules: {V:g} px/s")
         sc1 = base if V == _sim.DEFAULTS["feed_rate"] else _sim.default_scenario(feed_rate=V)
         variants = {VARIANTS[0]: sc1}
         wall = {}
+        info: dict = {}
         if s.sched_full:
             r2 = _fit(ctx, sc1, starts=s.sched_starts)
             r3 = _fit(ctx, _sch.apply(r2.scenario, kind="gains", behind_px=BEHIND_PX))
@@ -136,12 +198,31 @@ def run(ctx: Context) -> StudyResult:
             r4 = _fit(ctx, both0)
             variants[VARIANTS[3]] = r4.scenario
             wall["gain_feed_schedule"] = r4.wall_s
+            info["gain_feed_schedule_limit_scale"] = r4.settings.get("feed_limit_scale")
+            if s.sched_filter_steps and not filt:
+                ctx.status(f"schedules: {V:g} px/s, calibrating filter")
+                r5 = _fit_uncertain(ctx, _sch.with_feature_filter(r2b.scenario, FILTER_BW, "calibrating"),
+                                    s.sched_filter_steps)
+                r6 = _fit_uncertain(ctx, _sch.apply(r5.scenario, kind="both", behind_px=BEHIND_PX),
+                                    s.sched_filter_steps)
+                filt = {VARIANTS[4]: r5.scenario, VARIANTS[5]: r6.scenario}
+                wall.update(calibrating_filter=r5.wall_s, calibrating_filter_schedules=r6.wall_s)
+                info.update(calibrating_filter_best_step=r5.best_step, calibrating_filter_schedules_best_step=r6.best_step,
+                            calibrating_filter_schedules_limit_scale=r6.settings.get("feed_limit_scale"),
+                            calibrating_filter_gains=gains_jsonable({k: v for k, v in r6.gains_after.items()
+                                                                     if not k.startswith("schedule.")}))
+                variants.update(filt)
+            elif filt:  # not retuned at this lap time
+                variants.update({k: _moved(v, sc1) for k, v in filt.items()})
+                info["calibrating_filter_retuned"] = False
         else:
             # Quick (CI's budget): not trained — the CNC heuristic (feed slower where the curvature is
-            # larger, at the same lap time) on the hand gains, through the same study code.
+            # larger, at the same lap time) on the hand gains, and the calibrating filter on the hand
+            # gains, through the same study code.
             r4 = None
             variants[VARIANTS[3]] = _sch.apply(sc1, kind="both", behind_px=BEHIND_PX,
                                                weights={"feed": QUICK_FEED_WEIGHTS + [0.0] * 6})
+            variants[VARIANTS[4]] = _sch.with_feature_filter(sc1, FILTER_BW, "calibrating")
         row = {}
         for name, sc in variants.items():
             b = ctx.evaluate(sc, f"{name} {V:g} px/s", n=n_eval, seed=EVAL_SEED)
@@ -156,60 +237,88 @@ def run(ctx: Context) -> StudyResult:
             "gain_feed_schedule": _schedule_json(variants[VARIANTS[3]]),
             **({"gain_feed_schedule_constant_part": gains_jsonable({k: v for k, v in r4.gains_after.items()
                                                                    if not k.startswith("schedule.")})} if r4 else {}),
-            "wall_s": wall}
-    V0 = _sim.DEFAULTS["feed_rate"] if _sim.DEFAULTS["feed_rate"] in runs else s.sched_feeds[0]
+            **({"calibrating_filter_schedules": _schedule_json(variants[VARIANTS[5]])} if VARIANTS[5] in variants
+               else {}),
+            **info, "wall_s": wall}
+    res["pareto"].sort(key=lambda p: (p["feed_rate"], VARIANTS.index(p["variant"])))
     if not s.sched_full:
         res["note"] = (f"level {s.level!r}: the hand gains and, untrained, a feed schedule slower where the curvature "
-                       f"is larger (weights {QUICK_FEED_WEIGHTS}) — training, the comparison with tuned constant gains, "
-                       f"the minimum lap time and the transfer check run at the full level")
+                       f"is larger (weights {QUICK_FEED_WEIGHTS}) and the calibrating filter (ω_f = {FILTER_BW:g}/s) — "
+                       f"training, the comparison with tuned constant gains, the minimum lap time and the transfer "
+                       f"check run at the full level")
         ctx.status("schedules: figures")
         figs.update(_figures(ctx, res, runs, V0))
         ctx.out.mkdir(parents=True, exist_ok=True)
         _io.write_json(str(ctx.out / "schedules.json"), {**res, "figures": figs})
         return StudyResult(res, figs)
     row0 = runs[V0]
-    (sc2_0, b2_0), (sc4_0, b4_0) = row0["tuned constant"], row0["gain + feed schedule"]
+    (sc2_0, b2_0), b4_0 = row0["tuned constant"], row0["gain + feed schedule"][1]
+    best = VARIANTS[5] if VARIANTS[5] in row0 else VARIANTS[3]  # the issue's schedule: the best one built
+    sc_best, b_best = row0[best]
     eps = float(np.mean(b2_0.m["contour_max"]))
+    keys = ("contour_max", "contour_rms", "tracking_rms")
     res["at_paper_feed"] = {
-        "feed_rate": V0,
-        "schedule_minus_constant": {k: paired(b4_0.m[k], b2_0.m[k]) for k in ("contour_max", "contour_rms",
-                                                                                "tracking_rms")},
+        "feed_rate": V0, "schedule_variant": best,
+        "schedule_minus_constant": {k: paired(b_best.m[k], b2_0.m[k]) for k in keys},
+        "gain_feed_schedule_minus_constant": {k: paired(b4_0.m[k], b2_0.m[k]) for k in keys},
         "gain_schedule_minus_constant": {k: paired(row0["gain schedule"][1].m[k], b2_0.m[k])
                                          for k in ("contour_max", "contour_rms")},
     }
+    if VARIANTS[5] in row0:
+        b5 = row0[VARIANTS[4]][1]
+        res["at_paper_feed"]["filter_minus_constant"] = {k: paired(b5.m[k], b2_0.m[k]) for k in keys}
+        res["at_paper_feed"]["filter_schedules_minus_filter"] = {k: paired(b_best.m[k], b5.m[k]) for k in keys}
+        # The filter leans on the encoders through a camera model: score it with that model wrong.
+        ctx.status("schedules: random calibration error")
+        ms = {v: evaluate_uncertain(row0[v][0], n_eval) for v in (VARIANTS[1], VARIANTS[4], VARIANTS[5])}
+        res["random_calibration"] = {
+            "uncertainty": CALIB_UNCERTAINTY,
+            "points": [{"variant": v, **{f"{k}_px": ci95(m[k]) for k in ("contour_max", "contour_rms")}}
+                       for v, m in ms.items()],
+            "schedule_minus_constant": {k: paired(ms[VARIANTS[5]][k], ms[VARIANTS[1]][k])
+                                        for k in ("contour_max", "contour_rms")},
+            "filter_minus_constant": {k: paired(ms[VARIANTS[4]][k], ms[VARIANTS[1]][k])
+                                      for k in ("contour_max", "contour_rms")}}
     # Objective (b): minimum lap time with the lap-2 max contour error <= that of tuned constant gains at V0.
     if s.sched_min_time_steps:
         ctx.status("schedules: minimum lap time")
-        sc_b0 = _sch.apply(sc4_0, sc4_0.schedule, kind="both")
+        sc_b0 = _sch.apply(sc_best, sc_best.schedule, kind="both")
+        unc = {"uncertainty": _sim.make_uncertainty(**CALIB_UNCERTAINTY)} if best == VARIANTS[5] else {}
         rb = _tune.tune(sc_b0, steps=s.sched_min_time_steps, n_seeds=s.sched_seeds, max_contour_error=eps,
                         lr=s.sched_min_time_lr, val_seeds=s.tune_val, test_seeds=s.tune_val, val_every=5, seed=TUNE_SEED,
-                        progress=False)
+                        progress=False, **unc)
         bb = ctx.evaluate(rb.scenario, "minimum lap time", n=n_eval, seed=EVAL_SEED)
         pt = _point("min lap time @ ε", float(rb.scenario.feed.v), rb.scenario, bb)
         pt.update(_limits(rb.scenario))
-        res["min_lap_time"] = {**pt, "epsilon_px": eps, "speedup_vs_constant": float(_sch.lap_time(sc2_0)) /
-                               pt["lap_time_s"], "feed_rate_px_s": float(rb.scenario.feed.v),
-                               "schedule": _schedule_json(rb.scenario), "wall_s": rb.wall_s}
-    res["equal_error_speedup"] = _equal_error(res["pareto"], eps, float(_sch.lap_time(sc2_0)))
-    # Transfer: the schedules of V0 on other contours, not retuned.
+        res["min_lap_time"] = {**pt, "from_variant": best, "epsilon_px": eps,
+                               "speedup_vs_constant": float(_sch.lap_time(sc2_0)) / pt["lap_time_s"],
+                               "feed_rate_px_s": float(rb.scenario.feed.v), "schedule": _schedule_json(rb.scenario),
+                               "feed_limit_scale": rb.settings.get("feed_limit_scale"), "wall_s": rb.wall_s}
+    t_const = float(_sch.lap_time(sc2_0))
+    res["equal_error_speedup"] = {**_equal_error(res["pareto"], eps, t_const, best), "variant": best}
+    res["equal_error_speedup_by_variant"] = {v: _equal_error(res["pareto"], eps, t_const, v)
+                                             for v in VARIANTS[2:] if v in row0}
+    # Transfer: the schedules of V0 on other contours, not retuned (a feed schedule is shrunk onto
+    # the limits there, as a planner would: enforce_limits).
     if s.sched_transfer:
         tr = []
+        shown = [v for v in (VARIANTS[0], VARIANTS[1], VARIANTS[3], VARIANTS[4], VARIANTS[5]) if v in row0]
         for shape in TRANSFER_SHAPES:
             ctx.status(f"schedules: transfer, {shape}")
-            img_ = transfer_image(shape, base.camera)
-            hand = _sim.make_scenario(image=img_)
-            path = hand.path
-            const = hand.replace(smc=sc2_0.smc, observer=sc2_0.observer)
-            sched = _sch.apply(hand.replace(smc=sc4_0.smc, observer=sc4_0.observer), sc4_0.schedule)
-            entry = {"shape": shape, "lap_length_px": float(path.length),
-                     "max_curvature_per_px": float(np.max(path_info(path).kappa))}
+            hand = _sim.make_scenario(image=transfer_image(shape, base.camera))
+            entry = {"shape": shape, "lap_length_px": float(hand.path.length),
+                     "max_curvature_per_px": float(np.max(path_info(hand.path).kappa))}
             bs = {}
-            for name, sc in (("hand", hand), ("tuned constant", const), ("gain + feed schedule", sched)):
+            for name in shown:
+                sc = hand if name == VARIANTS[0] else _moved(row0[name][0], hand)
                 b = ctx.evaluate(sc, f"transfer {shape} {name}", n=n_eval, seed=EVAL_SEED, series=False)
                 bs[name] = b
                 entry[name] = {**_point(name, V0, sc, b), **_limits(sc)}
-            entry["schedule_minus_constant"] = {k: paired(bs["gain + feed schedule"].m[k], bs["tuned constant"].m[k])
+            entry["schedule_variant"] = best
+            entry["schedule_minus_constant"] = {k: paired(bs[best].m[k], bs[VARIANTS[1]].m[k])
                                                 for k in ("contour_max", "contour_rms")}
+            entry["gain_feed_schedule_minus_constant"] = {k: paired(bs[VARIANTS[3]].m[k], bs[VARIANTS[1]].m[k])
+                                                          for k in ("contour_max", "contour_rms")}
             tr.append(entry)
         res["transfer"] = tr
     ctx.status("schedules: figures")
@@ -219,10 +328,10 @@ def run(ctx: Context) -> StudyResult:
     return StudyResult(res, figs)
 
 
-def _equal_error(pareto: list, eps: float, t_const: float) -> dict:
-    """Lap time of the gain + feed schedule at the error ``eps`` (linear interpolation along its
-    front, lap time against max error), and the speed-up over ``t_const``."""
-    pts = sorted((p["lap_time_s"], p["contour_max_px"]) for p in pareto if p["variant"] == VARIANTS[3]
+def _equal_error(pareto: list, eps: float, t_const: float, variant: str = VARIANTS[3]) -> dict:
+    """Lap time of ``variant`` at the error ``eps`` (linear interpolation along its front, lap
+    time against max error), and the speed-up over ``t_const``."""
+    pts = sorted((p["lap_time_s"], p["contour_max_px"]) for p in pareto if p["variant"] == variant
                  and p["contour_max_px"] is not None)
     out = {"epsilon_px": eps, "constant_lap_time_s": t_const}
     if len(pts) < 2:
@@ -245,7 +354,8 @@ def _equal_error(pareto: list, eps: float, t_const: float) -> dict:
 
 def variant_colors() -> dict:
     C = colors()
-    return {VARIANTS[0]: C.get("pi", "#d95f02"), VARIANTS[1]: "#7570b3", VARIANTS[2]: "#1b9e77", VARIANTS[3]: "#e7298a"}
+    return {VARIANTS[0]: C.get("pi", "#d95f02"), VARIANTS[1]: "#7570b3", VARIANTS[2]: "#1b9e77", VARIANTS[3]: "#e7298a",
+            VARIANTS[4]: "#66a61e", VARIANTS[5]: "#a6761d"}
 
 
 def pareto_figure(res: dict, path: str, cols: dict | None = None) -> str:
@@ -291,7 +401,10 @@ def _figures(ctx: Context, res: dict, runs: dict, V0: float) -> dict:
     sc4, b4 = runs[V0][VARIANTS[3]]
     sch = sc4.schedule
     learned = [(lab, runs[V0][v][0].schedule, cols[v]) for v, lab in ((VARIANTS[2], "gain schedule"),
-                                                                       (VARIANTS[3], "gain + feed")) if v in runs[V0]]
+                                                                       (VARIANTS[3], "gain + feed"),
+                                                                       (VARIANTS[5], "with the filter"))
+               if v in runs[V0]]
+    feeds = [(v, runs[V0][v][0]) for v in (VARIANTS[3], VARIANTS[5]) if v in runs[V0]]
     with style():
         fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.6))
         k = np.geomspace(1e-4, 0.2, 300)
@@ -305,12 +418,13 @@ def _figures(ctx: Context, res: dict, runs: dict, V0: float) -> dict:
         ax1.set_ylabel("gain / tuned constant gain")
         ax1.set_title(f"{what} gain schedules g(κ)/g₀")
         ax1.legend(ncol=2, fontsize=7)
-        r, _ = _sch.feed_shape(sc4)
         L = float(sc4.path.length)
         sg = np.arange(sch.kappa.shape[0]) * (L / sch.kappa.shape[0])
-        rv = np.asarray(r(jnp.asarray(sg, sch.kappa.dtype)), np.float64)
         kap = np.asarray(sch.kappa, np.float64)
-        ax2.plot(sg, float(sc4.feed.v) * rv, color=cols[VARIANTS[3]], lw=1.3, label=f"{what.lower()} feed rate V(s)")
+        for v, sc_ in feeds:
+            r, _ = _sch.feed_shape(sc_)
+            rv = np.asarray(r(jnp.asarray(sg, sch.kappa.dtype)), np.float64)
+            ax2.plot(sg, float(sc_.feed.v) * rv, color=cols[v], lw=1.3, label=f"V(s): {v}")
         ax2.axhline(float(sc4.feed.v), color=cols[VARIANTS[1]], lw=1.0, ls="--", label="constant feed (same lap time)")
         ax2.set_xlabel("arc length along the contour (px)")
         ax2.set_ylabel("feed rate (px/s)")
@@ -350,14 +464,16 @@ def _figures(ctx: Context, res: dict, runs: dict, V0: float) -> dict:
     if res.get("transfer"):
         with style():
             tr = res["transfer"]
-            fig, ax = plt.subplots(figsize=(7.2, 3.6))
+            fig, ax = plt.subplots(figsize=(8.4, 3.8))
             names = ["built-in object"] + [t["shape"] for t in tr]
-            groups = [VARIANTS[0], VARIANTS[1], VARIANTS[3]]
+            groups = [v for v in (VARIANTS[0], VARIANTS[1], VARIANTS[3], VARIANTS[4], VARIANTS[5]) if v in tr[0]]
             base_pts = {p["variant"]: p for p in res["pareto"] if p["feed_rate"] == V0}
+            w = 0.8 / len(groups)
             for j, v in enumerate(groups):
                 ys = [base_pts[v]["contour_max_px"]] + [t[v]["contour_max_px"] for t in tr]
                 es = [base_pts[v]["ci95"]["contour_max_px"]] + [t[v]["ci95"]["contour_max_px"] for t in tr]
-                ax.bar(np.arange(len(names)) + (j - 1) * 0.27, ys, 0.27, yerr=es, color=cols[v], capsize=2, label=v)
+                ax.bar(np.arange(len(names)) + (j - (len(groups) - 1) / 2) * w, ys, w, yerr=es, color=cols[v],
+                       capsize=2, label=v)
             ax.set_xticks(range(len(names)), names)
             ax.set_ylabel("lap-2 max contour error (px)")
             ax.set_title(f"Transfer: schedules learned on the built-in object, not retuned ({V0:g} px/s)")
@@ -379,9 +495,10 @@ def claims(r: dict) -> list:
     at = r.get("at_paper_feed", {}).get("schedule_minus_constant", {}).get("contour_max", {})
     V0 = r.get("at_paper_feed", {}).get("feed_rate")
     if at.get("rel_pct") is not None:
+        var = r["at_paper_feed"].get("schedule_variant", VARIANTS[3])
         rows.append({"id": "schedule_precision", "claim": "a gain + feed schedule trained through the loop has ≥ 30 % "
                      "lower lap-2 max contour error than tuned constant gains at the same lap time",
-                     "condition": f"{V0:g} px/s lap time, held-out seeds", "numbers": {},
+                     "condition": f"{V0:g} px/s lap time, held-out seeds; variant {var!r}", "numbers": {},
                      "verdict": "holds" if at["rel_pct"] <= -30.0 else "does not hold",
                      "detail": f"schedule − constant: {at['rel_pct']:+.1f} % ± {at['rel_ci95_pct']:.1f} %"})
     mt, eq = r.get("min_lap_time"), r.get("equal_error_speedup", {})
@@ -400,7 +517,8 @@ def claims(r: dict) -> list:
             rows.append({"id": "schedule_transfer", "claim": f"the schedule transfers to {t['shape']} without "
                          "retuning: no worse than tuned constant gains", "condition": "lap-2 max contour error",
                          "numbers": {}, "verdict": "holds" if d["diff"] - d["ci95"] <= 0.0 else "does not hold",
-                         "detail": f"schedule − constant: {d['rel_pct']:+.1f} % ± {d['rel_ci95_pct']:.1f} %"})
+                         "detail": f"{t.get('schedule_variant', VARIANTS[3])} − constant: {d['rel_pct']:+.1f} % "
+                                   f"± {d['rel_ci95_pct']:.1f} %"})
     return rows
 
 
@@ -424,17 +542,31 @@ def section(r: dict, figs: dict) -> list:
                  f"{r['at_paper_feed']['feed_rate']:g} px/s): {mt['lap_time_s']:.2f} s (feed {mt['feed_rate_px_s']:.1f} "
                  f"px/s), {mt['speedup_vs_constant']:.2f}× faster, max contour error "
                  f"{fmt({'mean': mt['contour_max_px'], 'ci95': mt['ci95']['contour_max_px']})} px.\n")
-    eq = r.get("equal_error_speedup", {})
-    if eq.get("speedup") is not None:
-        L.append(f"Along the front: the gain + feed schedule reaches ε at a {eq['lap_time_s']:.2f} s lap, "
-                 f"{eq['speedup']:.2f}× faster ({eq['note']}).\n")
+    for v, eq in r.get("equal_error_speedup_by_variant", {"gain + feed schedule": r.get("equal_error_speedup", {})}).items():
+        if eq.get("speedup") is not None:
+            L.append(f"Along the front: {v} reaches ε at a {eq['lap_time_s']:.2f} s lap, "
+                     f"{eq['speedup']:.2f}× faster ({eq['note']}).\n")
+    at = r.get("at_paper_feed", {})
+    for key, what in (("filter_minus_constant", "calibrating filter − tuned constant"),
+                      ("filter_schedules_minus_filter", "its schedules − the filter alone"),
+                      ("gain_feed_schedule_minus_constant", "gain + feed schedule (no filter) − tuned constant")):
+        d = at.get(key, {}).get("contour_max", {})
+        if d.get("rel_pct") is not None:
+            L.append(f"- {what}: {d['rel_pct']:+.1f} % ± {d['rel_ci95_pct']:.1f} % lap-2 max contour error.\n")
+    rc = r.get("random_calibration")
+    if rc:
+        u = rc["uncertainty"]
+        L.append(f"\nWith a random calibration error per held-out seed (std: focal length {100 * u['mu_scale']:g} %, "
+                 f"camera rotation {u['cam_rot']:g} rad, links {100 * u['l_scale']:g} %), not retuned:\n")
+        L.append(table([[p["variant"], fmt(p["contour_max_px"]), fmt(p["contour_rms_px"])] for p in rc["points"]],
+                       ["variant", "contour max (px)", "contour RMS (px)"]))
     if r.get("transfer"):
         L.append(img(figs, "transfer") + "\n")
+        shown = [v for v in VARIANTS if v in r["transfer"][0]]
         rows = [[t["shape"], f"{t['max_curvature_per_px']:.3f}"] + [fmt({"mean": t[v]["contour_max_px"],
                                                                          "ci95": t[v]["ci95"]["contour_max_px"]})
-                                                                    for v in ("hand", "tuned constant",
-                                                                              "gain + feed schedule")]
+                                                                    for v in shown]
                 for t in r["transfer"]]
-        L.append(table(rows, ["contour", "max |κ| (1/px)", "hand", "tuned constant", "gain + feed schedule"]))
+        L.append(table(rows, ["contour", "max |κ| (1/px)", *shown]))
     L.append("\n")
     return L
