@@ -55,7 +55,8 @@ CNC_WEIGHTS = (0.3, 0.2, 0.0, -0.3, -0.6, -0.9)  # = studies.schedules.QUICK_FEE
 #: camera rotated by ~0.8°, links ±1 %): what its encoder prediction gets wrong.
 CALIB = dict(mu_scale=1.02, cam_rot=(0.01, -0.01, 0.005), l_scale=(1.01, 0.99))
 #: Per-seed calibration randomisation of stages 11–15 (std: focal length 2 %, camera rotation
-#: 0.01 rad per axis, link lengths 1 %): ``CALIB`` is about one standard deviation of it.
+#: 0.01 rad per axis, link lengths 1 %; the schedules study's ``CALIB_UNCERTAINTY``): ``CALIB``
+#: is about one standard deviation of it.
 UNCERTAINTY = dict(mu_scale=0.02, cam_rot=0.01, l_scale=0.01)
 
 
@@ -261,12 +262,11 @@ def main(argv=None) -> int:
         score(f"15 calibrating filter + schedules, under the uncertainty (best step {d15['best_step']})", sc15)
     def score_uncertain(label, sc):
         # Held-out noise seeds, each with its own calibration draw of UNCERTAINTY (as the tuner
-        # draws them, sim.perturb_scenario): the mean over calibrations, not one error.
-        import jax
-        from ibvs_jax import batch, sim
-        keys, ukeys = batch.seed_keys(EVAL_SEED, args.seeds), batch.seed_keys(EVAL_SEED + 7, args.seeds)
-        run = jax.jit(jax.vmap(lambda k, u: batch.rollout_metrics(sim.perturb_scenario(sc, unc, u), k, 10)))
-        emit(label + " [random calibration]", sc, run(keys, ukeys))
+        # draws them): the mean over calibrations, not one error.
+        from types import SimpleNamespace
+        from ibvs_jax.studies.schedules import CALIB_UNCERTAINTY, evaluate_uncertain
+        assert CALIB_UNCERTAINTY == UNCERTAINTY
+        emit(label + " [random calibration]", sc, SimpleNamespace(**evaluate_uncertain(sc, args.seeds, EVAL_SEED)))
 
     for i, x in ((1, with_gains(base, g1)), (9, sc9), (10, sc10), (11, sc11), (12, sc12), (13, sc13), (14, sc14),
                  (15, sc15)):
