@@ -209,8 +209,9 @@ def run(ctx: Context) -> StudyResult:
                 wall.update(calibrating_filter=r5.wall_s, calibrating_filter_schedules=r6.wall_s)
                 info.update(calibrating_filter_best_step=r5.best_step, calibrating_filter_schedules_best_step=r6.best_step,
                             calibrating_filter_schedules_limit_scale=r6.settings.get("feed_limit_scale"),
-                            calibrating_filter_gains=gains_jsonable({k: v for k, v in r6.gains_after.items()
-                                                                     if not k.startswith("schedule.")}))
+                            calibrating_filter_gains=gains_jsonable(r5.gains_after),
+                            calibrating_filter_schedules_constant_part=gains_jsonable(
+                                {k: v for k, v in r6.gains_after.items() if not k.startswith("schedule.")}))
                 variants.update(filt)
             elif filt:  # not retuned at this lap time
                 variants.update({k: _moved(v, sc1) for k, v in filt.items()})
