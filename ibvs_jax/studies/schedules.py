@@ -154,8 +154,9 @@ def _schedule_json(sc) -> dict:
     if s is None:
         return {}
     out = {"n_basis": s.n_basis, "kappa_range_per_px": [float(np.exp(s.u_lo) - s.eps), float(np.exp(s.u_hi) - s.eps)],
-           "eps_per_px": float(s.eps), "smooth_px": s.smooth_px}
-    names = _sch.GAIN_NAMES[sc.controller] if s.on_gains else ()
+           "eps_per_px": float(s.eps), "smooth_px": s.smooth_px, "behind_px": s.behind_px,
+           "kind": "both" if s.on_gains and s.on_feed else ("gains" if s.on_gains else "feed")}
+    names = _sch.scheduled_names(sc) if s.on_gains else ()
     out["weights"] = {g: np.log(np.asarray(getattr(s, g), np.float64)).round(4).tolist() for g in names}
     if s.on_feed:
         out["weights"]["feed"] = np.log(np.asarray(s.feed, np.float64)).round(4).tolist()
