@@ -98,11 +98,12 @@ def _fit_uncertain(ctx: Context, sc, steps: int):
                       uncertainty=_sim.make_uncertainty(**CALIB_UNCERTAINTY), **kw)
 
 
-def evaluate_uncertain(sc, n: int, seed: int = EVAL_SEED) -> dict:
+def evaluate_uncertain(sc, n: int, seed: int = EVAL_SEED, uncertainty: dict | None = None) -> dict:
     """Lap-2 metrics (name → (n,) numpy) of ``n`` held-out noise seeds, each with its own random
-    calibration error (:data:`CALIB_UNCERTAINTY`, drawn as the tuner draws it:
-    :func:`ibvs_jax.sim.perturb_scenario`; draw keys from ``seed + 7``)."""
-    unc = _sim.make_uncertainty(**CALIB_UNCERTAINTY)
+    calibration error (``uncertainty``: keyword arguments of :func:`ibvs_jax.sim.make_uncertainty`,
+    default :data:`CALIB_UNCERTAINTY`; drawn as the tuner draws it,
+    :func:`ibvs_jax.sim.perturb_scenario`, draw keys from ``seed + 7``)."""
+    unc = _sim.make_uncertainty(**(CALIB_UNCERTAINTY if uncertainty is None else uncertainty))
     keys, ukeys = _batch.seed_keys(seed, n), _batch.seed_keys(seed + 7, n)
     run = jax.jit(jax.vmap(lambda k, u: _batch.rollout_metrics(_sim.perturb_scenario(sc, unc, u), k, 10)))
     return {k: np.asarray(v) for k, v in run(keys, ukeys)._asdict().items()}
