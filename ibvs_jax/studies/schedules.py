@@ -142,14 +142,6 @@ def _limits(sc) -> dict:
     return {"max_accel_ratio": ra, "max_jerk_ratio": rj, "penalty": float(_sch.penalty(sc)), "tolerance": _sch.ACCEL_TOL}
 
 
-def _uncertain_point(variant: str, sc, n: int) -> dict:
-    m = evaluate_uncertain(sc, n)
-    st_max, st_rms = ci95(m["contour_max"]), ci95(m["contour_rms"])
-    return {"variant": variant, "contour_max_px": st_max["mean"], "contour_rms_px": st_rms["mean"],
-            "ci95": {"contour_max_px": st_max["ci95"], "contour_rms_px": st_rms["ci95"]}, "n_seeds": n,
-            "n_nonfinite": st_max["n_nonfinite"]}
-
-
 def _schedule_json(sc) -> dict:
     s = sc.schedule
     if s is None:
