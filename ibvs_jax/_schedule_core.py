@@ -215,9 +215,14 @@ def warped_profile(sc) -> WarpedProfile:
     return WarpedProfile(s=s, v=v, a=a, dt=dt, duration=duration, total=total, nominal=nom)
 
 
+@jax.jit
 def limit_ratios(sc) -> tuple[jax.Array, jax.Array]:
     """Per visual step ``|s̈|/A`` and ``|s⃛|/J`` of the scheduled feed (jerk by central differences),
-    (T+1,) each; the constant S-curve gives ≤ 1."""
+    (T+1,) each; the constant S-curve gives ≤ 1.
+
+    Always compiled: the jerk is a difference of accelerations, and op-by-op float32 evaluation
+    was 4 % off the float64 value on a transfer plate (1.102 vs 1.059 J) where the compiled
+    program is within 2e-4."""
     p = warped_profile(sc)
     j = jnp.concatenate([p.a[1:2] - p.a[:1], (p.a[2:] - p.a[:-2]) * 0.5, p.a[-1:] - p.a[-2:-1]]) / p.dt
     return jnp.abs(p.a) / sc.feed.a, jnp.abs(j) / sc.feed.j
