@@ -436,7 +436,7 @@ def _figures(ctx: Context, res: dict, runs: dict, V0: float) -> dict:
     info = path_info(sc4.path)
     N = sc4.path.n_segments
     with style():
-        fig, ax = plt.subplots(figsize=(11, 3.8))
+        fig, ax = plt.subplots(figsize=(11, 4.4))
         for v in [v for v in VARIANTS if v in runs[V0]]:
             sc, b = runs[V0][v]
             lap = np.flatnonzero((b.xi >= N) & (b.xi < 2 * N))
@@ -452,14 +452,14 @@ def _figures(ctx: Context, res: dict, runs: dict, V0: float) -> dict:
         axk.spines["right"].set_visible(True)
         ax.set_xlim(0, info.length)
         ax.set_title(f"Lap-2 contour error along the path at the {V0:g} px/s lap time")
-        ax.legend(loc="upper left", ncol=3)
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=3, frameon=False)
         fig.tight_layout()
         figs["along"] = ctx.figure(save(fig, ctx.fig_path("schedules_along_path.png")),
                                    "Contour error along the path beside the curvature.")
     if res.get("transfer"):
         with style():
             tr = res["transfer"]
-            fig, ax = plt.subplots(figsize=(8.4, 3.8))
+            fig, ax = plt.subplots(figsize=(8.4, 4.4))
             names = ["built-in object"] + [t["shape"] for t in tr]
             groups = [v for v in (VARIANTS[0], VARIANTS[1], VARIANTS[3], VARIANTS[4], VARIANTS[5]) if v in tr[0]]
             base_pts = {p["variant"]: p for p in res["pareto"] if p["feed_rate"] == V0}
@@ -472,7 +472,7 @@ def _figures(ctx: Context, res: dict, runs: dict, V0: float) -> dict:
             ax.set_xticks(range(len(names)), names)
             ax.set_ylabel("lap-2 max contour error (px)")
             ax.set_title(f"Transfer: schedules learned on the built-in object, not retuned ({V0:g} px/s)")
-            ax.legend()
+            ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=3, frameon=False)
             fig.tight_layout()
             figs["transfer"] = ctx.figure(save(fig, ctx.fig_path("schedules_transfer.png")),
                                           "Transfer of the learned schedules to other contours.")
