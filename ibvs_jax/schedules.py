@@ -356,7 +356,18 @@ def enforce_limits(sc, tol: float = ACCEL_TOL, *, iters: int = 24):
             lo = mid
         else:
             hi = mid
-    out = sc.replace(schedule=sch.replace(feed=jnp.exp(lo * log_feed).astype(dtype)))
+    def shrunk(lam):
+        return sc.replace(schedule=sch.replace(feed=jnp.exp(lam * log_feed).astype(dtype)))
+
+    # The central-difference jerk moves by up to ~1 % with ulp-level changes of the multipliers (at
+    # the S-curve's phase switches): check the very scenario returned, shrinking further if needed.
+    out = shrunk(lo)
+    for _ in range(50):
+        ra, rj = limit_ratios(out)
+        if max(float(jnp.max(ra)), float(jnp.max(rj))) <= bound:
+            break
+        lo *= 0.99
+        out = shrunk(lo)
     try:  # the lap time is kept, so the horizon almost always still fits (same program: same n_steps)
         return _sim.validate_scenario(out), lo
     except ValueError:
