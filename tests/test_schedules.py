@@ -117,8 +117,10 @@ def test_enforce_limits_is_the_largest_weight_scale_within_the_tolerance(sc):
     w = np.array([0.3, 0.1, -0.2, -0.6, -0.9, -1.0])
     s2 = S.apply(sc, kind="feed", weights={"feed": w})
     log_feed = jnp.log(s2.schedule.feed)
-    worst = jax.jit(lambda lam: jnp.max(jnp.concatenate(S.limit_ratios(
-        s2.replace(schedule=s2.schedule.replace(feed=jnp.exp(lam * log_feed)))))))
+
+    def worst(lam):  # limit_ratios is compiled once for every λ (and for enforce_limits' own check)
+        return jnp.max(jnp.concatenate(S.limit_ratios(s2.replace(schedule=s2.schedule.replace(
+            feed=jnp.exp(lam * log_feed).astype(log_feed.dtype))))))
     bound = 1.0 + S.ACCEL_TOL
     assert float(worst(1.0)) > bound  # the test needs a schedule over the limits
     out, lam = S.enforce_limits(s2)
