@@ -43,9 +43,10 @@ def main(argv=None) -> int:
         p.error(f"{path} not found: run python experiments/schedules.py --out {args.results} first")
     if args.seeds < 2:
         p.error(f"--seeds must be >= 2; got {args.seeds}")
-    tuned = json.load(open(path)).get("tuned", {}).get("60", {})
+    tuned = json.load(open(path)).get("tuned", {}).get("60", {})  # the study tunes variants 5, 6 at 60 px/s
     if "calibrating_filter_gains" not in tuned:
-        p.error(f"{path} has no calibrating-filter variants (run the study at its full level)")
+        p.error(f"{path} has no calibrating-filter variants tuned at 60 px/s (run the study at its full level, "
+                "whose lap-time grid includes the paper's 60 px/s)")
     import ibvs_jax as ij
     from ibvs_jax import schedules as S
     from ibvs_jax.studies import schedules as study
@@ -66,11 +67,8 @@ def main(argv=None) -> int:
     rows = {}
     for kind, unc in kinds.items():
         for v, sc in variants.items():
-            if unc is None:
-                m = ij.monte_carlo(sc, n_seeds=args.seeds, seed=study.EVAL_SEED)
-                x = np.asarray(m.contour_max, np.float64)
-            else:
-                x = np.asarray(study.evaluate_uncertain(sc, args.seeds, uncertainty=unc)["contour_max"], np.float64)
+            # every row through the same program (windowed online metrics), "none" with zero spread
+            x = np.asarray(study.evaluate_uncertain(sc, args.seeds, uncertainty=unc or {})["contour_max"], np.float64)
             ci = 1.96 * x.std(ddof=1) / np.sqrt(x.size)
             rows[(kind, v)] = (float(x.mean()), float(ci))
             print(f"{kind:26s} {v:24s} max contour error {x.mean():.3f} ± {ci:.3f} px", flush=True)

@@ -222,7 +222,9 @@ def limit_ratios(sc) -> tuple[jax.Array, jax.Array]:
 
     Always compiled: the jerk is a difference of accelerations, and op-by-op float32 evaluation
     was 4 % off the float64 value on a transfer plate (1.102 vs 1.059 J) where the compiled
-    program is within 2e-4."""
+    program is within 2e-4. The sampled ``s̈`` jumps where a visual sample crosses an arc-grid
+    point (``r`` is linear between them, ``r'`` piecewise constant), so the jerk estimate is not
+    continuous in the weights (~1 % jumps)."""
     p = warped_profile(sc)
     j = jnp.concatenate([p.a[1:2] - p.a[:1], (p.a[2:] - p.a[:-2]) * 0.5, p.a[-1:] - p.a[-2:-1]]) / p.dt
     return jnp.abs(p.a) / sc.feed.a, jnp.abs(j) / sc.feed.j

@@ -317,7 +317,7 @@ def horizon_shortfall(sc) -> jax.Array:
 
 def enforce_limits(sc, tol: float = ACCEL_TOL, *, iters: int = 24):
     """``sc`` with its feed schedule shrunk onto the S-curve's limits: the feed multipliers raised
-    to the largest power ``λ ∈ [0, 1]`` (the weights ``c_j`` scaled by λ, the shape kept, the lap
+    to a power ``λ ∈ [0, 1]`` (the weights ``c_j`` scaled by λ, the shape kept, the lap
     time kept by the normalisation of ``r``) for which ``max |s̈|/A`` and ``max |s⃛|/J``
     (:func:`limit_ratios`) are ≤ ``1 + tol``; and ``λ``.
 
@@ -325,9 +325,14 @@ def enforce_limits(sc, tol: float = ACCEL_TOL, *, iters: int = 24):
     per cent over the tolerance, and a schedule moved to a sharper contour (:func:`attach`)
     further; this is the hard limit a feed planner applies before running. ``λ = 1`` (``sc``
     unchanged) when the limits already hold, ``λ = 0`` is the constant feed (the S-curve, within
-    its limits by construction). Bisection on λ (``iters`` halvings) of one compiled
-    :func:`limit_ratios`; ``n_steps`` is kept unless the new profile no longer fits it (then
-    re-derived by :func:`apply`). :func:`ibvs_jax.tune` applies it to its result.
+    its limits by construction up to its central-difference jerk, 1 + 2e-5: a ``tol`` below that
+    returns λ = 0 over it). Bisection on λ (``iters`` halvings) of one compiled
+    :func:`limit_ratios`, then the returned scenario itself is checked (λ shrunk by 1 % until it
+    holds). The worst ratio is *not* monotone in λ (``r`` is linear between the arc-grid points,
+    so ``r'`` and the sampled ``s̈`` jump where a visual sample crosses one: ~1 % jumps of the
+    jerk estimate), so the bisection returns a λ at a crossing of the bound, not necessarily the
+    largest one. ``n_steps`` is kept unless the new profile no longer fits it (then re-derived by
+    :func:`apply` and checked again). :func:`ibvs_jax.tune` applies it to its result.
 
     Raises:
       ValueError: ``tol`` not a finite number ≥ 0, ``iters`` not an integer ≥ 1.
@@ -347,7 +352,12 @@ def enforce_limits(sc, tol: float = ACCEL_TOL, *, iters: int = 24):
 
     bound = 1.0 + tol
     dtype = log_feed.dtype
-    if float(worst(jnp.asarray(1.0, dtype))) <= bound:
+
+    def within(x):
+        ra, rj = limit_ratios(x)
+        return max(float(jnp.max(ra)), float(jnp.max(rj))) <= bound
+
+    if within(sc):  # the scenario itself, not worst(1): their programs differ in the last bits
         return sc, 1.0
     lo, hi = 0.0, 1.0  # worst(lo) <= bound < worst(hi)
     for _ in range(iters):
@@ -359,16 +369,22 @@ def enforce_limits(sc, tol: float = ACCEL_TOL, *, iters: int = 24):
     def shrunk(lam):
         return sc.replace(schedule=sch.replace(feed=jnp.exp(lam * log_feed).astype(dtype)))
 
-    # The central-difference jerk moves by up to ~1 % with ulp-level changes of the multipliers (at
-    # the S-curve's phase switches): check the very scenario returned, shrinking further if needed.
+    # The sampled jerk jumps by up to ~1 % with ulp-level changes of the multipliers (a visual sample
+    # crossing an arc-grid point of r): check the very scenario returned, shrinking further if needed.
     out = shrunk(lo)
     for _ in range(50):
-        ra, rj = limit_ratios(out)
-        if max(float(jnp.max(ra)), float(jnp.max(rj))) <= bound:
+        if within(out):
             break
         lo *= 0.99
         out = shrunk(lo)
+    else:  # not found: the constant feed
+        lo, out = 0.0, shrunk(0.0)
     try:  # the lap time is kept, so the horizon almost always still fits (same program: same n_steps)
         return _sim.validate_scenario(out), lo
     except ValueError:
-        return apply(out, out.schedule), lo
+        pass
+    out = apply(out, out.schedule)  # a new horizon: its stop ramp is checked too
+    while lo > 0.0 and not within(out):
+        lo = lo * 0.99 if lo > 1e-3 else 0.0
+        out = apply(shrunk(lo), shrunk(lo).schedule)
+    return out, lo

@@ -166,8 +166,10 @@ class TuneResult:
       best_step: step whose gains were returned (0: the starting gains); steps_done;
         stopped_early; wall_s.
       settings: the tuning options (names, steps, seeds, optimiser, ...), JSON-ready;
-        ``feed_limit_scale``: the λ of :func:`ibvs_jax.schedules.enforce_limits` applied to a
-        tuned feed schedule (1: within the limits as tuned; None: no feed schedule tuned).
+        ``feed_limit_scale``: the λ of :func:`ibvs_jax.schedules.enforce_limits` applied to the
+        tuned feed weights (1: within the limits as tuned; None: not applied — no ``schedule.feed``
+        among the tuned names, or best step 0, where the input is returned as given). In a
+        multi-start run ``starts[i]["gains_best"]`` keeps the weights before the shrink.
       starts: multi-start runs only (``starts > 1``): one dict per start — ``gains_start``,
         ``gains_best`` (its best-by-validation gains), ``best_val``, ``last_val``,
         ``eliminated_at`` (the step successive halving dropped it, None if it survived).

@@ -331,13 +331,14 @@ def test_study_moves_gains_filter_and_schedule_to_another_feed_rate_within_the_l
     src = S.with_feature_filter(S.apply(sc.replace(smc=sc.smc.replace(k=jnp.asarray(5.0, sc.smc.k.dtype))),
                                         kind="both", weights={"feed": w, "k": w[::-1] * 0.5}), 2.0, "calibrating")
     dst = ij.default_scenario(feed_rate=90.0, quantize_encoders=False)
-    out = _moved(src, dst)
+    out, lam_moved = _moved(src, dst)
     assert float(out.feed.v) == 90.0 and out.feature_filter == "calibrating"
     assert float(out.feature_filter_bw) == 2.0 and float(out.smc.k) == 5.0
     np.testing.assert_array_equal(np.asarray(out.schedule.k), np.asarray(src.schedule.k))
     # the feed weights only shrink (λ ∈ (0, 1]) and the result is within the limits at 90 px/s
     lf, lf0 = np.log(np.asarray(out.schedule.feed)), np.log(np.asarray(src.schedule.feed))
     lam = float(lf[0] / lf0[0])
+    assert lam == pytest.approx(lam_moved, rel=1e-5)
     assert 0.0 < lam <= 1.0
     np.testing.assert_allclose(lf, lam * lf0, rtol=1e-5, atol=1e-8)
     ra, rj = S.limit_ratios(out)

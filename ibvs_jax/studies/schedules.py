@@ -111,14 +111,15 @@ def evaluate_uncertain(sc, n: int, seed: int = EVAL_SEED, uncertainty: dict | No
 
 def _moved(src, dst):
     """``dst`` (another feed rate or contour) with the gains, filter and schedule of ``src``; a
-    feed schedule shrunk onto the limits there (:func:`ibvs_jax.schedules.enforce_limits`)."""
+    feed schedule shrunk onto the limits there (:func:`ibvs_jax.schedules.enforce_limits`); and
+    the shrink factor λ."""
     names = [n for n in _tune.default_gains(src) if not n.startswith("schedule.")]
     if src.feature_filter_bw is not None:
         dst = _sch.with_feature_filter(dst, float(src.feature_filter_bw), src.feature_filter)
     out = with_gains(dst, _tune.gains_of(src, names))
     if src.schedule is not None:
         out = _sch.apply(out, src.schedule)
-    return _sch.enforce_limits(out)[0]
+    return _sch.enforce_limits(out)
 
 
 def _carry_gain_schedule(src, dst):
@@ -131,7 +132,7 @@ def _point(variant: str, V: float, sc, b) -> dict:
     return {"variant": variant, "feed_rate": V, "lap_time_s": float(_sch.lap_time(sc)),
             "contour_max_px": st_max["mean"], "contour_rms_px": st_rms["mean"],
             "ci95": {"contour_max_px": st_max["ci95"], "contour_rms_px": st_rms["ci95"]},
-            "tracking_rms_px": ci95(b.m["tracking_rms"])["mean"], "n_seeds": b.n,
+            "tracking_rms_px": ci95(b.m["tracking_rms"])["mean"], "n_seeds": b.n, "n_steps": int(sc.n_steps),
             "n_nonfinite": st_max["n_nonfinite"]}
 
 
@@ -149,6 +150,8 @@ def _schedule_json(sc) -> dict:
     out = {"n_basis": s.n_basis, "kappa_range_per_px": [float(np.exp(s.u_lo) - s.eps), float(np.exp(s.u_hi) - s.eps)],
            "eps_per_px": float(s.eps), "smooth_px": s.smooth_px, "behind_px": s.behind_px,
            "kind": "both" if s.on_gains and s.on_feed else ("gains" if s.on_gains else "feed")}
+    if sc.feature_filter_bw is not None:
+        out["feature_filter"] = sc.feature_filter
     names = _sch.scheduled_names(sc) if s.on_gains else ()
     out["weights"] = {g: np.log(np.asarray(getattr(s, g), np.float64)).round(4).tolist() for g in names}
     if s.on_feed:
@@ -177,6 +180,7 @@ def run(ctx: Context) -> StudyResult:
         ctx.status(f"schedules: {V:g} px/s")
         sc1 = base if V == _sim.DEFAULTS["feed_rate"] else _sim.default_scenario(feed_rate=V)
         variants = {VARIANTS[0]: sc1}
+        lam: dict = {}  # variant -> enforce_limits' λ of its feed schedule
         wall = {}
         info: dict = {}
         if s.sched_full:
@@ -191,6 +195,7 @@ def run(ctx: Context) -> StudyResult:
             wall.update(constant=r2.wall_s + r2b.wall_s, gain_schedule=r3.wall_s)
             r4 = _fit(ctx, both0)
             variants[VARIANTS[3]] = r4.scenario
+            lam[VARIANTS[3]] = r4.settings.get("feed_limit_scale")
             wall["gain_feed_schedule"] = r4.wall_s
             info["gain_feed_schedule_limit_scale"] = r4.settings.get("feed_limit_scale")
             if s.sched_filter_steps and not filt:
@@ -200,6 +205,7 @@ def run(ctx: Context) -> StudyResult:
                 r6 = _fit_uncertain(ctx, _sch.apply(r5.scenario, kind="both", behind_px=BEHIND_PX),
                                     s.sched_filter_steps)
                 filt = {VARIANTS[4]: r5.scenario, VARIANTS[5]: r6.scenario}
+                lam[VARIANTS[5]] = r6.settings.get("feed_limit_scale")
                 wall.update(calibrating_filter=r5.wall_s, calibrating_filter_schedules=r6.wall_s)
                 info.update(calibrating_filter_best_step=r5.best_step, calibrating_filter_schedules_best_step=r6.best_step,
                             calibrating_filter_schedules_limit_scale=r6.settings.get("feed_limit_scale"),
@@ -208,7 +214,8 @@ def run(ctx: Context) -> StudyResult:
                                 {k: v for k, v in r6.gains_after.items() if not k.startswith("schedule.")}))
                 variants.update(filt)
             elif filt:  # not retuned at this lap time
-                variants.update({k: _moved(v, sc1) for k, v in filt.items()})
+                for k, v in filt.items():
+                    variants[k], lam[k] = _moved(v, sc1)
                 info["calibrating_filter_retuned"] = False
         else:
             # Quick (CI's budget): not trained — the CNC heuristic (feed slower where the curvature is
@@ -223,6 +230,8 @@ def run(ctx: Context) -> StudyResult:
             b = ctx.evaluate(sc, f"{name} {V:g} px/s", n=n_eval, seed=EVAL_SEED)
             pt = _point(name, V, sc, b)
             pt.update(_limits(sc))
+            if lam.get(name) is not None and sc.schedule is not None and sc.schedule.on_feed:
+                pt["feed_limit_scale"] = lam[name]
             res["pareto"].append(pt)
             row[name] = (sc, b)
         runs[V] = row
@@ -311,10 +320,12 @@ def run(ctx: Context) -> StudyResult:
                      "max_curvature_per_px": float(np.max(path_info(hand.path).kappa))}
             bs = {}
             for name in shown:
-                sc = hand if name == VARIANTS[0] else _moved(row0[name][0], hand)
+                sc, lam_t = (hand, None) if name == VARIANTS[0] else _moved(row0[name][0], hand)
                 b = ctx.evaluate(sc, f"transfer {shape} {name}", n=n_eval, seed=EVAL_SEED, series=False)
                 bs[name] = b
                 entry[name] = {**_point(name, V0, sc, b), **_limits(sc)}
+                if lam_t is not None and sc.schedule is not None and sc.schedule.on_feed:
+                    entry[name]["feed_limit_scale"] = lam_t
             entry["schedule_variant"] = best
             entry["schedule_minus_constant"] = {k: paired(bs[best].m[k], bs[VARIANTS[1]].m[k])
                                                 for k in ("contour_max", "contour_rms")}
@@ -489,41 +500,66 @@ def _figures(ctx: Context, res: dict, runs: dict, V0: float) -> dict:
 
 
 def claims(r: dict) -> list:
-    """The issue's goals as verdict rows (``detail`` carries the numbers)."""
+    """The issue's goals as verdict rows (``detail`` carries the numbers), for the gain + feed
+    schedule of the paper's loop (4) and, where built, for the calibrating filter with its
+    schedules (6) — both against the paper's loop with tuned constant gains (2); and the
+    schedules' own share on top of the filter (6 vs 5)."""
     rows = []
     if not r or "pareto" not in r:
         return rows
-    at = r.get("at_paper_feed", {}).get("schedule_minus_constant", {}).get("contour_max", {})
-    V0 = r.get("at_paper_feed", {}).get("feed_rate")
-    if at.get("rel_pct") is not None:
-        var = r["at_paper_feed"].get("schedule_variant", VARIANTS[3])
-        rows.append({"id": "schedule_precision", "claim": "a gain + feed schedule trained through the loop has ≥ 30 % "
-                     "lower lap-2 max contour error than tuned constant gains at the same lap time",
-                     "condition": f"{V0:g} px/s lap time, held-out seeds; variant {var!r}", "numbers": {},
-                     "verdict": "holds" if at["rel_pct"] <= -30.0 else "does not hold",
-                     "detail": f"schedule − constant: {at['rel_pct']:+.1f} % ± {at['rel_ci95_pct']:.1f} %"})
-    # The fastest lap measured (held-out seeds) at or below ε: the minimum-lap-time tuning's, or a
-    # point of the front (interpolation between grid points only when neither is measured).
-    mt, eq = r.get("min_lap_time"), r.get("equal_error_speedup", {})
-    cands = []
-    if mt and mt["contour_max_px"] is not None and mt["contour_max_px"] <= mt["epsilon_px"]:
-        cands.append((mt["speedup_vs_constant"], f"minimum-lap-time tuning from {mt.get('start_feed_rate', V0):g} px/s"))
-    if eq.get("speedup") is not None:
-        cands.append((eq["speedup"], f"along the front: {eq['note']}"))
-    sp, how = max(cands) if cands else (None, "")
-    if sp is not None:
-        rows.append({"id": "schedule_speed", "claim": "at equal lap-2 max contour error the schedule finishes the lap "
-                     "≥ 1.5× faster", "condition": f"ε = max error of tuned constant gains at {V0:g} px/s",
-                     "numbers": {}, "verdict": "holds" if sp >= 1.5 else "does not hold",
-                     "detail": f"{sp:.2f}× ({how})"})
+    ap = r.get("at_paper_feed", {})
+    V0 = ap.get("feed_rate")
+    six = ap.get("schedule_variant") == VARIANTS[5]
+    who = {VARIANTS[3]: "the gain + feed schedule (4, the paper's loop)",
+           VARIANTS[5]: "the calibrating filter with gain + feed schedules (6)"}
+    prec = [(VARIANTS[3], ap.get("gain_feed_schedule_minus_constant", ap.get("schedule_minus_constant", {})))]
+    if six:
+        prec.append((VARIANTS[5], ap["schedule_minus_constant"]))
+    for v, d in prec:
+        d = d.get("contour_max", {})
+        if d.get("rel_pct") is not None:
+            rows.append({"id": "schedule_precision", "claim": f"{who[v]} has ≥ 30 % lower lap-2 max contour error "
+                         "than tuned constant gains at the same lap time",
+                         "condition": f"{V0:g} px/s lap time, held-out seeds", "numbers": {},
+                         "verdict": "holds" if d["rel_pct"] <= -30.0 else "does not hold",
+                         "detail": f"− tuned constant: {d['rel_pct']:+.1f} % ± {d['rel_ci95_pct']:.1f} %"})
+    d = ap.get("filter_schedules_minus_filter", {}).get("contour_max", {})
+    if d.get("rel_pct") is not None:
+        rows.append({"id": "schedule_share", "claim": "on top of the calibrating filter, the schedules lower the "
+                     "lap-2 max contour error (6 vs 5, constant gains with the same filter)",
+                     "condition": f"{V0:g} px/s lap time, held-out seeds", "numbers": {},
+                     "verdict": "holds" if d["diff"] + d["ci95"] < 0.0 else "does not hold",
+                     "detail": f"6 − 5: {d['rel_pct']:+.1f} % ± {d['rel_ci95_pct']:.1f} %"})
+    # Speed: the fastest lap *measured* on held-out seeds at or below ε (the minimum-lap-time
+    # tuning's, or a grid point of the front); an interpolated front only when none is measured.
+    mt = r.get("min_lap_time")
+    by = r.get("equal_error_speedup_by_variant", {VARIANTS[3]: r.get("equal_error_speedup", {})})
+    for v in [x for x in (VARIANTS[3], VARIANTS[5]) if x in by]:
+        eq, meas, interp = by[v], [], []
+        if (mt and mt.get("from_variant", VARIANTS[3]) == v and mt["contour_max_px"] is not None
+                and mt["contour_max_px"] <= mt["epsilon_px"]):
+            meas.append((mt["speedup_vs_constant"], f"minimum-lap-time tuning from {mt.get('start_feed_rate', V0):g} px/s"))
+        if eq.get("speedup") is not None:
+            (meas if str(eq.get("note", "")).startswith("at or below") else interp).append(
+                (eq["speedup"], f"along the front: {eq['note']}"))
+        cands = meas or interp
+        if cands:
+            sp, how = max(cands)
+            rows.append({"id": "schedule_speed", "claim": f"at equal lap-2 max contour error {who[v]} finishes the "
+                         "lap ≥ 1.5× faster", "condition": f"ε = max error of tuned constant gains at {V0:g} px/s",
+                         "numbers": {}, "verdict": "holds" if sp >= 1.5 else "does not hold",
+                         "detail": f"{sp:.2f}× ({how})"})
     for t in r.get("transfer", []):
-        d = t["schedule_minus_constant"]["contour_max"]
-        if d.get("diff") is not None:
-            rows.append({"id": "schedule_transfer", "claim": f"the schedule transfers to {t['shape']} without "
-                         "retuning: no worse than tuned constant gains", "condition": "lap-2 max contour error",
-                         "numbers": {}, "verdict": "holds" if d["diff"] - d["ci95"] <= 0.0 else "does not hold",
-                         "detail": f"{t.get('schedule_variant', VARIANTS[3])} − constant: {d['rel_pct']:+.1f} % "
-                                   f"± {d['rel_ci95_pct']:.1f} %"})
+        pairs = [(VARIANTS[3], t.get("gain_feed_schedule_minus_constant", t.get("schedule_minus_constant")))]
+        if t.get("schedule_variant") == VARIANTS[5]:
+            pairs.append((VARIANTS[5], t["schedule_minus_constant"]))
+        for v, dd in pairs:
+            d = (dd or {}).get("contour_max", {})
+            if d.get("diff") is not None:
+                rows.append({"id": "schedule_transfer", "claim": f"{who[v]} transfers to {t['shape']} without "
+                             "retuning: no worse than tuned constant gains", "condition": "lap-2 max contour error",
+                             "numbers": {}, "verdict": "holds" if d["diff"] - d["ci95"] <= 0.0 else "does not hold",
+                             "detail": f"− tuned constant: {d['rel_pct']:+.1f} % ± {d['rel_ci95_pct']:.1f} %"})
     return rows
 
 
