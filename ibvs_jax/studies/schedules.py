@@ -28,6 +28,10 @@ Then objective (b): from 6 at 60 px/s (4 without the filter stage), the minimum 
 contour error of 2 at 60 px/s (``tune(max_contour_error=...)``); and the transfer check:
 the schedules learned at 60 px/s on the built-in object, run without retuning on two
 generated contours with sharper and rounder corners.
+
+Size (~620 lines): one study — its six variants, objective (b), the transfer check, its four
+figures and the claims and report section derived from its JSON alone (so a report can be
+re-rendered from ``results.json``), as every study module is laid out.
 """
 
 from __future__ import annotations
