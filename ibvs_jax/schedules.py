@@ -386,5 +386,6 @@ def enforce_limits(sc, tol: float = ACCEL_TOL, *, iters: int = 24):
     out = apply(out, out.schedule)  # a new horizon: its stop ramp is checked too
     while lo > 0.0 and not within(out):
         lo = lo * 0.99 if lo > 1e-3 else 0.0
-        out = apply(shrunk(lo), shrunk(lo).schedule)
+        cand = shrunk(lo)
+        out = apply(cand, cand.schedule)
     return out, lo

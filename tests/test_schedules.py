@@ -140,6 +140,8 @@ def test_enforce_limits_is_the_largest_weight_scale_within_the_tolerance(sc):
     assert S.enforce_limits(sc) == (sc, 1.0)
     with pytest.raises(ValueError, match="tol"):
         S.enforce_limits(s2, tol=-0.1)
+    with pytest.raises(ValueError, match="iters"):
+        S.enforce_limits(s2, iters=0)
 
 
 @pytest.mark.long  # ~30 s (a float64 closed-loop gradient); CI: the lap-time gradient below and test_sim's closed-loop FD checks; pytest -m long
