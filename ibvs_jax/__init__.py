@@ -18,6 +18,17 @@ Components are importable on their own: ``ibvs_jax.contour``,
 
 __version__ = "0.1.0"
 
+
+
+def _before_the_backend():
+    from .runtime import set_small_loop_option
+
+    set_small_loop_option()  # XLA reads XLA_FLAGS once, when JAX starts its backend
+
+
+_before_the_backend()
+del _before_the_backend
+
 from . import camera, contour, controllers, feedrate, interpolator, metrics, observer, ph_spline, robot  # noqa: F401
 from . import checks, schedules, tuning  # noqa: F401
 from .batch import evaluate_checked, monte_carlo_checked, simulate_checked  # noqa: F401

@@ -32,6 +32,10 @@ def cpu_compiler_options() -> dict:
     """``compiler_options`` of every program made by :func:`jit` on the CPU backend,
     from ``IBVS_JAX_XLA_OPT_LEVEL`` (default 1; read when the first program is built,
     so that a bad value is a ``ValueError`` there, which the CLI reports in one line)."""
+    from . import runtime
+
+    if runtime.small_loop_error is not None:
+        raise runtime.small_loop_error
     level = os.environ.get("IBVS_JAX_XLA_OPT_LEVEL", "1").strip()
     if level == "":
         return {}

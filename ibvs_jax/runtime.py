@@ -1,13 +1,97 @@
 """Process-wide JAX setup shared by the command line and the studies: CPU host
-devices and the persistent compilation cache.
+devices, XLA:CPU's small-loop option and the persistent compilation cache.
 
-Both must run before JAX initialises its backend (the first computation or
+All must run before JAX initialises its backend (the first computation or
 ``jax.devices()``), so this module imports ``jax`` only inside its functions.
 """
 
 from __future__ import annotations
 
 import os
+import sys
+
+#: XLA:CPU compiles a ``while`` loop into one function (instead of running its body kernel by
+#: kernel on the thunk runtime, with a dispatch per kernel per iteration) when the loop's bytes
+#: accessed — HloCostAnalysis: the body's times the trip count — are below
+#: ``xla_cpu_small_while_loop_byte_threshold`` (a key of ``--xla_backend_extra_options``). XLA's
+#: own threshold leaves this package's closed loops on the thunk runtime; 1e9 bytes puts every
+#: rollout of up to ~4096 seeds in one function (B = 1 forward 3.2x, B = 256 1.4-2x, the reverse
+#: gradient 1.6-1.8x faster; larger B equal: BENCHMARKS.md, eighth pass). ``IBVS_JAX_SMALL_LOOP_BYTES``
+#: overrides it (``""``: XLA's default).
+SMALL_LOOP_BYTES = 1_000_000_000
+SMALL_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
+
+#: A bad ``IBVS_JAX_SMALL_LOOP_BYTES``, found at import: raised when the first program is built
+#: (``ibvs_jax._compile``), so that the CLI reports it in one line like any other bad input.
+small_loop_error: ValueError | None = None
+
+
+def _gpu_plugin_installed() -> bool:
+    # ``xla_backend_extra_options`` also reach the GPU compilers' LLVM options: leave them alone
+    # wherever JAX may pick an accelerator (a plugin is installed, or JAX_PLATFORMS names one).
+    platforms = os.environ.get("JAX_PLATFORMS", "").strip().lower()
+    if platforms:
+        return any(p.strip() not in ("cpu", "") for p in platforms.split(","))
+    try:
+        from importlib.metadata import distributions
+
+        names = {(d.metadata["Name"] or "").lower().replace("_", "-") for d in distributions()}
+    except Exception:
+        return False
+    return any(n.startswith(("jax-cuda", "jax-rocm", "libtpu", "jax-tpu", "jax-metal")) for n in names)
+
+
+def set_small_loop_option() -> str | None:
+    """Add ``--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=N`` to
+    ``XLA_FLAGS`` (N = ``IBVS_JAX_SMALL_LOOP_BYTES``, default :data:`SMALL_LOOP_BYTES`), which
+    XLA reads when JAX starts its CPU backend. Called on ``import ibvs_jax``; process-wide, so
+    it applies to every XLA:CPU program of the process (XLA takes this option only from
+    ``XLA_FLAGS``, not per program). Left alone: ``XLA_FLAGS`` that already set
+    ``xla_backend_extra_options``, ``IBVS_JAX_SMALL_LOOP_BYTES=""``, and a machine where JAX may
+    use an accelerator. If the backend has already started (a JAX computation ran before
+    ``import ibvs_jax``), the option cannot apply and a ``RuntimeWarning`` says so.
+    Returns the flag added, or None."""
+    global small_loop_error
+    raw = os.environ.get("IBVS_JAX_SMALL_LOOP_BYTES")
+    if raw is not None and raw.strip() == "":
+        return None
+    if raw is not None:
+        try:
+            n = int(raw.strip())
+            if n < 0:
+                raise ValueError
+        except ValueError:
+            small_loop_error = ValueError(
+                f"IBVS_JAX_SMALL_LOOP_BYTES must be a non-negative integer (bytes; 0 turns XLA's small-loop "
+                f"compilation off) or empty (XLA's default); got {raw!r}.")
+            return None
+    else:
+        n = SMALL_LOOP_BYTES
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_backend_extra_options" in flags or _gpu_plugin_installed():
+        return None
+    flag = f"--xla_backend_extra_options={SMALL_LOOP_OPTION}={n}"
+    if _backend_started():
+        import warnings
+
+        warnings.warn(
+            f"ibvs_jax: JAX's backend started before `import ibvs_jax`, so XLA:CPU's small-loop option "
+            f"cannot apply and small batches run ~2-3x slower; import ibvs_jax first, or set "
+            f"XLA_FLAGS={flag} (IBVS_JAX_SMALL_LOOP_BYTES=\"\" silences this).", RuntimeWarning, stacklevel=3)
+        return None
+    os.environ["XLA_FLAGS"] = f"{flags} {flag}".strip()
+    return flag
+
+
+def _backend_started() -> bool:
+    if "jax" not in sys.modules:
+        return False
+    try:
+        from jax._src import xla_bridge
+
+        return bool(xla_bridge.backends_are_initialized())
+    except Exception:  # a JAX without it: assume not started (the flag is then merely unused)
+        return False
 
 
 def setup_devices(n: int | None) -> None:

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 import ibvs_jax as ij
-from ibvs_jax import _compile, batch
+from ibvs_jax import _compile, batch, runtime
 
 
 @pytest.mark.long  # ~13 s (two compiles of the loop); `pytest -m long` runs it
@@ -51,3 +51,91 @@ def test_a_bad_level_is_one_line_from_the_cli(tmp_path):
     assert p.returncode == 2, p.stderr
     assert "IBVS_JAX_XLA_OPT_LEVEL must be 0, 1, 2, 3 or empty" in p.stderr and "'fast'" in p.stderr
     assert "Traceback" not in p.stderr
+
+
+# --------------------------------------------------------------------------- XLA:CPU's small-loop option
+
+
+FLAG = f"--xla_backend_extra_options={runtime.SMALL_LOOP_OPTION}={runtime.SMALL_LOOP_BYTES}"
+
+
+def test_import_set_the_small_loop_option_and_xla_uses_it():
+    # conftest imports no ibvs_jax: the flag in this process's XLA_FLAGS was added by `import ibvs_jax`
+    assert FLAG in os.environ["XLA_FLAGS"].split()
+    # a loop of ~8 MB accessed (1000 iterations over 1000 float32): above XLA's own threshold, below
+    # ours — compiled into one function ("xla_cpu_small_call"), not run kernel by kernel
+    def f(x):
+        return jax.lax.fori_loop(0, 1000, lambda i, y: jnp.sin(y) * 1.0001 + x, x)
+
+    text = jax.jit(f).lower(jnp.ones(1000, jnp.float32)).compile().as_text()
+    assert "xla_cpu_small_call" in text
+
+
+@pytest.mark.parametrize("env, flags, started, expect", [
+    ({}, "", False, FLAG),                                                           # the default
+    ({}, "--xla_force_host_platform_device_count=2", False, FLAG),                   # added to other flags
+    ({"IBVS_JAX_SMALL_LOOP_BYTES": "4096"}, "", False,
+     f"--xla_backend_extra_options={runtime.SMALL_LOOP_OPTION}=4096"),
+    ({"IBVS_JAX_SMALL_LOOP_BYTES": ""}, "", False, None),                            # off
+    ({}, "--xla_backend_extra_options=xla_cpu_disable_slp_vectorizer", False, None),  # the user's options win
+    ({"JAX_PLATFORMS": "cuda"}, "", False, None),                                     # an accelerator may be used
+    ({}, "", True, None),                                                            # too late: a warning
+])
+def test_the_small_loop_option_rules(env, flags, started, expect, monkeypatch):
+    monkeypatch.delenv("IBVS_JAX_SMALL_LOOP_BYTES", raising=False)
+    monkeypatch.delenv("JAX_PLATFORMS", raising=False)
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    monkeypatch.setenv("XLA_FLAGS", flags)
+    monkeypatch.setattr(runtime, "_backend_started", lambda: started)
+    monkeypatch.setattr(runtime, "_gpu_plugin_installed", lambda: runtime.os.environ.get("JAX_PLATFORMS") == "cuda")
+    if started:
+        with pytest.warns(RuntimeWarning, match="import ibvs_jax first"):
+            assert runtime.set_small_loop_option() is None
+    else:
+        assert runtime.set_small_loop_option() == expect
+    assert os.environ["XLA_FLAGS"] == (f"{flags} {expect}".strip() if expect else flags)
+
+
+@pytest.mark.parametrize("value", ["lots", "-1", "1e9"])
+def test_a_bad_small_loop_value_is_refused_by_name(value, monkeypatch):
+    monkeypatch.setenv("IBVS_JAX_SMALL_LOOP_BYTES", value)
+    monkeypatch.setattr(runtime, "small_loop_error", None)
+    assert runtime.set_small_loop_option() is None
+    with pytest.raises(ValueError, match=f"IBVS_JAX_SMALL_LOOP_BYTES must be a non-negative integer.*'{value}'"):
+        _compile.cpu_compiler_options()  # raised when the first program is built
+
+
+def test_a_bad_small_loop_value_is_one_line_from_the_cli(tmp_path):
+    env = dict(os.environ, IBVS_JAX_SMALL_LOOP_BYTES="big")
+    p = subprocess.run([sys.executable, "-m", "ibvs_jax.cli", "simulate", "--json", "--out", str(tmp_path)],
+                       env=env, capture_output=True, text=True)
+    assert p.returncode == 2, p.stderr
+    assert "IBVS_JAX_SMALL_LOOP_BYTES must be a non-negative integer" in p.stderr and "'big'" in p.stderr
+    assert "Traceback" not in p.stderr
+
+
+@pytest.mark.long  # ~20 s (a subprocess and two compiles of the loop); `pytest -m long` runs it
+def test_one_function_loops_equal_the_thunk_runtime():
+    """The same closed loop compiled into one function (this process) and run kernel by kernel on
+    XLA's thunk runtime (a subprocess with ``IBVS_JAX_SMALL_LOOP_BYTES=""``): every metric to
+    1e-10 relative (float64, encoder quantisation off; 2e-10 observed over the full default horizon,
+    where a flipped count would move them by ~1e-3)."""
+    code = (
+        "import sys, json, jax; jax.config.update('jax_enable_x64', True)\n"
+        "import ibvs_jax as ij\n"
+        "sc = ij.make_scenario(feed_rate=240.0, laps=1, n_steps=120, quantize_encoders=False)\n"
+        "m = ij.batch._batched(sc, ij.seed_keys(3, 2))\n"
+        "json.dump({f: [float(v) for v in getattr(m, f)] for f in m._fields}, sys.stdout)\n")
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["IBVS_JAX_SMALL_LOOP_BYTES"] = ""
+    p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    import json
+
+    thunks = json.loads(p.stdout)
+    sc = ij.make_scenario(feed_rate=240.0, laps=1, n_steps=120, quantize_encoders=False)
+    ours = batch._batched(sc, ij.seed_keys(3, 2))
+    for f in ours._fields:
+        np.testing.assert_allclose(np.asarray(getattr(ours, f), np.float64), thunks[f], rtol=1e-10, atol=1e-12,
+                                   err_msg=f)
+    assert float(jnp.mean(ours.contour_rms)) > 0
