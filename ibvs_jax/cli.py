@@ -163,7 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
     t.add_argument("--grad-mode", choices=("auto", "reverse", "forward"), default="auto",
                    help="gradient by reverse mode, forward mode (one jvp per scalar gain) or auto (default: forward "
-                        "when scalar gains x seeds <= 512)")
+                        "when scalar gains x seeds <= 16)")
     # (= tuning.LOSSES, restated: importing tuning here would start JAX before --devices is applied)
     t.add_argument("--loss", choices=("contour", "contour+tracking", "corners", "max+rms"), default="contour+tracking",
                    help="training loss: RMS contour + RMS tracking error (default), RMS contour error alone (rewards "

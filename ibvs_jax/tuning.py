@@ -420,12 +420,17 @@ def _placed_like(theta, keys, along: bool = False):
 #: Gradient modes of :func:`tune` (``grad_mode``).
 GRAD_MODES = ("auto", "reverse", "forward")
 #: ``grad_mode="auto"`` uses forward mode when (scalar parameters) × (training
-#: seeds) is at most this. Forward mode runs one tangent per parameter and seed,
-#: reverse mode one backward pass per seed. Measured (benchmarks/bench_compare.py,
-#: float32, default scenario, 8 scalars, one device, same run): B = 16 seeds forward
-#: 204 ms vs reverse 548 ms (4.1× vs 10.9× the forward pass); B = 256 forward 2.62 s
-#: vs reverse 1.56 s (7.9× vs 5.0×).
-FORWARD_MAX_WORK = 512
+#: seeds) is at most this. Forward mode runs one tangent per parameter and seed
+#: (vectorised: nearly free while P × B lanes are few), reverse mode one
+#: checkpointed backward pass per seed (~2-3× the forward pass). Measured with the
+#: loops compiled into one function (``runtime.set_small_loop_option``;
+#: ``python benchmarks/bench_gradmode.py``, float32, default scenario, one device):
+#: 8 gains, B = 1: forward 9.1 ms vs reverse 15.0 ms; 8 gains, B = 16: forward 95 ms
+#: vs reverse 56 ms; 1 gain, B = 16: 26 vs 64 ms; 2 gains, B = 16: 107 vs 43 ms; about
+#: even at P × B = 32 (8 gains, B = 4: 30 vs 38 ms, auto's worst pick in that run; an
+#: earlier run 32 vs 33 ms). On the thunk runtime, before, reverse mode cost 10.9× the
+#: forward pass at B = 16 and this was 512.
+FORWARD_MAX_WORK = 16
 
 
 def n_scalar_params(sc: Scenario, names: Sequence[str]) -> int:
@@ -435,7 +440,8 @@ def n_scalar_params(sc: Scenario, names: Sequence[str]) -> int:
 
 def resolve_grad_mode(grad_mode: str, n_params: int, n_seeds: int = 16) -> str:
     """``"auto"`` → ``"forward"`` when ``n_params × n_seeds ≤`` :data:`FORWARD_MAX_WORK`
-    (e.g. 8 gains × 16 seeds, the tuner's default), else ``"reverse"``."""
+    (e.g. 8 gains × 2 seeds, or one gain × 16 seeds), else ``"reverse"`` (the tuner's default
+    8 gains × 16 seeds)."""
     if grad_mode not in GRAD_MODES:
         raise ValueError(f"grad_mode must be one of {GRAD_MODES}; got {grad_mode!r}.")
     if grad_mode == "auto":

@@ -653,8 +653,8 @@ def test_forward_mode_gradient_equals_reverse_mode():
     encoder counts (~1e-5), which is not what is compared here."""
     sc = ij.make_scenario(feed_rate=240.0, laps=1, n_steps=80, quantize_encoders=False)
     names = T.default_gains(sc)
-    assert T.n_scalar_params(sc, names) == 8 and T.resolve_grad_mode("auto", 8, 16) == "forward"
-    assert T.resolve_grad_mode("auto", 8, 256) == "reverse" and T.resolve_grad_mode("reverse", 1, 1) == "reverse"
+    assert T.n_scalar_params(sc, names) == 8 and T.resolve_grad_mode("auto", 8, 2) == "forward"
+    assert T.resolve_grad_mode("auto", 8, 16) == "reverse" and T.resolve_grad_mode("reverse", 1, 1) == "reverse"
     theta = {n: jnp.log(T.get_path(sc, n)) for n in names}
     keys, ukeys = T.training_seeds(0, 0, 2)
     vf, _ = T.make_objective(sc, names, None, "mean", 0.25, grad_mode="forward")
