@@ -15,9 +15,10 @@ import sys
 #: accessed — HloCostAnalysis: the body's times the trip count — are below
 #: ``xla_cpu_small_while_loop_byte_threshold`` (a key of ``--xla_backend_extra_options``). XLA's
 #: own threshold leaves this package's closed loops on the thunk runtime; 1e9 bytes puts every
-#: rollout of up to ~4096 seeds in one function (B = 1 forward 3.2x, B = 256 1.4-2x, the reverse
-#: gradient 1.6-1.8x faster; larger B equal: BENCHMARKS.md, eighth pass). ``IBVS_JAX_SMALL_LOOP_BYTES``
-#: overrides it (``""``: XLA's default).
+#: rollout of up to ~4096 seeds (full horizon) in one function: the B = 1 forward 3.9-4.5x, B = 256
+#: 1.1-1.5x, the tuner's reverse gradient 1.9x (B = 256) to 8.8x (B = 16) faster; B >= 1024 equal
+#: within noise (BENCHMARKS.md, eighth pass). ``IBVS_JAX_SMALL_LOOP_BYTES`` overrides it (``""``:
+#: XLA's default).
 SMALL_LOOP_BYTES = 1_000_000_000
 SMALL_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
 
@@ -76,7 +77,7 @@ def set_small_loop_option() -> str | None:
 
         warnings.warn(
             f"ibvs_jax: JAX's backend started before `import ibvs_jax`, so XLA:CPU's small-loop option "
-            f"cannot apply and small batches run ~2-3x slower; import ibvs_jax first, or set "
+            f"cannot apply and small batches run ~4x slower; import ibvs_jax first, or set "
             f"XLA_FLAGS={flag} (IBVS_JAX_SMALL_LOOP_BYTES=\"\" silences this).", RuntimeWarning, stacklevel=3)
         return None
     os.environ["XLA_FLAGS"] = f"{flags} {flag}".strip()
