@@ -19,7 +19,6 @@ Components are importable on their own: ``ibvs_jax.contour``,
 __version__ = "0.1.0"
 
 
-
 def _before_the_backend():
     from .runtime import set_small_loop_option
 

@@ -31,7 +31,9 @@ from . import _trace_cache
 def cpu_compiler_options() -> dict:
     """``compiler_options`` of every program made by :func:`jit` on the CPU backend,
     from ``IBVS_JAX_XLA_OPT_LEVEL`` (default 1; read when the first program is built,
-    so that a bad value is a ``ValueError`` there, which the CLI reports in one line)."""
+    so that a bad value is a ``ValueError`` there, which the CLI reports in one line). A bad
+    ``IBVS_JAX_SMALL_LOOP_BYTES``, found at import (:func:`ibvs_jax.runtime.set_small_loop_option`),
+    is raised here for the same reason."""
     from . import runtime
 
     if runtime.small_loop_error is not None:
