@@ -22,6 +22,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from ibvs_jax._io import write_json  # the driver only; each cell imports ibvs_jax afresh
+
 HERE = Path(__file__).resolve().parent
 DEFAULT_FLAGS = "|--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000000"
 
@@ -84,13 +86,8 @@ def main(argv=None) -> int:
                 rows.append(d)
                 print(f"| {w} | `{fl or '(default)'}` | {r + 1} | {d['first_s']:.2f} | {d['run_s'] * 1e3:.1f} | "
                       f"{d['small_calls'] if w.startswith('fwd') else '–'} | {d['peak_rss_mb']:.0f} |", flush=True)
-    out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".tmp")
-    tmp.write_text(json.dumps(dict(machine=platform.machine(), cores=os.cpu_count(), devices=a.devices, rows=rows),
-                              indent=1))
-    os.replace(tmp, out)
-    print(f"\nwrote {out}")
+    write_json(a.out, dict(machine=platform.machine(), cores=os.cpu_count(), devices=a.devices, rows=rows))
+    print(f"\nwrote {a.out}")
     return 0
 
 

@@ -13,11 +13,9 @@ XLA device) in both modes, in one process: first call (trace + compile + run) an
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import time
-from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
@@ -26,6 +24,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from ibvs_jax import batch  # noqa: E402
+from ibvs_jax._io import write_json  # noqa: E402
 from ibvs_jax import tuning as T  # noqa: E402
 
 GAIN_SETS = {1: ["smc.k"], 2: ["smc.k", "observer.k1"],
@@ -79,13 +78,9 @@ def main(argv=None) -> int:
             rows.append(r)
             print(f"| {B} | {P} | {fwd * 1e3:.1f} | {r['forward_s'] * 1e3:.1f} ({r['forward_s'] / fwd:.1f}x) | "
                   f"{r['reverse_s'] * 1e3:.1f} ({r['reverse_s'] / fwd:.1f}x) | {r['faster']} | {r['auto']} |", flush=True)
-    out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".tmp")
-    tmp.write_text(json.dumps(dict(machine=platform.machine(), cores=os.cpu_count(), jax=jax.__version__,
-                                   forward_max_work=T.FORWARD_MAX_WORK, rows=rows), indent=1))
-    os.replace(tmp, out)
-    print(f"\nwrote {out}")
+    write_json(a.out, dict(machine=platform.machine(), cores=os.cpu_count(), jax=jax.__version__,
+                           forward_max_work=T.FORWARD_MAX_WORK, rows=rows))
+    print(f"\nwrote {a.out}")
     return 0
 
 

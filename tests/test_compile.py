@@ -44,12 +44,16 @@ def test_the_environment_switch(value, expected, monkeypatch):
     assert _compile.cpu_compiler_options() == expected
 
 
-def test_a_bad_level_is_one_line_from_the_cli(tmp_path):
-    env = dict(os.environ, IBVS_JAX_XLA_OPT_LEVEL="fast")
+@pytest.mark.parametrize("var, value, message", [
+    ("IBVS_JAX_XLA_OPT_LEVEL", "fast", "IBVS_JAX_XLA_OPT_LEVEL must be 0, 1, 2, 3 or empty"),
+    ("IBVS_JAX_SMALL_LOOP_BYTES", "big", "IBVS_JAX_SMALL_LOOP_BYTES must be a non-negative integer"),
+])
+def test_a_bad_switch_is_one_line_from_the_cli(var, value, message, tmp_path):
+    env = dict(os.environ, **{var: value})
     p = subprocess.run([sys.executable, "-m", "ibvs_jax.cli", "simulate", "--json", "--out", str(tmp_path)],
                        env=env, capture_output=True, text=True)
     assert p.returncode == 2, p.stderr
-    assert "IBVS_JAX_XLA_OPT_LEVEL must be 0, 1, 2, 3 or empty" in p.stderr and "'fast'" in p.stderr
+    assert message in p.stderr and f"'{value}'" in p.stderr
     assert "Traceback" not in p.stderr
 
 
@@ -104,15 +108,6 @@ def test_a_bad_small_loop_value_is_refused_by_name(value, monkeypatch):
     assert runtime.set_small_loop_option() is None
     with pytest.raises(ValueError, match=f"IBVS_JAX_SMALL_LOOP_BYTES must be a non-negative integer.*'{value}'"):
         _compile.cpu_compiler_options()  # raised when the first program is built
-
-
-def test_a_bad_small_loop_value_is_one_line_from_the_cli(tmp_path):
-    env = dict(os.environ, IBVS_JAX_SMALL_LOOP_BYTES="big")
-    p = subprocess.run([sys.executable, "-m", "ibvs_jax.cli", "simulate", "--json", "--out", str(tmp_path)],
-                       env=env, capture_output=True, text=True)
-    assert p.returncode == 2, p.stderr
-    assert "IBVS_JAX_SMALL_LOOP_BYTES must be a non-negative integer" in p.stderr and "'big'" in p.stderr
-    assert "Traceback" not in p.stderr
 
 
 @pytest.mark.long  # ~20 s (a subprocess and two compiles of the loop); `pytest -m long` runs it
