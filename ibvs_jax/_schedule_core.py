@@ -216,6 +216,15 @@ def warped_profile(sc) -> WarpedProfile:
 
 
 @jax.jit
+def warped_reach(sc) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """``(duration s, s at the last grid point px, total px)`` of :func:`warped_profile`: what the
+    checks of a scheduled scenario need. Compiled (one program per scenario configuration): op by
+    op its RK4 scan and the ~30 small operations around it were compiled one by one, ~1.3 s a call."""
+    p = warped_profile(sc)
+    return p.duration, p.s[-1], p.total
+
+
+@jax.jit
 def limit_ratios(sc) -> tuple[jax.Array, jax.Array]:
     """Per visual step ``|s̈|/A`` and ``|s⃛|/J`` of the scheduled feed (jerk by central differences),
     (T+1,) each; the constant S-curve gives ≤ 1.

@@ -87,8 +87,14 @@ __all__ = [
 from ._schedule_core import (  # noqa: F401  (the traced part; re-exported)
     ACCEL_TOL, EPS, GAIN_NAMES, GRID, KAPPA_RANGE, KINDS, PENALTY_WEIGHT, SMOOTH_PX, Schedule, WarpedProfile,
     _grid_basis, _on_grid, basis, feed_shape, gain_multipliers, limit_ratios, penalty, scheduled_names,
-    warped_profile,
+    warped_profile, warped_reach,
 )
+
+
+@jax.jit
+def _curvature_at(path, s):
+    """κ (1/px) of ``path`` at arc lengths ``s`` (px), compiled (op by op: ~2.8 s of small compiles)."""
+    return path.curvature(path.parameter_at(s))
 
 
 def _smoothed_kappa(path, grid: int, smooth_px: float) -> np.ndarray:
@@ -96,8 +102,7 @@ def _smoothed_kappa(path, grid: int, smooth_px: float) -> np.ndarray:
     L = float(path.length)
     s = np.arange(grid) * (L / grid)
     dtype = path.coef.dtype
-    xi = path.parameter_at(jnp.asarray(s, dtype))
-    kap = np.abs(np.asarray(path.curvature(xi), dtype=np.float64))
+    kap = np.abs(np.asarray(_curvature_at(path, jnp.asarray(s, dtype)), dtype=np.float64))
     if smooth_px > 0:
         ds = L / grid
         lag = np.minimum(np.arange(grid), grid - np.arange(grid)) * ds
@@ -241,15 +246,17 @@ def apply(sc, schedule: Schedule | None = None, *, kind: str = "gains", settle_s
         if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
             raise ValueError(f"n_steps must be an integer >= 1 visual steps; got {n_steps!r}.")
         sc = sc.replace(n_steps=int(n_steps), truncated=True)
-        full = _sim.profile(sc)
-        reached = float(full.s[-1]) >= float(full.total) * (1 - 1e-6) if schedule.on_feed else (
-            n_steps * sc.Tv >= float(full.duration))
+        if schedule.on_feed:
+            _, s_end, total = warped_reach(sc)
+            reached = float(s_end) >= float(total) * (1 - 1e-6)
+        else:
+            reached = n_steps * sc.Tv >= float(_sim.profile(sc).duration)
         return _sim.validate_scenario(sc.replace(truncated=not reached))
     if schedule.on_feed:
         # n_steps from the warped duration: integrate on a generous horizon first.
         base = sc.replace(n_steps=int(math.ceil(3.0 * float(_sim._profile(sc.feed, sc.path).duration) / sc.Tv)) + 1,
                           truncated=True)
-        dur = float(warped_profile(base).duration)
+        dur = float(warped_reach(base)[0])
         sc = sc.replace(n_steps=int(math.ceil((dur + settle_s + margin_s) / sc.Tv)) + 1, truncated=False)
     return _sim.validate_scenario(sc)
 

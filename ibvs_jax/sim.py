@@ -568,9 +568,8 @@ def validate_scenario(sc: Scenario) -> Scenario:
         if arr.dtype.kind == "f" and not np.all(np.isfinite(arr) | np.isposinf(arr)):
             raise ValueError(f"scenario{jax.tree_util.keystr(kp)} must be finite; got {arr!r}.")
     if sc.schedule is not None and sc.schedule.on_feed:
-        prof = profile(sc)
-        duration = float(prof.duration)
-        if float(prof.s[-1]) < float(prof.total) * (1 - 1e-6):
+        duration, s_end, total = (float(x) for x in _schedules.warped_reach(sc))
+        if s_end < total * (1 - 1e-6):
             duration = math.inf  # the warped command does not reach the end within n_steps
     else:
         duration = float(_profile_duration(sc.feed, sc.path))
