@@ -53,7 +53,9 @@ contour error ≤ ε (a quadratic penalty, :func:`ibvs_jax.tuning.tune`).
 
 from __future__ import annotations
 
+import functools
 import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -283,10 +285,12 @@ def schedule_names(sc) -> tuple[str, ...]:
     return names + (("schedule.feed",) if s.on_feed else ())
 
 
+@functools.partial(jax.jit, static_argnames="lap")
 def lap_time(sc, lap: int = 2) -> jax.Array:
     """Duration of lap ``lap`` of the command, s (differentiable in the feed rate and the feed schedule).
 
     Without a feed schedule: the S-curve's time from ``D = (lap−1) L`` to ``lap·L``.
+    Compiled (``lap`` static): op by op, a scheduled scenario's warped profile cost ~2 s a call.
     """
     prof = _sim.profile(sc)
     L = jax.lax.stop_gradient(sc.path.length)
