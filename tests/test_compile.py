@@ -1,7 +1,7 @@
 """The XLA options of the simulation programs (ibvs_jax/_compile.py).
 
 LLVM -O1 on the CPU is a compile-time choice: the same HLO, so every metric
-must equal XLA's default (-O2) build to round-off (float64, encoder quantisation
+must equal XLA's default build to round-off (float64, encoder quantisation
 off: 1e-10 relative; 7e-13 observed in tau_peak, LLVM contracts or orders a few
 operations differently; with quantisation on, a flipped encoder count moves
 tau_peak by ~2 %, as any change of the compiled program does), and the
@@ -23,13 +23,20 @@ import ibvs_jax as ij
 from ibvs_jax import _compile, batch, runtime
 
 
+#: XLA's defaults of the two options (xla/debug_options_flags.cc: backend optimisation level 3, the
+#: CPU fusion emitters on), which the test process's XLA_FLAGS override (tests/conftest.py).
+XLA_DEFAULTS = {"xla_backend_optimization_level": 3, "xla_cpu_use_fusion_emitters": True}
+
+
 @pytest.mark.long  # ~13 s (two compiles of the loop); `pytest -m long` runs it
 def test_cpu_programs_get_the_options_and_equal_the_default_build():
     assert _compile.cpu_compiler_options() == {"xla_backend_optimization_level": 1, "xla_cpu_use_fusion_emitters": True}
     sc = ij.make_scenario(feed_rate=240.0, laps=1, n_steps=120, quantize_encoders=False)  # a short lap, scored
     keys = ij.seed_keys(3, 4)
     ours = batch._batched.lower(sc, keys)
-    default = jax.jit(jax.vmap(batch.rollout_metrics, in_axes=(None, 0))).lower(sc, keys)
+    # XLA's own defaults, set explicitly: the test process's XLA_FLAGS (conftest) change both
+    default = jax.jit(jax.vmap(batch.rollout_metrics, in_axes=(None, 0)),
+                      compiler_options=XLA_DEFAULTS).lower(sc, keys)
     assert ours.as_text() == default.as_text()  # same program; only LLVM's optimisation level differs
     a, b = ours.compile()(sc, keys), default.compile()(sc, keys)
     for f in a._fields:
