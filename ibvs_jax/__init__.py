@@ -20,9 +20,10 @@ __version__ = "0.1.0"
 
 
 def _before_the_backend():
-    from .runtime import set_small_loop_option
+    from .runtime import install_malloc_trim, set_small_loop_option
 
     set_small_loop_option()  # XLA reads XLA_FLAGS once, when JAX starts its backend
+    install_malloc_trim()
 
 
 _before_the_backend()

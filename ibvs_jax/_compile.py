@@ -1,7 +1,7 @@
 """``jit`` for the simulation programs: ``jax.jit`` with XLA options chosen by measurement.
 
 On the CPU backend the closed-loop programs are compiled with LLVM at ``-O1``
-(``xla_backend_optimization_level=1``) instead of XLA:CPU's default ``-O2``:
+(``xla_backend_optimization_level=1``) instead of XLA's default (level 3):
 on the 2-core test machine (BENCHMARKS.md, "Compile options") the compile of the
 B = 256 forward drops 3.45 → 2.94 s, B = 16 3.22 → 2.85 s, the tuner's
 forward-mode gradient 4.0 → 3.5 s, the reverse gradient 5.2 → 4.8 s; run times are

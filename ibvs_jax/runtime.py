@@ -1,5 +1,6 @@
 """Process-wide JAX setup shared by the command line and the studies: CPU host
-devices, XLA:CPU's small-loop option and the persistent compilation cache.
+devices, XLA:CPU's small-loop option, the persistent compilation cache and the
+trim of the compiler's freed memory.
 
 All must run before JAX initialises its backend (the first computation or
 ``jax.devices()``), so this module imports ``jax`` only inside its functions.
@@ -82,6 +83,50 @@ def set_small_loop_option() -> str | None:
         return None
     os.environ["XLA_FLAGS"] = f"{flags} {flag}".strip()
     return flag
+
+
+#: The event jax.monitoring emits once per XLA executable built (a persistent-cache hit included,
+#: with a short duration), ``duration`` in seconds.
+COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
+#: Compiles at least this long are followed by ``malloc_trim(0)`` (:func:`install_malloc_trim`);
+#: the suite's thousands of small eager programs (~0.01-0.1 s each) are not.
+TRIM_AFTER_COMPILE_S = 0.5
+_trim = None  # glibc's malloc_trim once installed (a module global, so that a test can replace it)
+
+
+def _trim_listener(event: str, duration: float, **_) -> None:
+    if event == COMPILE_EVENT and duration >= TRIM_AFTER_COMPILE_S and _trim is not None:
+        _trim(0)
+
+
+def install_malloc_trim() -> bool:
+    """After every XLA compile of at least :data:`TRIM_AFTER_COMPILE_S`, hand the heap the compiler
+    freed back to the OS (glibc's ``malloc_trim(0)``, from a ``jax.monitoring`` listener: host side,
+    never inside a program). glibc keeps freed memory in its arenas, and the buffers a program then
+    allocates are too large to reuse it (``mmap``), so a process that compiles and then runs paid both:
+    the B = 256 reverse gradient's process after its compile held 582 MB, 424 MB trimmed; its peak
+    627 -> 581 MB, the compile's own (BENCHMARKS.md, ninth pass; ``python benchmarks/bench_phases.py``).
+    Only memory malloc already considers free is released. ``IBVS_JAX_MALLOC_TRIM=0`` turns it off;
+    not on a C library without ``malloc_trim`` (musl, macOS). Returns whether it is installed."""
+    global _trim
+    if _trim is not None:
+        return True
+    if os.environ.get("IBVS_JAX_MALLOC_TRIM", "1").strip().lower() in ("0", "false", "no", "off"):
+        return False
+    if not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+
+    try:
+        fn = ctypes.CDLL(None).malloc_trim  # the process's own C library
+    except (OSError, AttributeError):
+        return False
+    fn.argtypes, fn.restype = [ctypes.c_size_t], ctypes.c_int
+    import jax.monitoring
+
+    jax.monitoring.register_event_duration_secs_listener(_trim_listener)
+    _trim = fn
+    return True
 
 
 def _backend_started() -> bool:

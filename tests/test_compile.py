@@ -141,3 +141,27 @@ def test_one_function_loops_equal_the_thunk_runtime():
         np.testing.assert_allclose(np.asarray(getattr(ours, f), np.float64), thunks[f], rtol=1e-10, atol=1e-12,
                                    err_msg=f)
     assert float(jnp.mean(ours.contour_rms)) > 0
+
+
+# --------------------------------------------------------------------------- malloc_trim after long compiles
+
+
+def test_malloc_trim_is_installed_and_runs_only_after_long_compiles(monkeypatch):
+    assert runtime.install_malloc_trim() is True  # glibc Linux (the CI machine): installed at import
+    assert runtime._trim is not None
+    calls = []
+    monkeypatch.setattr(runtime, "_trim", lambda pad: calls.append(pad) or 1)
+    runtime._trim_listener(runtime.COMPILE_EVENT, runtime.TRIM_AFTER_COMPILE_S + 0.1, fun_name="jit(f)")
+    runtime._trim_listener(runtime.COMPILE_EVENT, runtime.TRIM_AFTER_COMPILE_S / 10)  # a small eager program
+    runtime._trim_listener("/jax/some/other/event", 10.0)
+    assert calls == [0]
+    # and jax really calls the listener with this event: a compile counts once it is long enough
+    monkeypatch.setattr(runtime, "TRIM_AFTER_COMPILE_S", 0.0)
+    jax.jit(lambda x: jnp.sin(x) * 3.25 + 0.125)(jnp.ones(7)).block_until_ready()
+    assert len(calls) >= 2
+
+
+def test_malloc_trim_switch_off(monkeypatch):
+    monkeypatch.setattr(runtime, "_trim", None)
+    monkeypatch.setenv("IBVS_JAX_MALLOC_TRIM", "0")
+    assert runtime.install_malloc_trim() is False and runtime._trim is None

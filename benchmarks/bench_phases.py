@@ -1,0 +1,154 @@
+"""Where a program's compile time and a process's memory go, phase by phase (issue 12, ninth pass).
+
+Each program runs in a fresh subprocess. It prints the process's resident memory (current and
+peak, MB) after each phase — ``import jax``, the first JAX operation (the CPU client), ``import
+ibvs_jax``, building the program's scenario and arguments, the compile, the runs — and the compile
+split into Python tracing, lowering and XLA (``jax.jit(f).trace / .lower / .compile`` timed
+apart), with the traced program's size in jaxpr equations (nested ones included). Programs:
+``forward`` (``batch._batched``, B = 256), ``fwdgrad`` / ``reverse`` (the tuner's per-seed
+value-and-gradient, forward mode B = 16 / reverse mode B = 256; ``benchmarks/_programs.py``);
+``forward+reverse`` runs both in one process, one after the other (the times printed are the
+last one's). ``IBVS_JAX_MALLOC_TRIM=0`` in ``--env`` turns the package's trim after compiles off.
+
+``--leaves``: the whole-Scenario gradient ``jax.value_and_grad(batch._loss)`` with respect to one
+group of the scenario's leaves at a time (``smc``, ``robot``, ``path``, ...) at ``--seeds`` seeds,
+its run time over the forward's: which leaves make the Scenario-shaped gradient dearer than the
+gains' one. ``--env NAME=VALUE`` (repeatable) sets a variable in the workers (e.g.
+``MALLOC_ARENA_MAX=1``). Nothing here is asserted in a test.
+
+    python benchmarks/bench_phases.py [--programs forward,reverse,forward+reverse] [--rounds 2] \\
+        [--env IBVS_JAX_MALLOC_TRIM=0] [--env MALLOC_ARENA_MAX=1]
+    python benchmarks/bench_phases.py --leaves smc,robot,camera,path,all [--seeds 64]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+from pathlib import Path
+
+from ibvs_jax._io import write_json  # the driver only; each worker imports ibvs_jax afresh
+
+HERE = Path(__file__).resolve().parent
+
+WORKER = r'''
+import json, os, resource, sys, time
+sys.path.insert(0, os.environ["BENCH_DIR"])
+t0 = time.perf_counter()
+rows = []
+def mark(phase):
+    cur = next(int(l.split()[1]) / 1024 for l in open("/proc/self/status") if l.startswith("VmRSS"))
+    rows.append(dict(phase=phase, t_s=time.perf_counter() - t0, rss_mb=cur,
+                     peak_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
+import jax, jax.numpy as jnp
+mark("import jax")
+jnp.ones(3).block_until_ready()
+mark("first JAX operation")
+import ibvs_jax as ij
+from ibvs_jax import _compile, batch
+mark("import ibvs_jax")
+what, reps = sys.argv[1], int(os.environ["BENCH_REPS"])
+
+def eqns(j):
+    n = 0
+    for e in j.eqns:
+        n += 1
+        for p in e.params.values():
+            for q in (p if isinstance(p, (tuple, list)) else [p]):
+                inner = getattr(q, "jaxpr", q)
+                inner = getattr(inner, "jaxpr", inner)
+                if hasattr(inner, "eqns"):
+                    n += eqns(inner)
+    return n
+
+def timed(f, args):
+    jax.block_until_ready(f(*args)); ts = []
+    for _ in range(reps):
+        t = time.perf_counter(); jax.block_until_ready(f(*args)); ts.append(time.perf_counter() - t)
+    return min(ts)
+
+out = {}
+if what.startswith("leaves:"):
+    group, B = what[7:].split("@")
+    sc, keys = ij.make_scenario(), ij.seed_keys(0, int(B))
+    mark("scenario")
+    if group == "all":
+        vg = jax.jit(jax.value_and_grad(batch._loss))
+        g_args = (sc, keys)
+    else:
+        part = {f: getattr(sc, f) for f in group.split("+")}
+        vg = jax.jit(jax.value_and_grad(lambda p, k: batch._loss(sc.replace(**p), k)))
+        g_args = (part, keys)
+    out["fwd_s"] = timed(jax.jit(batch._loss), (sc, keys))
+    out["grad_s"] = timed(vg, g_args)
+    out["ratio"] = out["grad_s"] / out["fwd_s"]
+else:
+    from _programs import build
+    for name in what.split("+"):  # several programs: one after the other in this process
+        f, args = build(name)
+        mark(f"{name}: scenario and arguments")
+        g = jax.jit(getattr(f, "__wrapped__", f), compiler_options=_compile.cpu_compiler_options() or None)
+        t = time.perf_counter(); tr = g.trace(*args); out["trace_s"] = time.perf_counter() - t
+        t = time.perf_counter(); lo = tr.lower(); out["lower_s"] = time.perf_counter() - t
+        t = time.perf_counter(); c = lo.compile(); out["xla_s"] = time.perf_counter() - t
+        out["jaxpr_eqns"] = eqns(tr.jaxpr.jaxpr)
+        mark(f"{name}: compiled")
+        out["run_s"] = timed(c, args)
+        mark(f"{name}: runs")
+print("@@" + json.dumps(dict(out, phases=rows)))
+'''
+
+
+def _cell(what: str, reps: int, env_extra: dict) -> dict:
+    env = dict(os.environ, BENCH_DIR=str(HERE), BENCH_REPS=str(reps), **env_extra)
+    p = subprocess.run([sys.executable, "-c", WORKER, what], capture_output=True, text=True, env=env)
+    line = next((x for x in p.stdout.splitlines() if x.startswith("@@")), None)
+    if p.returncode or line is None:
+        return {"failed": (p.stderr or p.stdout)[-400:]}
+    return json.loads(line[2:])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--programs", default="forward,reverse", help="forward, fwdgrad, reverse")
+    ap.add_argument("--leaves", default=None, help="leaf groups of the Scenario ('robot', 'smc+pi', 'all', ...)")
+    ap.add_argument("--seeds", type=int, default=64, help="batch of the --leaves gradients")
+    ap.add_argument("--rounds", type=int, default=1)
+    ap.add_argument("--reps", type=int, default=3, help="timed runs after the first (the minimum is kept)")
+    ap.add_argument("--env", action="append", default=[], help="NAME=VALUE for the workers (repeatable)")
+    ap.add_argument("--out", default="results/bench_phases.json")
+    a = ap.parse_args(argv)
+    env_extra = {}
+    for kv in a.env:
+        if "=" not in kv:
+            ap.error(f"--env must be NAME=VALUE; got {kv!r}")
+        k, v = kv.split("=", 1)
+        env_extra[k] = v
+    cells = ([f"leaves:{g}@{a.seeds}" for g in a.leaves.split(",")] if a.leaves
+             else [p.strip() for p in a.programs.split(",")])
+    res = []
+    for r in range(a.rounds):
+        for what in cells:
+            out = _cell(what, a.reps, env_extra)
+            res.append(dict(round=r, what=what, **out))
+            if "failed" in out:
+                print(f"{what}: failed: {out['failed']}", file=sys.stderr)
+                continue
+            if what.startswith("leaves:"):
+                print(f"| {what[7:]} | forward {out['fwd_s'] * 1e3:.0f} ms | gradient {out['grad_s'] * 1e3:.0f} ms "
+                      f"| **{out['ratio']:.2f}×** |", flush=True)
+                continue
+            ph = " · ".join(f"{x['phase']} {x['rss_mb']:.0f}/{x['peak_mb']:.0f}" for x in out["phases"])
+            print(f"| {what} | trace {out['trace_s']:.2f} s | lower {out['lower_s']:.2f} s | XLA {out['xla_s']:.2f} s "
+                  f"| {out['jaxpr_eqns']} eqns | run {out['run_s'] * 1e3:.0f} ms | RSS MB now/peak: {ph} |", flush=True)
+    write_json(a.out, dict(machine=platform.processor() or platform.machine(), cpus=os.cpu_count(),
+                           env=env_extra, results=res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
