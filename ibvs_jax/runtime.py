@@ -104,8 +104,9 @@ def install_malloc_trim() -> bool:
     freed back to the OS (glibc's ``malloc_trim(0)``, from a ``jax.monitoring`` listener: host side,
     never inside a program). glibc keeps freed memory in its arenas, and the buffers a program then
     allocates are too large to reuse it (``mmap``), so a process that compiles and then runs paid both:
-    the B = 256 reverse gradient's process after its compile held 582 MB, 424 MB trimmed; its peak
-    627 -> 581 MB, the compile's own (BENCHMARKS.md, ninth pass; ``python benchmarks/bench_phases.py``).
+    the B = 256 reverse gradient's process held 582 MB after its compile, 425 MB trimmed, and peaked
+    at 654-656 MB untrimmed, 532-577 MB trimmed (the compile's own peak; BENCHMARKS.md, ninth pass;
+    ``python benchmarks/bench_phases.py``).
     Only memory malloc already considers free is released. ``IBVS_JAX_MALLOC_TRIM=0`` turns it off;
     not on a C library without ``malloc_trim`` (musl, macOS). Returns whether it is installed."""
     global _trim
