@@ -14,7 +14,8 @@ last one's). ``IBVS_JAX_MALLOC_TRIM=0`` in ``--env`` turns the package's trim af
 group of the scenario's leaves at a time (``smc``, ``robot``, ``path``, ...) at ``--seeds`` seeds,
 its run time over the forward's: which leaves make the Scenario-shaped gradient dearer than the
 gains' one. ``--env NAME=VALUE`` (repeatable) sets a variable in the workers (e.g.
-``MALLOC_ARENA_MAX=1``). Nothing here is asserted in a test.
+``MALLOC_ARENA_MAX=1``); ``--xla KEY=VALUE`` (repeatable) adds an XLA option to the programs'
+``compiler_options``. Nothing here is asserted in a test.
 
     python benchmarks/bench_phases.py [--programs forward,reverse,forward+reverse] [--rounds 2] \\
         [--env IBVS_JAX_MALLOC_TRIM=0] [--env MALLOC_ARENA_MAX=1]
@@ -91,7 +92,8 @@ else:
     for name in what.split("+"):  # several programs: one after the other in this process
         f, args = build(name)
         mark(f"{name}: scenario and arguments")
-        g = jax.jit(getattr(f, "__wrapped__", f), compiler_options=_compile.cpu_compiler_options() or None)
+        opts = dict(_compile.cpu_compiler_options(), **json.loads(os.environ.get("BENCH_XLA", "{}")))
+        g = jax.jit(getattr(f, "__wrapped__", f), compiler_options=opts or None)
         t = time.perf_counter(); tr = g.trace(*args); out["trace_s"] = time.perf_counter() - t
         t = time.perf_counter(); lo = tr.lower(); out["lower_s"] = time.perf_counter() - t
         t = time.perf_counter(); c = lo.compile(); out["xla_s"] = time.perf_counter() - t
@@ -120,6 +122,9 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=1)
     ap.add_argument("--reps", type=int, default=3, help="timed runs after the first (the minimum is kept)")
     ap.add_argument("--env", action="append", default=[], help="NAME=VALUE for the workers (repeatable)")
+    ap.add_argument("--xla", action="append", default=[],
+                    help="KEY=VALUE: an XLA DebugOptions field added to the programs' compiler_options "
+                         "(e.g. xla_llvm_disable_expensive_passes=true; repeatable)")
     ap.add_argument("--out", default="results/bench_phases.json")
     a = ap.parse_args(argv)
     env_extra = {}
@@ -128,6 +133,14 @@ def main(argv=None) -> int:
             ap.error(f"--env must be NAME=VALUE; got {kv!r}")
         k, v = kv.split("=", 1)
         env_extra[k] = v
+    xla = {}
+    for kv in a.xla:
+        k, _, v = kv.partition("=")
+        if not v:
+            ap.error(f"--xla must be KEY=VALUE; got {kv!r}")
+        xla[k] = {"true": True, "false": False}.get(v.lower(), int(v) if v.lstrip("-").isdigit() else v)
+    if xla:
+        env_extra["BENCH_XLA"] = json.dumps(xla)
     cells = ([f"leaves:{g}@{a.seeds}" for g in a.leaves.split(",")] if a.leaves
              else [p.strip() for p in a.programs.split(",")])
     res = []
