@@ -147,7 +147,11 @@ def test_one_function_loops_equal_the_thunk_runtime():
 
 
 def test_malloc_trim_is_installed_and_runs_only_after_long_compiles(monkeypatch):
-    assert runtime.install_malloc_trim() is True  # glibc Linux (the CI machine): installed at import
+    monkeypatch.delenv("IBVS_JAX_MALLOC_TRIM", raising=False)  # installed at import unless switched off
+    if not sys.platform.startswith("linux"):  # no glibc: never installed
+        assert runtime.install_malloc_trim() is False
+        return
+    assert runtime.install_malloc_trim() is True  # glibc Linux (the CI machine)
     assert runtime._trim is not None
     calls = []
     monkeypatch.setattr(runtime, "_trim", lambda pad: calls.append(pad) or 1)
