@@ -32,12 +32,13 @@ def cpu_compiler_options() -> dict:
     """``compiler_options`` of every program made by :func:`jit` on the CPU backend,
     from ``IBVS_JAX_XLA_OPT_LEVEL`` (default 1; read when the first program is built,
     so that a bad value is a ``ValueError`` there, which the CLI reports in one line). A bad
-    ``IBVS_JAX_SMALL_LOOP_BYTES``, found at import (:func:`ibvs_jax.runtime.set_small_loop_option`),
-    is raised here for the same reason."""
+    ``IBVS_JAX_SMALL_LOOP_BYTES`` or ``IBVS_JAX_MALLOC_TRIM``, found at import
+    (:mod:`ibvs_jax.runtime`), is raised here for the same reason."""
     from . import runtime
 
-    if runtime.small_loop_error is not None:
-        raise runtime.small_loop_error
+    for err in (runtime.small_loop_error, runtime.malloc_trim_error):
+        if err is not None:
+            raise err
     level = os.environ.get("IBVS_JAX_XLA_OPT_LEVEL", "1").strip()
     if level == "":
         return {}

@@ -52,6 +52,8 @@ import time
 import jax
 import numpy as np
 
+from .runtime import env_switch
+
 #: JAX configuration values left out of the key: they do not change a trace.
 _CONFIG_IGNORED = re.compile(r"cache|log|traceback|profil|timeout|topology|coordinat|distributed|mock|platform")
 #: With one of these on, the plain jit is used (they change how programs run, not only what they are).
@@ -75,11 +77,8 @@ def get_dir() -> str | None:
     """The cache directory, or None when off: the one :func:`set_dir` gave
     (:func:`ibvs_jax.runtime.enable_compile_cache` does), else
     ``$IBVS_JAX_TRACE_CACHE_DIR``; ``IBVS_JAX_TRACE_CACHE=0`` turns it off."""
-    switch = os.environ.get("IBVS_JAX_TRACE_CACHE", "").strip().lower()
-    if switch in ("0", "false", "off", "no"):
+    if not env_switch("IBVS_JAX_TRACE_CACHE"):
         return None
-    if switch not in ("", "1", "true", "on", "yes"):
-        raise ValueError(f"IBVS_JAX_TRACE_CACHE must be 0 (off) or 1 (on, the default); got {switch!r}.")
     return _dir or os.environ.get("IBVS_JAX_TRACE_CACHE_DIR") or None
 
 

@@ -85,6 +85,22 @@ def set_small_loop_option() -> str | None:
     return flag
 
 
+def env_switch(name: str, default: bool = True) -> bool:
+    """An on/off environment switch of the package: ``0/false/off/no`` or ``1/true/on/yes`` (any
+    case), unset or empty = ``default``; anything else is a ``ValueError`` naming it."""
+    v = os.environ.get(name, "").strip().lower()
+    if v in ("0", "false", "off", "no"):
+        return False
+    if v in ("1", "true", "on", "yes"):
+        return True
+    if v == "":
+        return default
+    raise ValueError(f"{name} must be 0 (off) or 1 (on, the default); got {v!r}.")
+
+
+#: A bad ``IBVS_JAX_MALLOC_TRIM``, found at import: raised with ``small_loop_error`` (same reason).
+malloc_trim_error: ValueError | None = None
+
 #: The event jax.monitoring emits once per XLA executable built (a persistent-cache hit included,
 #: with a short duration), ``duration`` in seconds.
 COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
@@ -107,12 +123,17 @@ def install_malloc_trim() -> bool:
     the B = 256 reverse gradient's process held 582 MB after its compile, 425 MB trimmed, and peaked
     at 654-656 MB untrimmed, 532-577 MB trimmed (the compile's own peak; BENCHMARKS.md, ninth pass;
     ``python benchmarks/bench_phases.py``).
-    Only memory malloc already considers free is released. ``IBVS_JAX_MALLOC_TRIM=0`` turns it off;
+    Only memory malloc already considers free is released. ``IBVS_JAX_MALLOC_TRIM=0`` turns it off
+    (a value other than 0/1 is a ``ValueError`` at the first program, like ``small_loop_error``);
     not on a C library without ``malloc_trim`` (musl, macOS). Returns whether it is installed."""
-    global _trim
+    global _trim, malloc_trim_error
     if _trim is not None:
         return True
-    if os.environ.get("IBVS_JAX_MALLOC_TRIM", "1").strip().lower() in ("0", "false", "no", "off"):
+    try:
+        if not env_switch("IBVS_JAX_MALLOC_TRIM"):
+            return False
+    except ValueError as e:
+        malloc_trim_error = e  # raised when the first program is built (one line from the CLI)
         return False
     if not sys.platform.startswith("linux"):
         return False

@@ -54,6 +54,7 @@ def test_the_environment_switch(value, expected, monkeypatch):
 @pytest.mark.parametrize("var, value, message", [
     ("IBVS_JAX_XLA_OPT_LEVEL", "fast", "IBVS_JAX_XLA_OPT_LEVEL must be 0, 1, 2, 3 or empty"),
     ("IBVS_JAX_SMALL_LOOP_BYTES", "big", "IBVS_JAX_SMALL_LOOP_BYTES must be a non-negative integer"),
+    ("IBVS_JAX_MALLOC_TRIM", "maybe", "IBVS_JAX_MALLOC_TRIM must be 0 (off) or 1 (on, the default)"),
 ])
 def test_a_bad_switch_is_one_line_from_the_cli(var, value, message, tmp_path):
     env = dict(os.environ, **{var: value})
@@ -169,3 +170,12 @@ def test_malloc_trim_switch_off(monkeypatch):
     monkeypatch.setattr(runtime, "_trim", None)
     monkeypatch.setenv("IBVS_JAX_MALLOC_TRIM", "0")
     assert runtime.install_malloc_trim() is False and runtime._trim is None
+
+
+def test_a_bad_malloc_trim_switch_is_refused_at_the_first_program(monkeypatch):
+    monkeypatch.setattr(runtime, "_trim", None)
+    monkeypatch.setattr(runtime, "malloc_trim_error", None)
+    monkeypatch.setenv("IBVS_JAX_MALLOC_TRIM", "maybe")
+    assert runtime.install_malloc_trim() is False and runtime._trim is None
+    with pytest.raises(ValueError, match="IBVS_JAX_MALLOC_TRIM must be 0 .* got 'maybe'"):
+        _compile.cpu_compiler_options()
