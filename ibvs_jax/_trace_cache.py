@@ -52,7 +52,7 @@ import time
 import jax
 import numpy as np
 
-from .runtime import env_switch
+from ._env import env_switch
 
 #: JAX configuration values left out of the key: they do not change a trace.
 _CONFIG_IGNORED = re.compile(r"cache|log|traceback|profil|timeout|topology|coordinat|distributed|mock|platform")

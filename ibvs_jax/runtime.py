@@ -11,6 +11,8 @@ from __future__ import annotations
 import os
 import sys
 
+from ._env import env_switch
+
 #: XLA:CPU compiles a ``while`` loop into one function (instead of running its body kernel by
 #: kernel on the thunk runtime, with a dispatch per kernel per iteration) when the loop's bytes
 #: accessed — HloCostAnalysis: the body's times the trip count — are below
@@ -83,19 +85,6 @@ def set_small_loop_option() -> str | None:
         return None
     os.environ["XLA_FLAGS"] = f"{flags} {flag}".strip()
     return flag
-
-
-def env_switch(name: str, default: bool = True) -> bool:
-    """An on/off environment switch of the package: ``0/false/off/no`` or ``1/true/on/yes`` (any
-    case), unset or empty = ``default``; anything else is a ``ValueError`` naming it."""
-    v = os.environ.get(name, "").strip().lower()
-    if v in ("0", "false", "off", "no"):
-        return False
-    if v in ("1", "true", "on", "yes"):
-        return True
-    if v == "":
-        return default
-    raise ValueError(f"{name} must be 0 (off) or 1 (on, the default); got {v!r}.")
 
 
 #: A bad ``IBVS_JAX_MALLOC_TRIM``, found at import: raised with ``small_loop_error`` (same reason).
