@@ -16,13 +16,14 @@ from ibvs_jax import tuning as T
 PROGRAMS = ("forward", "fwdgrad", "reverse")
 
 
-def build(what: str):
+def build(what: str, B: int | None = None):
+    """``(program, args)``; ``B`` overrides the batch (default 256, ``fwdgrad`` 16)."""
     if what not in PROGRAMS:
         raise SystemExit(f"program must be one of {PROGRAMS}; got {what!r}")
     sc = ij.make_scenario()
     if what == "forward":
-        return batch._batched, (sc, ij.seed_keys(0, 256))
-    B = 16 if what == "fwdgrad" else 256
+        return batch._batched, (sc, ij.seed_keys(0, B or 256))
+    B = B or (16 if what == "fwdgrad" else 256)
     names = T.default_gains(sc)
     theta = {n: jnp.log(T.get_path(sc, n)) for n in names}
     keys, ukeys = ij.seed_keys(0, B), jax.random.split(jax.random.key(1), B)

@@ -114,8 +114,6 @@ def main(argv=None) -> int:
         res = {"old": [], "new": []}
         for r in range(a.rounds):
             for which in (("old", "new") if r % 2 == 0 else ("new", "old")):
-                if which == "old" and cfg["mode"] == "forward":
-                    continue  # the previous version has no forward mode
                 res[which].append(run_one(getattr(a, which), cfg))
                 print(f"[{time.strftime('%H:%M:%S')}] {which} {cfg}: {res[which][-1]}", file=sys.stderr, flush=True)
         rows.append((cfg, res))

@@ -8,9 +8,10 @@ its ``XLA_FLAGS``:
 * ``eager``: seconds to run ``--shapes`` rounds of six eager ops at a new shape each round (so
   every op compiles: ~6 × shapes compilations);
 * ``loop``: the B = 256 float32 forward (``jax.vmap`` of the closed loop under ``jax.jit``)
-  compiled with ``ibvs_jax._compile.cpu_compiler_options()`` — which pins the fusion emitters on
-  — and with the previous main's options (``-O1`` only: the emitters follow the flags): compile s
-  and run ms (minimum of 4).
+  compiled with ``ibvs_jax._compile.cpu_compiler_options()`` — the library's options at this size,
+  which set the fusion emitters whatever the flags (off up to 2048 seeds per device since the tenth
+  pass; on in the seventh) — and with ``-O1`` only (the emitters follow the flags): compile s and
+  run ms (minimum of 4).
 
     python benchmarks/bench_eager.py [--shapes 60] [--skip-loop]
 """
@@ -43,7 +44,7 @@ else:
     import ibvs_jax as ij
     from ibvs_jax import _compile, sim
     sc, keys = ij.default_scenario(), ij.seed_keys(0, 256)
-    # unpinned: the previous main's options (-O1 only), so the emitters follow XLA_FLAGS
+    # unpinned: -O1 only, so the emitters follow XLA_FLAGS
     opts = {"xla_backend_optimization_level": 1} if what == "loop-unpinned" else _compile.cpu_compiler_options()
     f = jax.jit(jax.vmap(lambda k: sim._simulate(sc, k).f[-1]), compiler_options=opts or None)
     lowered = f.lower(keys)

@@ -6,7 +6,8 @@ ibvs_jax``, building the program's scenario and arguments, the compile, the runs
 split into Python tracing, lowering and XLA (``jax.jit(f).trace / .lower / .compile`` timed
 apart), with the traced program's size in jaxpr equations (nested ones included). Programs:
 ``forward`` (``batch._batched``, B = 256), ``fwdgrad`` / ``reverse`` (the tuner's per-seed
-value-and-gradient, forward mode B = 16 / reverse mode B = 256; ``benchmarks/_programs.py``);
+value-and-gradient, forward mode B = 16 / reverse mode B = 256; ``benchmarks/_programs.py``;
+``--batch`` sets another B), compiled with the library's options for their arguments;
 ``forward+reverse`` runs both in one process, one after the other (the times printed are the
 last one's). ``IBVS_JAX_MALLOC_TRIM=0`` in ``--env`` turns the package's trim after compiles off.
 
@@ -15,10 +16,12 @@ group of the scenario's leaves at a time (``smc``, ``robot``, ``path``, ...) at 
 its run time over the forward's: which leaves make the Scenario-shaped gradient dearer than the
 gains' one. ``--env NAME=VALUE`` (repeatable) sets a variable in the workers (e.g.
 ``MALLOC_ARENA_MAX=1``); ``--xla KEY=VALUE`` (repeatable) adds an XLA option to the programs'
-``compiler_options``. Nothing here is asserted in a test.
+``compiler_options`` (``--xla xla_cpu_use_fusion_emitters=true``: the emitters the library turns off
+up to 2048 seeds per device). Nothing here is asserted in a test.
 
     python benchmarks/bench_phases.py [--programs forward,reverse,forward+reverse] [--rounds 2] \\
         [--env IBVS_JAX_MALLOC_TRIM=0] [--env MALLOC_ARENA_MAX=1]
+    python benchmarks/bench_phases.py --programs forward --batch 4096 [--xla xla_cpu_use_fusion_emitters=false]
     python benchmarks/bench_phases.py --leaves smc,robot,camera,path,all [--seeds 64]
 """
 
@@ -90,9 +93,11 @@ if what.startswith("leaves:"):
 else:
     from _programs import build
     for name in what.split("+"):  # several programs: one after the other in this process
-        f, args = build(name)
+        f, args = build(name, int(os.environ.get("BENCH_BATCH", "0")) or None)
         mark(f"{name}: scenario and arguments")
-        opts = dict(_compile.cpu_compiler_options(), **json.loads(os.environ.get("BENCH_XLA", "{}")))
+        # the library's options for these arguments (the fusion emitters follow the batch), then --xla's
+        base = f._options(args) if hasattr(f, "_options") else _compile.cpu_compiler_options()
+        opts = dict(base, **json.loads(os.environ.get("BENCH_XLA", "{}")))
         g = jax.jit(getattr(f, "__wrapped__", f), compiler_options=opts or None)
         t = time.perf_counter(); tr = g.trace(*args); out["trace_s"] = time.perf_counter() - t
         t = time.perf_counter(); lo = tr.lower(); out["lower_s"] = time.perf_counter() - t
@@ -119,6 +124,7 @@ def main(argv=None) -> int:
     ap.add_argument("--programs", default="forward,reverse", help="forward, fwdgrad, reverse")
     ap.add_argument("--leaves", default=None, help="leaf groups of the Scenario ('robot', 'smc+pi', 'all', ...)")
     ap.add_argument("--seeds", type=int, default=64, help="batch of the --leaves gradients")
+    ap.add_argument("--batch", type=int, default=None, help="batch of --programs (default 256, fwdgrad 16)")
     ap.add_argument("--rounds", type=int, default=1)
     ap.add_argument("--reps", type=int, default=3, help="timed runs after the first (the minimum is kept)")
     ap.add_argument("--env", action="append", default=[], help="NAME=VALUE for the workers (repeatable)")
@@ -141,6 +147,8 @@ def main(argv=None) -> int:
         xla[k] = {"true": True, "false": False}.get(v.lower(), int(v) if v.lstrip("-").isdigit() else v)
     if xla:
         env_extra["BENCH_XLA"] = json.dumps(xla)
+    if a.batch:
+        env_extra["BENCH_BATCH"] = str(a.batch)
     cells = ([f"leaves:{g}@{a.seeds}" for g in a.leaves.split(",")] if a.leaves
              else [p.strip() for p in a.programs.split(",")])
     res = []

@@ -11,8 +11,17 @@ machine-code optimisation differs: the metrics equal the default build to round-
 ``-O0`` compiles faster still but runs 3.8-5.7× slower. Other backends (GPU) keep
 XLA's defaults: nothing was measured there.
 
+XLA:CPU's MLIR *fusion emitters* are off for a program of up to
+:data:`FUSION_EMITTERS_MIN_SEEDS` seeds per device (the loop of such a program
+is compiled into one function by XLA's legacy IR emitter anyway, see
+:mod:`ibvs_jax.runtime`; the emitters build every fusion outside it as a kernel of
+its own): the B = 256 forward compiles in ~40 % less XLA time (2.0-2.4 vs
+3.4-5.0 s), the tuner's reverse gradient 4.6-4.8 vs 5.4-6.3 s, with run times
+equal within noise (BENCHMARKS.md, tenth pass). From 4096 seeds per device the
+emitters' kernels run 7-9 % faster, so larger batches keep them on.
+
 ``IBVS_JAX_XLA_OPT_LEVEL`` overrides the level on the CPU; ``""``
-keeps XLA's default. The options take part in the persistent cache's key.
+keeps XLA's defaults (both options). The options take part in the persistent cache's key.
 
 A program made with a ``cache_key`` also uses :mod:`ibvs_jax._trace_cache` when
 that is on (:func:`ibvs_jax.runtime.enable_compile_cache`): a second process
@@ -28,10 +37,17 @@ import jax
 from . import _trace_cache
 
 
-def cpu_compiler_options() -> dict:
-    """``compiler_options`` of every program made by :func:`jit` on the CPU backend,
-    from ``IBVS_JAX_XLA_OPT_LEVEL`` (default 1; read when the first program is built,
-    so that a bad value is a ``ValueError`` there, which the CLI reports in one line). A bad
+#: Seeds per device from which a program made with ``jit(..., seeds_arg=i)`` keeps XLA:CPU's
+#: fusion emitters on (measured: equal run times at 256 and 1024 seeds, the emitters 7-9 % faster
+#: at 4096; their compile costs ~1.5 s more at every size).
+FUSION_EMITTERS_MIN_SEEDS = 2048
+
+
+def cpu_compiler_options(fusion_emitters: bool = False) -> dict:
+    """``compiler_options`` of a program made by :func:`jit` on the CPU backend: LLVM's
+    level from ``IBVS_JAX_XLA_OPT_LEVEL`` (default 1; read when the first program is built,
+    so that a bad value is a ``ValueError`` there, which the CLI reports in one line) and
+    the fusion emitters on or off (``fusion_emitters``). A bad
     ``IBVS_JAX_SMALL_LOOP_BYTES`` or ``IBVS_JAX_MALLOC_TRIM``, found at import
     (:mod:`ibvs_jax.runtime`), is raised here for the same reason."""
     from . import runtime
@@ -44,10 +60,21 @@ def cpu_compiler_options() -> dict:
         return {}
     if level not in ("0", "1", "2", "3"):
         raise ValueError(f"IBVS_JAX_XLA_OPT_LEVEL must be 0, 1, 2, 3 or empty (XLA's default); got {level!r}.")
-    # Pinned to XLA's default (on): the tests turn the fusion emitters off globally to compile their
-    # many small eager programs faster (tests/conftest.py); the closed loops must still be built the
-    # way users get them (off, the B = 256 forward runs ~1.5x slower).
-    return {"xla_backend_optimization_level": int(level), "xla_cpu_use_fusion_emitters": True}
+    # Always set, whatever XLA_FLAGS say (the tests turn the emitters off globally for their small
+    # eager programs, tests/conftest.py): the library's programs are built the way users get them.
+    return {"xla_backend_optimization_level": int(level), "xla_cpu_use_fusion_emitters": bool(fusion_emitters)}
+
+
+def per_device_seeds(x) -> int:
+    """Leading length of the first array leaf of ``x`` over the number of devices it is
+    sharded on (0 for no array or a scalar): the seeds each device's program runs."""
+    leaves = jax.tree_util.tree_leaves(x)
+    shape = getattr(leaves[0], "shape", ()) if leaves else ()
+    if not shape:
+        return 0
+    sharding = getattr(leaves[0], "sharding", None)
+    n_dev = len(getattr(sharding, "device_set", ())) or 1
+    return int(shape[0]) // n_dev
 
 
 class _Jit:
@@ -63,11 +90,16 @@ class _Jit:
     trace cache on, a top-level call without keyword arguments runs the
     :mod:`jax.export`-ed program: loaded from the cache, or traced once and
     stored. Outputs equal the plain jit's bitwise. ``lower``/``trace`` (via
-    attribute access) are the plain jit's: the same StableHLO."""
+    attribute access) are the plain jit's: the same StableHLO.
 
-    def __init__(self, fun, kwargs, cache_key=None):
-        self._fun, self._kwargs, self._cache_key = fun, kwargs, cache_key
-        self._top = self._nested = None
+    With ``seeds_arg`` (the index of the seed-batched argument, e.g. the keys), a call
+    whose batch has at least :data:`FUSION_EMITTERS_MIN_SEEDS` seeds per device is
+    compiled with the fusion emitters on, a smaller one (and any program without
+    ``seeds_arg``) with them off."""
+
+    def __init__(self, fun, kwargs, cache_key=None, seeds_arg=None):
+        self._fun, self._kwargs, self._cache_key, self._seeds_arg = fun, kwargs, cache_key, seeds_arg
+        self._top, self._nested = {}, None  # top: fusion emitters on/off -> jax.jit
         self._exported = {}  # (tree, leaf signature, config) -> (jitted exported call, out_tree), or False
         # static or donated arguments would need their own handling in the exported call: plain jit
         self._cacheable = cache_key is not None and not any(
@@ -75,18 +107,23 @@ class _Jit:
         self.__wrapped__ = fun
         self.__doc__ = getattr(fun, "__doc__", None)
 
-    def _options(self):
-        return cpu_compiler_options() if jax.default_backend() == "cpu" else {}
+    def _emitters(self, args) -> bool:
+        i = self._seeds_arg
+        return i is not None and len(args) > i and per_device_seeds(args[i]) >= FUSION_EMITTERS_MIN_SEEDS
 
-    def _get(self, nested: bool = False):
+    def _options(self, args=()):
+        return cpu_compiler_options(self._emitters(args)) if jax.default_backend() == "cpu" else {}
+
+    def _get(self, nested: bool = False, args=()):
         if nested:
             if self._nested is None:
                 self._nested = jax.jit(self._fun, **self._kwargs)
             return self._nested
-        if self._top is None:
-            opts = self._options()
-            self._top = jax.jit(self._fun, compiler_options=opts or None, **self._kwargs) if opts else self._get(True)
-        return self._top
+        on = self._emitters(args)
+        if on not in self._top:
+            opts = self._options(args)
+            self._top[on] = jax.jit(self._fun, compiler_options=opts or None, **self._kwargs) if opts else self._get(True)
+        return self._top[on]
 
     def _exported_for(self, args):
         """``(jitted call of the exported program, out_tree, leaves)`` for ``args``, or None
@@ -97,7 +134,7 @@ class _Jit:
         sig = (in_tree, _trace_cache.signature(leaves), config)
         hit = self._exported.get(sig)
         if hit is None:
-            opts = self._options()
+            opts = self._options(args)
             name = getattr(self._fun, "__name__", "fun")
             try:
                 k = _trace_cache.key(name, self._cache_key, opts, in_tree, sig[1], config)
@@ -127,19 +164,23 @@ class _Jit:
                     fn, out_tree, leaves = hit
                     return jax.tree_util.tree_unflatten(out_tree, fn(*leaves))
             try:
-                return self._get()(*args, **kwargs)
+                return self._get(args=args)(*args, **kwargs)
             except ValueError as e:  # under a trace that closes over concrete arguments
                 if "compiler_options" not in str(e):
                     raise
         return self._get(True)(*args, **kwargs)
 
-    def __getattr__(self, name):  # lower, trace, eval_shape, ...
+    def __getattr__(self, name):  # lower, trace, eval_shape, ...: the jit the call's arguments pick
         if name.startswith("__"):
             raise AttributeError(name)
-        return getattr(self._get(), name)
+        attr = getattr(self._get(), name)
+        if not callable(attr):
+            return attr
+        return lambda *args, **kwargs: getattr(self._get(args=args), name)(*args, **kwargs)
 
 
-def jit(fun, cache_key: str | None = None, **kwargs):
+def jit(fun, cache_key: str | None = None, seeds_arg: int | None = None, **kwargs):
     """``jax.jit(fun, **kwargs)`` with :func:`cpu_compiler_options` on the CPU backend;
-    ``cache_key`` opts the program into the trace cache (see :class:`_Jit`)."""
-    return _Jit(fun, kwargs, cache_key)
+    ``cache_key`` opts the program into the trace cache, ``seeds_arg`` names the
+    seed-batched argument that decides the fusion emitters (see :class:`_Jit`)."""
+    return _Jit(fun, kwargs, cache_key, seeds_arg)

@@ -112,7 +112,7 @@ def _rollout_online(sc: Scenario, key: jax.Array, window: int) -> tuple[Metrics,
     return _metrics._online_finalize(sc, acc, f, loop.cmd.xi, lap, window), f
 
 
-_batched = _jit(jax.vmap(rollout_metrics, in_axes=(None, 0)), cache_key="batch._batched")
+_batched = _jit(jax.vmap(rollout_metrics, in_axes=(None, 0)), cache_key="batch._batched", seeds_arg=1)
 
 
 def _rollout_metrics_tip(sc: Scenario, key: jax.Array) -> tuple[Metrics, jax.Array]:
@@ -134,9 +134,9 @@ def _global_contour(sc: Scenario, f: jax.Array) -> _metrics.ContourStats:
     return _metrics.ContourStats(*_metrics._contour_stats(sc, f, xi, _lap2_mask(sc), None)[:3])
 
 
-_batched_tip = _jit(jax.vmap(_rollout_metrics_tip, in_axes=(None, 0)), cache_key="batch._batched_tip")
+_batched_tip = _jit(jax.vmap(_rollout_metrics_tip, in_axes=(None, 0)), cache_key="batch._batched_tip", seeds_arg=1)
 # The search alone instead of a second closed loop: ~1.3 s of compile, not ~5 (benchmarks/bench_fallback.py).
-_batched_contour = _jit(jax.vmap(_global_contour, in_axes=(None, 0)), cache_key="batch._batched_contour")
+_batched_contour = _jit(jax.vmap(_global_contour, in_axes=(None, 0)), cache_key="batch._batched_contour", seeds_arg=1)
 
 
 def _batched_scored(sc: Scenario, keys: jax.Array) -> Metrics:
@@ -399,7 +399,7 @@ def _loss(sc: Scenario, keys: jax.Array) -> jax.Array:
     return loss_from_metrics(sc, jax.vmap(rollout_metrics, in_axes=(None, 0))(sc, keys))
 
 
-_loss_jit = _jit(_loss, cache_key="batch._loss")
+_loss_jit = _jit(_loss, cache_key="batch._loss", seeds_arg=1)
 
 
 def loss(sc: Scenario, keys: jax.Array) -> jax.Array:
@@ -485,5 +485,5 @@ def _vg_partial_sums(mesh: Mesh):
     if key not in _VG_CACHE:
         _VG_CACHE[key] = _jit(jax.shard_map(_vg_local, mesh=mesh, in_specs=(P(), P("seed")),
                                                out_specs=(P("seed"), P("seed")), check_vma=False),
-                              cache_key=f"batch._vg_local mesh={mesh.devices.shape}")
+                              cache_key=f"batch._vg_local mesh={mesh.devices.shape}", seeds_arg=1)
     return _VG_CACHE[key]

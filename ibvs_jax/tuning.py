@@ -338,8 +338,8 @@ def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, 
     closure = (f"tuning.make_objective sc={_io.fingerprint(sc)} unc={None if unc is None else _io.fingerprint(unc)} "
                f"names={tuple(names)!r} window={window!r} grad_mode={grad_mode!r} loss={loss!r} "
                f"eps={max_contour_error!r} lap_ref={lap_time_ref!r}")
-    per_seed_vg = _jit(jax.vmap(vg_one, in_axes=(None, 0, 0)), cache_key=closure + " vg per-seed")
-    per_seed_ev = _jit(jax.vmap(one_seed, in_axes=(None, 0, 0)), cache_key=closure + " ev per-seed")
+    per_seed_vg = _jit(jax.vmap(vg_one, in_axes=(None, 0, 0)), cache_key=closure + " vg per-seed", seeds_arg=1)
+    per_seed_ev = _jit(jax.vmap(one_seed, in_axes=(None, 0, 0)), cache_key=closure + " ev per-seed", seeds_arg=1)
     # Several processes (jax.distributed): each computes its block of the seeds and the
     # per-seed results are gathered host-side, once per call (ibvs_jax.cluster); the
     # aggregation below then runs on identical inputs everywhere. One process: unchanged.
@@ -356,9 +356,9 @@ def make_objective(sc: Scenario, names: Sequence[str], unc: Uncertainty | None, 
         return val, grad, m
 
     per_element_vg = _cluster.across_processes(
-        _jit(jax.vmap(vg_one, in_axes=(0, 0, 0)), cache_key=closure + " vg per-element"), (0, 0, 0))
+        _jit(jax.vmap(vg_one, in_axes=(0, 0, 0)), cache_key=closure + " vg per-element", seeds_arg=1), (0, 0, 0))
     per_element_ev = _cluster.across_processes(
-        _jit(jax.vmap(one_seed, in_axes=(0, 0, 0)), cache_key=closure + " ev per-element"), (0, 0, 0))
+        _jit(jax.vmap(one_seed, in_axes=(0, 0, 0)), cache_key=closure + " ev per-element", seeds_arg=1), (0, 0, 0))
 
     def evaluate(theta, keys, ukeys):
         if max_contour_error is not None:  # λ = 0: the per-seed loss is the lap-time ratio alone

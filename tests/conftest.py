@@ -24,8 +24,8 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 #: XLA:CPU flags of the test processes (and the CLI subprocesses they start, which inherit the
 #: environment), before JAX builds its backend. The fusion emitters off: the suite compiles ~2300
 #: small eager programs, each ~40 % faster this way (BENCHMARKS.md, seventh pass); the library's
-#: closed loops pin the emitters on (``ibvs_jax._compile.cpu_compiler_options``), so they are built
-#: as users get them. LLVM at -O1 for the plain ``jax.jit`` / eager programs of the tests too: the level
+#: own programs set the emitters themselves (``ibvs_jax._compile.cpu_compiler_options``: off up to
+#: 2048 seeds per device, on above), so they are built as users get them. LLVM at -O1 for the plain ``jax.jit`` / eager programs of the tests too: the level
 #: the library compiles its own programs at (the tests' closed loops built with a plain ``jax.jit`` were
 #: at XLA's -O2); the suite 312 vs 369 s, same machine, back to back (BENCHMARKS.md, ninth pass).
 #: (-O0 is not used: the lean and readable SMC-sign steps then differ at 1e-9, above the 1e-10 pin.)

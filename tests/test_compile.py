@@ -30,7 +30,7 @@ XLA_DEFAULTS = {"xla_backend_optimization_level": 3, "xla_cpu_use_fusion_emitter
 
 @pytest.mark.long  # ~13 s (two compiles of the loop); `pytest -m long` runs it
 def test_cpu_programs_get_the_options_and_equal_the_default_build():
-    assert _compile.cpu_compiler_options() == {"xla_backend_optimization_level": 1, "xla_cpu_use_fusion_emitters": True}
+    assert _compile.cpu_compiler_options() == {"xla_backend_optimization_level": 1, "xla_cpu_use_fusion_emitters": False}
     sc = ij.make_scenario(feed_rate=240.0, laps=1, n_steps=120, quantize_encoders=False)  # a short lap, scored
     keys = ij.seed_keys(3, 4)
     ours = batch._batched.lower(sc, keys)
@@ -45,10 +45,32 @@ def test_cpu_programs_get_the_options_and_equal_the_default_build():
     assert float(jnp.mean(a.contour_rms)) > 0
 
 
-@pytest.mark.parametrize("value, expected", [("", {}), ("2", {"xla_backend_optimization_level": 2, "xla_cpu_use_fusion_emitters": True})])
+@pytest.mark.parametrize("value, expected", [("", {}), ("2", {"xla_backend_optimization_level": 2, "xla_cpu_use_fusion_emitters": False})])
 def test_the_environment_switch(value, expected, monkeypatch):
     monkeypatch.setenv("IBVS_JAX_XLA_OPT_LEVEL", value)  # read when a program is first built
     assert _compile.cpu_compiler_options() == expected
+
+
+def test_the_fusion_emitters_follow_the_seeds_per_device():
+    # Off up to FUSION_EMITTERS_MIN_SEEDS seeds per device (compile ~40 % cheaper, run equal), on above
+    # (their kernels run faster on large batches); programs without a seed argument: off.
+    n = _compile.FUSION_EMITTERS_MIN_SEEDS
+    sc = ij.make_scenario()
+    on = lambda keys: batch._batched._options((sc, keys))["xla_cpu_use_fusion_emitters"]  # noqa: E731
+    assert not on(ij.seed_keys(0, 4)) and not on(ij.seed_keys(0, n - 1)) and on(ij.seed_keys(0, n))
+    assert _compile.per_device_seeds(ij.seed_keys(0, 8)) == 8 and _compile.per_device_seeds(ij.seed_keys(0, 1)[0]) == 0
+    if len(jax.devices()) >= 2:  # sharded over two devices: half the batch each
+        mesh = batch.seed_mesh(jax.devices()[:2])
+        keys = jax.device_put(ij.seed_keys(0, 2 * n), jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seed")))
+        assert _compile.per_device_seeds(keys) == n and on(keys)
+        keys = jax.device_put(ij.seed_keys(0, 2 * n - 2), keys.sharding)
+        assert not on(keys)
+    assert not _compile.jit(lambda x: x + 1)._options((jnp.ones(10 * n),))["xla_cpu_use_fusion_emitters"]
+    # the choice reaches the compiled program: one executable per setting, both correct
+    f = _compile.jit(jax.vmap(lambda k: jax.random.uniform(k)), seeds_arg=0)
+    small, big = ij.seed_keys(1, 3), ij.seed_keys(1, n)
+    np.testing.assert_array_equal(np.asarray(f(big))[:3], np.asarray(f(small)))
+    assert set(f._top) == {False, True}
 
 
 @pytest.mark.parametrize("var, value, message", [

@@ -185,7 +185,7 @@ def _seed_trace(sc: Scenario, key: jax.Array) -> Trace:
     return Trace(m, track, cont, roll.z_hat, roll.z_true, roll.f, roll.f_star, roll.q, roll.xi)
 
 
-_trace_batched = _jit(jax.vmap(_seed_trace, in_axes=(None, 0)), cache_key="studies.base._trace_batched")
+_trace_batched = _jit(jax.vmap(_seed_trace, in_axes=(None, 0)), cache_key="studies.base._trace_batched", seeds_arg=1)
 
 
 @dataclasses.dataclass
