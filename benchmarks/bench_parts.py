@@ -16,6 +16,9 @@ core with ``os.sched_setaffinity`` so the other core's load does not leak in):
   bound by per-element work, not by kernel launches;
 * the metrics step (``metrics._evaluate`` on stored rollouts) and its contour
   search alone — ms per batch;
+* ``--slope B,...``: instead, the joint step's and the visual step's cost per seed from the slope
+  of 2 vs 40 joint steps per visual step, once with the noise draws (``camera.draw_measurement``)
+  inside the program and once drawn outside it, and the draws alone;
 * ``--hlo``: instead, the kernels (fusions), copies and fused operations per
   iteration of each while-loop body in the optimised HLO of the B-seed
   forward: ``simulate`` with the lean and the readable step
@@ -70,7 +73,8 @@ def main(argv=None) -> int:
     ap.add_argument("--hlo", action="store_true", help="count kernels per loop iteration instead of timing")
     ap.add_argument("--slope", default=None, metavar="B,B,...",
                     help="instead: joint-step and visual-step cost for these batch sizes (2 vs 40 joint steps "
-                         "per visual step, 200 visual steps, simulate only)")
+                         "per visual step, 200 visual steps, simulate only), with the noise draws in the "
+                         "program and drawn outside it, and the draws alone")
     a = ap.parse_args(argv)
     if a.cores:
         os.sched_setaffinity(0, set(a.cores))
@@ -95,18 +99,39 @@ def main(argv=None) -> int:
 
     sc = ij.make_scenario()
     if a.slope:
+        from ibvs_jax import camera
+
         print(f"float32, {len(jax.devices())} device(s), affinity {sorted(os.sched_getaffinity(0))}")
+        draw = camera.draw_measurement
+
+        def given_draws(s, d):  # the same rollout with its noise draws computed outside the program
+            sim._camera.draw_measurement = lambda key, n, dtype: d  # benchmark-only: read while tracing
+            try:
+                return jnp.sum(sim._simulate(s, jax.random.key(0)).q)
+            finally:
+                sim._camera.draw_measurement = draw
+
         for b in [int(x) for x in a.slope.split(",")]:
-            kb, pts = ij.seed_keys(0, b), []
-            for tj in (0.01, 0.0005):  # 2 and 40 joint steps per 20 ms visual step
-                s2 = ij.make_scenario(Tj=tj, n_steps=200)
-                c = jax.jit(jax.vmap(lambda s, k: jnp.sum(sim._simulate(s, k).q), in_axes=(None, 0))).lower(s2, kb).compile()
-                pts.append((s2.joint_steps_per_visual, best(c, s2, kb) / s2.n_steps))
-            (n1, t1), (n2, t2) = pts
-            tj_ = (t2 - t1) / (n2 - n1)
-            tv = t1 - n1 * tj_
-            print(f"B = {b:5d}: joint step {tj_ * 1e9:7.0f} ns ({tj_ / b * 1e9:5.1f} ns/seed), "
-                  f"visual step {tv * 1e9:8.0f} ns ({tv / b * 1e9:5.0f} ns/seed)")
+            kb = ij.seed_keys(0, b)
+            for rng in ("in the program", "outside"):
+                pts = []
+                for tj in (0.01, 0.0005):  # 2 and 40 joint steps per 20 ms visual step
+                    s2 = ij.make_scenario(Tj=tj, n_steps=200)
+                    if rng == "outside":
+                        args = (s2, jax.jit(jax.vmap(lambda k: draw(k, s2.n_steps, jnp.float32)))(kb))
+                        fn = given_draws
+                    else:
+                        args, fn = (s2, kb), (lambda s, k: jnp.sum(sim._simulate(s, k).q))
+                    c = jax.jit(jax.vmap(fn, in_axes=(None, 0))).lower(*args).compile()
+                    pts.append((s2.joint_steps_per_visual, best(c, *args) / s2.n_steps))
+                (n1, t1), (n2, t2) = pts
+                tj_ = (t2 - t1) / (n2 - n1)
+                tv = t1 - n1 * tj_
+                print(f"B = {b:5d}, noise drawn {rng}: joint step {tj_ * 1e9:7.0f} ns ({tj_ / b * 1e9:5.1f} ns/seed), "
+                      f"visual step {tv * 1e9:8.0f} ns ({tv / b * 1e9:5.0f} ns/seed)")
+            d = jax.jit(jax.vmap(lambda k: draw(k, 200, jnp.float32))).lower(kb).compile()
+            print(f"B = {b:5d}, the noise draws alone (camera.draw_measurement, threefry): "
+                  f"{best(d, kb) / 200 / b * 1e9:5.0f} ns per seed and visual step")
         return 0
     if a.hlo:
         from ibvs_jax import _lean, batch
