@@ -87,12 +87,15 @@ def test_lean_visual_step_equals_the_readable_step(case, monkeypatch):
     functions: every Rollout field, float64, quantisation off, to 1e-10."""
     sc = ij.make_scenario(feed_rate=240.0, laps=1, n_steps=90, quantize_encoders=False, **LEAN_CASES[case])
     key = jax.random.key(4)
-    # A fresh function object per jit: jax.jit(sim._simulate) twice would share one trace cache and
-    # the second call would reuse the first's program (LEAN_STEP is read while tracing).
-    monkeypatch.setattr(sim, "LEAN_STEP", True)
-    lean = jax.jit(lambda s, k: sim._simulate(s, k))(sc, key)
-    monkeypatch.setattr(sim, "LEAN_STEP", False)
-    ref = jax.jit(lambda s, k: sim._simulate(s, k))(sc, key)
+    # Both steps in one program (LEAN_STEP is read while tracing): one compile, and the setup they
+    # share (command, noise draws) built once.
+    def both(s, k):
+        monkeypatch.setattr(sim, "LEAN_STEP", True)
+        lean = sim._simulate(s, k)
+        monkeypatch.setattr(sim, "LEAN_STEP", False)
+        return lean, sim._simulate(s, k)
+
+    lean, ref = jax.jit(both)(sc, key)
     assert not np.array_equal(np.asarray(lean.v_c), np.asarray(ref.v_c)) or sc.n_steps == 0  # two programs ran
     for name in sim.Rollout._fields:
         a, b = np.asarray(getattr(lean, name)), np.asarray(getattr(ref, name))
