@@ -157,10 +157,13 @@ def test_a_scheduled_bandwidth_reaches_the_filter(monkeypatch):
                             feature_filter="lowpass")
     sc = S.apply(base, kind="gains", weights={"filter": np.linspace(-1.0, 1.0, 6)}, n_steps=80)
     key = jax.random.key(2)
-    monkeypatch.setattr(sim, "LEAN_STEP", True)  # a fresh function per jit (see test_fused)
-    roll = jax.jit(lambda s, k: sim._simulate(s, k))(sc, key)
-    monkeypatch.setattr(sim, "LEAN_STEP", False)
-    ref = jax.jit(lambda s, k: sim._simulate(s, k))(sc, key)
+    def both(s, k):  # LEAN_STEP is read while tracing: both steps in one program (see test_fused)
+        monkeypatch.setattr(sim, "LEAN_STEP", True)
+        lean = sim._simulate(s, k)
+        monkeypatch.setattr(sim, "LEAN_STEP", False)
+        return lean, sim._simulate(s, k)
+
+    roll, ref = jax.jit(both)(sc, key)
     np.testing.assert_allclose(np.asarray(roll.v_c), np.asarray(ref.v_c), rtol=1e-10, atol=1e-12)
     t = np.arange(sc.n_steps) * sc.Tv
     mult = np.asarray(S.gain_multipliers(sc, sim.profile(sc).distance(jnp.asarray(t)))["filter"])

@@ -46,13 +46,13 @@ def test_closed_loop_metrics_equal_with_the_fused_hold(monkeypatch):
     sc = ij.make_scenario(feed_rate=240.0, laps=1, n_steps=120, quantize_encoders=False)
     keys = ij.seed_keys(2, 2)
 
-    def run():  # a fresh jit: the switch is read at trace time
-        return jax.jit(jax.vmap(batch.rollout_metrics, in_axes=(None, 0)))(sc, keys)
+    def both(s, k):  # the switch is read while tracing: both loops in one program
+        monkeypatch.setattr(sim, "FUSED_JOINT_LOOP", True)
+        fused = jax.vmap(batch.rollout_metrics, in_axes=(None, 0))(s, k)
+        monkeypatch.setattr(sim, "FUSED_JOINT_LOOP", False)
+        return fused, jax.vmap(batch.rollout_metrics, in_axes=(None, 0))(s, k)
 
-    monkeypatch.setattr(sim, "FUSED_JOINT_LOOP", True)
-    m_fused = run()
-    monkeypatch.setattr(sim, "FUSED_JOINT_LOOP", False)
-    m_ref = run()
+    m_fused, m_ref = jax.jit(both)(sc, keys)
     for name in ("tracking_rms", "contour_rms", "contour_max", "tau_peak", "chatter", "depth_err_mean"):
         np.testing.assert_allclose(np.asarray(getattr(m_fused, name)), np.asarray(getattr(m_ref, name)),
                                    rtol=1e-10, err_msg=name)

@@ -25,22 +25,26 @@ FEEDS = {"lap-2-reached": 240.0, "empty-lap": 60.0}
 
 
 @pytest.fixture(scope="module")
-def programs():
-    out = {}
-    for online in (True, False):  # fresh jits: the switch is read at trace time
-        with pytest.MonkeyPatch.context() as mp:
-            mp.setattr(batch, "ONLINE_METRICS", online)
-            sc = ij.make_scenario(feed_rate=FEEDS["lap-2-reached"], **BASE)
-            keys = ij.seed_keys(3, 3)
-            out[online] = jax.jit(jax.vmap(batch.rollout_metrics, in_axes=(None, 0))).lower(sc, keys).compile()
-    return out
+def program():
+    """Both paths in one program (the switch is read while tracing): one compile, the shared setup once."""
+
+    def both(sc, keys):
+        out = []
+        for online in (True, False):
+            with pytest.MonkeyPatch.context() as mp:
+                mp.setattr(batch, "ONLINE_METRICS", online)
+                out.append(jax.vmap(batch.rollout_metrics, in_axes=(None, 0))(sc, keys))
+        return tuple(out)
+
+    sc = ij.make_scenario(feed_rate=FEEDS["lap-2-reached"], **BASE)
+    return jax.jit(both).lower(sc, ij.seed_keys(3, 3)).compile()
 
 
 @pytest.mark.parametrize("case", list(FEEDS))
-def test_online_metrics_equal_evaluate(case, programs):
+def test_online_metrics_equal_evaluate(case, program):
     sc = ij.make_scenario(feed_rate=FEEDS[case], **BASE)
     keys = ij.seed_keys(3, 3)
-    on, ref = programs[True](sc, keys), programs[False](sc, keys)
+    on, ref = program(sc, keys)
     for name in metrics.Metrics._fields:
         a, b = np.asarray(getattr(on, name)), np.asarray(getattr(ref, name))
         assert a.dtype == b.dtype, (name, a.dtype, b.dtype)
