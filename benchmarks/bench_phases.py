@@ -147,7 +147,9 @@ def main(argv=None) -> int:
         xla[k] = {"true": True, "false": False}.get(v.lower(), int(v) if v.lstrip("-").isdigit() else v)
     if xla:
         env_extra["BENCH_XLA"] = json.dumps(xla)
-    if a.batch:
+    if a.batch is not None:
+        if a.batch < 1:
+            ap.error(f"--batch must be >= 1; got {a.batch}")
         env_extra["BENCH_BATCH"] = str(a.batch)
     cells = ([f"leaves:{g}@{a.seeds}" for g in a.leaves.split(",")] if a.leaves
              else [p.strip() for p in a.programs.split(",")])

@@ -99,6 +99,22 @@ class CompileLog:
         return f"CompileLog(count={self.count}, names={self.names!r})"
 
 
+def under_switch(module, name: str, fn, values=(True, False)):
+    """``f(*args) -> tuple``: ``fn(*args)`` once per value of the switch ``module.name`` (a switch
+    the package reads while tracing), so that ``jax.jit(f)`` builds every variant into one program:
+    one compile, and the setup they share (command, noise draws) built once."""
+
+    def f(*args):
+        out = []
+        for v in values:
+            with pytest.MonkeyPatch.context() as mp:
+                mp.setattr(module, name, v)
+                out.append(fn(*args))
+        return tuple(out)
+
+    return f
+
+
 @contextlib.contextmanager
 def count_compiles():
     """Context manager counting XLA compilations (public ``jax.monitoring`` API)::

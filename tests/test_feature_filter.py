@@ -15,6 +15,7 @@ import pytest
 import ibvs_jax as ij
 from ibvs_jax import schedules as S
 from ibvs_jax import sim, tuning
+from conftest import under_switch
 
 
 def test_step_response_is_the_continuous_first_order_lag():
@@ -150,20 +151,14 @@ def test_gradient_wrt_the_calibrating_bandwidth_matches_central_differences():
     np.testing.assert_allclose(g, fd, rtol=1e-5)
 
 
-def test_a_scheduled_bandwidth_reaches_the_filter(monkeypatch):
+def test_a_scheduled_bandwidth_reaches_the_filter():
     """``schedule.filter`` weights: the lean and readable steps agree (float64, 1e-10), and v_c is
     eq. 27 on a numpy low-pass whose α_k comes from the schedule's multipliers at the command."""
     base = ij.make_scenario(feed_rate=150.0, laps=1, n_steps=80, quantize_encoders=False, feature_filter_bw=9.0,
                             feature_filter="lowpass")
     sc = S.apply(base, kind="gains", weights={"filter": np.linspace(-1.0, 1.0, 6)}, n_steps=80)
     key = jax.random.key(2)
-    def both(s, k):  # LEAN_STEP is read while tracing: both steps in one program (see test_fused)
-        monkeypatch.setattr(sim, "LEAN_STEP", True)
-        lean = sim._simulate(s, k)
-        monkeypatch.setattr(sim, "LEAN_STEP", False)
-        return lean, sim._simulate(s, k)
-
-    roll, ref = jax.jit(both)(sc, key)
+    roll, ref = jax.jit(under_switch(sim, "LEAN_STEP", sim._simulate))(sc, key)  # both steps, one program
     np.testing.assert_allclose(np.asarray(roll.v_c), np.asarray(ref.v_c), rtol=1e-10, atol=1e-12)
     t = np.arange(sc.n_steps) * sc.Tv
     mult = np.asarray(S.gain_multipliers(sc, sim.profile(sc).distance(jnp.asarray(t)))["filter"])

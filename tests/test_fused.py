@@ -12,6 +12,7 @@ import pytest
 
 import ibvs_jax as ij
 from ibvs_jax import batch, robot, sim
+from conftest import under_switch
 
 
 def _random_states(n, seed=0):
@@ -41,17 +42,12 @@ def test_joint_hold_equals_the_reference(quantize):
 
 
 @pytest.mark.long  # ~12 s; CI: the per-step equality tests of the fused hold and the lean step; pytest -m long
-def test_closed_loop_metrics_equal_with_the_fused_hold(monkeypatch):
+def test_closed_loop_metrics_equal_with_the_fused_hold():
     """Whole rollout, float64: fused vs reference joint loop, metrics to 1e-10."""
     sc = ij.make_scenario(feed_rate=240.0, laps=1, n_steps=120, quantize_encoders=False)
     keys = ij.seed_keys(2, 2)
 
-    def both(s, k):  # the switch is read while tracing: both loops in one program
-        monkeypatch.setattr(sim, "FUSED_JOINT_LOOP", True)
-        fused = jax.vmap(batch.rollout_metrics, in_axes=(None, 0))(s, k)
-        monkeypatch.setattr(sim, "FUSED_JOINT_LOOP", False)
-        return fused, jax.vmap(batch.rollout_metrics, in_axes=(None, 0))(s, k)
-
+    both = under_switch(sim, "FUSED_JOINT_LOOP", jax.vmap(batch.rollout_metrics, in_axes=(None, 0)))
     m_fused, m_ref = jax.jit(both)(sc, keys)
     for name in ("tracking_rms", "contour_rms", "contour_max", "tau_peak", "chatter", "depth_err_mean"):
         np.testing.assert_allclose(np.asarray(getattr(m_fused, name)), np.asarray(getattr(m_ref, name)),
@@ -82,20 +78,12 @@ LEAN_CASES = {
 
 
 @pytest.mark.parametrize("case", list(LEAN_CASES))
-def test_lean_visual_step_equals_the_readable_step(case, monkeypatch):
+def test_lean_visual_step_equals_the_readable_step(case):
     """sim.LEAN_STEP (ibvs_jax._lean) vs the composition of the component
     functions: every Rollout field, float64, quantisation off, to 1e-10."""
     sc = ij.make_scenario(feed_rate=240.0, laps=1, n_steps=90, quantize_encoders=False, **LEAN_CASES[case])
     key = jax.random.key(4)
-    # Both steps in one program (LEAN_STEP is read while tracing): one compile, and the setup they
-    # share (command, noise draws) built once.
-    def both(s, k):
-        monkeypatch.setattr(sim, "LEAN_STEP", True)
-        lean = sim._simulate(s, k)
-        monkeypatch.setattr(sim, "LEAN_STEP", False)
-        return lean, sim._simulate(s, k)
-
-    lean, ref = jax.jit(both)(sc, key)
+    lean, ref = jax.jit(under_switch(sim, "LEAN_STEP", sim._simulate))(sc, key)  # both steps, one program
     assert not np.array_equal(np.asarray(lean.v_c), np.asarray(ref.v_c)) or sc.n_steps == 0  # two programs ran
     for name in sim.Rollout._fields:
         a, b = np.asarray(getattr(lean, name)), np.asarray(getattr(ref, name))

@@ -14,6 +14,7 @@ import pytest
 
 import ibvs_jax as ij
 from ibvs_jax import batch, metrics
+from conftest import under_switch
 
 # One static configuration (one compile per path) run on two scenarios that differ in traced values
 # only: drops, outliers, a bad start and a delayed measured-input observer exercise the counters,
@@ -26,16 +27,8 @@ FEEDS = {"lap-2-reached": 240.0, "empty-lap": 60.0}
 
 @pytest.fixture(scope="module")
 def program():
-    """Both paths in one program (the switch is read while tracing): one compile, the shared setup once."""
-
-    def both(sc, keys):
-        out = []
-        for online in (True, False):
-            with pytest.MonkeyPatch.context() as mp:
-                mp.setattr(batch, "ONLINE_METRICS", online)
-                out.append(jax.vmap(batch.rollout_metrics, in_axes=(None, 0))(sc, keys))
-        return tuple(out)
-
+    """Both paths in one program: one compile, the shared setup once."""
+    both = under_switch(batch, "ONLINE_METRICS", jax.vmap(batch.rollout_metrics, in_axes=(None, 0)))
     sc = ij.make_scenario(feed_rate=FEEDS["lap-2-reached"], **BASE)
     return jax.jit(both).lower(sc, ij.seed_keys(3, 3)).compile()
 
