@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from . import _io
+from . import _batching, _io
 from ._compile import jit as _jit
 from . import checks as _checks
 from . import cluster as _cluster
@@ -107,7 +107,11 @@ def _rollout_online(sc: Scenario, key: jax.Array, window: int) -> tuple[Metrics,
     if _sim.CHECKPOINT_OUTER:
         step = jax.checkpoint(step)
     xs = (loop.xs, loop.cmd.f_star, lap, jnp.arange(T) == 0)
-    (_, acc), (fx, fy) = jax.lax.scan(step, (loop.carry0, _metrics._online_init(dtype)), xs)
+    # Batched under vmap from the start (one pass of the step, ibvs_jax._batching); not n_lap,
+    # which counts the lap mask: the same for every seed.
+    acc0 = _metrics._online_init(dtype)
+    acc0 = _batching.batched_like(acc0, _batching.seed_scalar(key))._replace(n_lap=acc0.n_lap)
+    (_, acc), (fx, fy) = jax.lax.scan(step, (loop.carry0, acc0), xs)
     f = jnp.stack([fx, fy], -1)
     return _metrics._online_finalize(sc, acc, f, loop.cmd.xi, lap, window), f
 

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._batching import batched_like
 from .ph_spline import PHSpline
 from ._compile import jit as _jit
 
@@ -136,7 +137,7 @@ def _nearest_knot(spline: PHSpline, f: jax.Array, s0: jax.Array, window: int | N
     # A loop over the offsets, not a Python loop: unrolled, the 2·window + 1 lookups were one large
     # fusion in every program that scores a rollout (compile ~0.05 s per offset; a B = 256 Monte
     # Carlo compiled 0.5-1.4 s faster as a loop, bitwise the same numbers, equal run time).
-    init = (d2_at(jnp.int32(0)), jnp.zeros(fx.shape, jnp.int32))
+    init = (d2_at(jnp.int32(0)), batched_like(jnp.zeros(fx.shape, jnp.int32), fx))  # one vmap pass
     _, bj = jax.lax.fori_loop(1, 2 * window + 1, offset, init)
     return base + (bj - window).astype(s0.dtype), (bj == 0) | (bj == 2 * window)
 
@@ -187,7 +188,7 @@ def closest_parameter(spline: PHSpline, f: jax.Array, s0: jax.Array, window: int
         return jnp.clip(u - jnp.clip(g / gp, -0.5, 0.5), -1.0, hi)
 
     # A loop, not unrolled (like the offsets above): the same numbers, a smaller program.
-    u = jax.lax.fori_loop(0, newton_iters, newton, jnp.zeros_like(m))
+    u = jax.lax.fori_loop(0, newton_iters, newton, batched_like(jnp.zeros_like(m), m))  # one vmap pass
     s = m + u
     return (s, far) if return_far else s
 

@@ -46,6 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from ._batching import batched_like
 from ._fusion import runtime_one
 from ._fusion import stage as _stage
 from ._trig import sincos
@@ -857,6 +858,7 @@ def joint_hold_flat(p: RobotParams, flat: tuple, c1: jax.Array, c2: jax.Array, d
                 jnp.maximum(pk1, jnp.abs(t1)), jnp.maximum(pk2, jnp.abs(t2)),
                 dtau + (jnp.abs(t1 - tp1) + jnp.abs(t2 - tp2)), nsat + sat), None
 
-    z = jnp.zeros((), dtype)
+    # The statistics start at zero, batched like the state (one vmap pass of the body, ibvs_jax._batching).
+    z = batched_like(jnp.zeros((), dtype), flat[0])
     c, _ = lax.scan(body, tuple(flat) + (z, z, z, z, z, z), None, length=n)
     return c

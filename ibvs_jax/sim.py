@@ -31,7 +31,7 @@ from . import camera as _camera
 from . import contour as _contour
 from . import controllers as _ctrl
 from . import feedrate as _feedrate
-from . import _lean
+from . import _batching, _lean
 from ._compile import jit as _jit
 from . import interpolator as _interp
 from . import observer as _observer
@@ -856,6 +856,8 @@ def _loop(sc: Scenario, key: jax.Array) -> _Loop:
                if filt is not None and (filt[1] is not None or calibrating) else None),
         cal=(jnp.zeros((2, 3), dtype), CAL_P0 * jnp.eye(3, dtype=dtype)) if calibrating else None,
     )
+    # The state starts from the scenario alone: batched under vmap from the start (one pass of its step).
+    carry0 = _batching.batched_like(carry0, _batching.seed_scalar(key))
 
     def inner(js, tau_prev, qd_cmd):
         # The fused hold (per-joint scalars, one contiguous vector per carried
