@@ -107,10 +107,10 @@ def _rollout_online(sc: Scenario, key: jax.Array, window: int) -> tuple[Metrics,
     if _sim.CHECKPOINT_OUTER:
         step = jax.checkpoint(step)
     xs = (loop.xs, loop.cmd.f_star, lap, jnp.arange(T) == 0)
-    # Batched under vmap from the start (one pass of the step, ibvs_jax._batching); not n_lap,
-    # which counts the lap mask: the same for every seed.
+    # Tied like the loop's state (one vmap and jvp pass of the step, ibvs_jax._batching); not
+    # n_lap, which counts the lap mask: the same for every seed.
     acc0 = _metrics._online_init(dtype)
-    acc0 = _batching.batched_like(acc0, _batching.seed_scalar(key))._replace(n_lap=acc0.n_lap)
+    acc0 = _batching.batched_like(acc0, loop.ref)._replace(n_lap=acc0.n_lap)
     (_, acc), (fx, fy) = jax.lax.scan(step, (loop.carry0, acc0), xs)
     f = jnp.stack([fx, fy], -1)
     return _metrics._online_finalize(sc, acc, f, loop.cmd.xi, lap, window), f

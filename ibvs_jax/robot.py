@@ -858,7 +858,10 @@ def joint_hold_flat(p: RobotParams, flat: tuple, c1: jax.Array, c2: jax.Array, d
                 jnp.maximum(pk1, jnp.abs(t1)), jnp.maximum(pk2, jnp.abs(t2)),
                 dtau + (jnp.abs(t1 - tp1) + jnp.abs(t2 - tp2)), nsat + sat), None
 
-    # The statistics start at zero, batched like the state (one vmap pass of the body, ibvs_jax._batching).
-    z = batched_like(jnp.zeros((), dtype), flat[0])
-    c, _ = lax.scan(body, tuple(flat) + (z, z, z, z, z, z), None, length=n)
+    # The statistics start at zero, tied to the state (one vmap and jvp pass of the body,
+    # ibvs_jax._batching); the saturation count has no derivative, so it is tied to the
+    # state's value only (with a tangent it would be carried as one).
+    z = jnp.zeros((), dtype)
+    zt, zn = batched_like(z, flat[0]), batched_like(z, lax.stop_gradient(flat[0]))
+    c, _ = lax.scan(body, tuple(flat) + (zt, zt, zt, zt, zt, zn), None, length=n)
     return c

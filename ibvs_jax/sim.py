@@ -800,6 +800,7 @@ class _Loop(NamedTuple):
     xs: tuple
     cmd: _interp.InterpolatedPath
     f_ref: jax.Array
+    ref: jax.Array  # () batched like the key, differentiated like the scenario (_batching.loop_ref)
 
 
 def _loop(sc: Scenario, key: jax.Array) -> _Loop:
@@ -856,8 +857,10 @@ def _loop(sc: Scenario, key: jax.Array) -> _Loop:
                if filt is not None and (filt[1] is not None or calibrating) else None),
         cal=(jnp.zeros((2, 3), dtype), CAL_P0 * jnp.eye(3, dtype=dtype)) if calibrating else None,
     )
-    # The state starts from the scenario alone: batched under vmap from the start (one pass of its step).
-    carry0 = _batching.batched_like(carry0, _batching.seed_scalar(key))
+    # The state starts from the scenario alone: tied to the seed and the scenario, so that vmap
+    # batches and jvp differentiates the step in one pass (ibvs_jax._batching).
+    ref = _batching.loop_ref(key, sc, dtype)
+    carry0 = _batching.batched_like(carry0, ref)
 
     def inner(js, tau_prev, qd_cmd):
         # The fused hold (per-joint scalars, one contiguous vector per carried
@@ -954,8 +957,8 @@ def _loop(sc: Scenario, key: jax.Array) -> _Loop:
         # The same step on per-component scalars (ibvs_jax._lean; equal to round-off).
         step = _lean.make_step(sc, cam_m, rob_m, n_sub, d, measured_obs, filtered=filt is not None,
                                c_reg=f_ref_all[0] if calibrating else None)
-        return _Loop(step, _lean.flatten_carry(carry0, d, measured_obs), xs, cmd, f_ref_all)
-    return _Loop(outer, carry0, xs, cmd, f_ref_all)
+        return _Loop(step, _lean.flatten_carry(carry0, d, measured_obs), xs, cmd, f_ref_all, ref)
+    return _Loop(outer, carry0, xs, cmd, f_ref_all, ref)
 
 
 def _simulate(sc: Scenario, key: jax.Array) -> Rollout:

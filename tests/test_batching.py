@@ -1,9 +1,11 @@
-"""ibvs_jax._batching: initial values tied to the seed so that vmap batches a scan body once.
+"""ibvs_jax._batching: initial values tied to the seed and the scenario so that vmap batches,
+and jvp differentiates, a scan body in one pass.
 
-What is checked: the values are exactly the inputs (every dtype), no gradient reaches the
-reference, vmap sees the tied value as batched (``out_axes=None`` refuses it), XLA folds the
-tie away (no select left in the optimised program), and the closed loop's initial state
-goes into its scan batched."""
+What is checked: the values are exactly the inputs (every dtype), their tangents and
+cotangents are exactly the inputs' (the reference gets an exact 0), vmap sees a tied value as
+batched (``out_axes=None`` refuses it) and its tangent as batched over the seeds and the
+directions, XLA folds the tie away (no select left in the optimised program), and the closed
+loop's initial state goes into its scan batched."""
 
 from __future__ import annotations
 
@@ -29,14 +31,35 @@ def test_values_and_dtypes_are_unchanged():
         np.testing.assert_array_equal(np.asarray(y[k]), np.asarray(x[k]))  # nan and inf kept as they are
 
 
-def test_gradient_passes_to_the_value_and_not_to_the_reference():
+def test_tangents_and_cotangents_are_the_values_own():
     def f(x, r):
-        return jnp.sum(_batching.batched_like(x, r) ** 2)
+        return _batching.batched_like(x, r) ** 2
 
     x, r = jnp.asarray([1.0, -2.0, 3.0]), jnp.asarray(5.0)
-    gx, gr = jax.grad(f, argnums=(0, 1))(x, r)
+    gx, gr = jax.grad(lambda x, r: jnp.sum(f(x, r)), argnums=(0, 1))(x, r)
     np.testing.assert_array_equal(np.asarray(gx), 2 * np.asarray(x))
     assert float(gr) == 0.0
+    # A NaN cotangent does not leak into the reference (a select, not a product with 0).
+    assert float(jax.grad(lambda r: jnp.sum(_batching.batched_like(x, r) * jnp.nan))(r)) == 0.0
+    _, t = jax.jvp(f, (x, r), (jnp.ones(3), jnp.asarray(7.0)))
+    np.testing.assert_array_equal(np.asarray(t), 2 * np.asarray(x))  # d(x²) along dx = 1; dr ignored
+
+
+def test_loop_ref_is_batched_and_differentiated_like_the_seed_and_the_params():
+    keys = ij.seed_keys(0, 3)
+    params = {"k": jnp.asarray(2.0), "K": jnp.asarray([1.0, 4.0]), "n": jnp.asarray(3, jnp.int32)}
+
+    def tangent_of_tied_zero(key, p, v):
+        fn = lambda p: _batching.batched_like(jnp.zeros(()), _batching.loop_ref(key, p, jnp.float32))  # noqa: E731
+        return jax.jvp(fn, (p,), (v,))
+
+    v = {"k": jnp.asarray(1.0), "K": jnp.zeros(2), "n": np.zeros((), jax.dtypes.float0)}
+    y, t = jax.vmap(tangent_of_tied_zero, in_axes=(0, None, None))(keys, params, v)
+    np.testing.assert_array_equal(np.asarray(y), 0.0)
+    np.testing.assert_array_equal(np.asarray(t), 0.0)  # the value's own (zero) tangent
+    # ... but vmap sees the tangent batched over the seeds (it carries the seed's dependence).
+    with pytest.raises(ValueError, match="out_axes"):
+        jax.vmap(tangent_of_tied_zero, in_axes=(0, None, None), out_axes=(0, None))(keys, params, v)
 
 
 def test_vmap_sees_the_tied_value_as_batched():
