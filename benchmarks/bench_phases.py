@@ -11,6 +11,11 @@ value-and-gradient, forward mode B = 16 / reverse mode B = 256; ``benchmarks/_pr
 ``forward+reverse`` runs both in one process, one after the other (the times printed are the
 last one's). ``IBVS_JAX_MALLOC_TRIM=0`` in ``--env`` turns the package's trim after compiles off.
 
+``--passes`` counts, while tracing, the outermost calls of JAX's ``batch_jaxpr`` and ``jvp_jaxpr``
+(vmap's and jvp's passes over a jaxpr: a scan body once per round of their carry fixpoints; JAX
+internals, a benchmark's business only) and their time. ``--root DIR`` has the workers import the
+ibvs_jax of another checkout (a worktree of the previous main) with this script's programs.
+
 ``--leaves``: the whole-Scenario gradient ``jax.value_and_grad(batch._loss)`` with respect to one
 group of the scenario's leaves at a time (``smc``, ``robot``, ``path``, ...) at ``--seeds`` seeds,
 its run time over the forward's: which leaves make the Scenario-shaped gradient dearer than the
@@ -23,6 +28,7 @@ up to 2048 seeds per device). Nothing here is asserted in a test.
         [--env IBVS_JAX_MALLOC_TRIM=0] [--env MALLOC_ARENA_MAX=1]
     python benchmarks/bench_phases.py --programs forward --batch 4096 [--xla xla_cpu_use_fusion_emitters=false]
     python benchmarks/bench_phases.py --leaves smc,robot,camera,path,all [--seeds 64]
+    python benchmarks/bench_phases.py --programs forward,reverse,fwdgrad --passes [--root /tmp/wt_prev]
 """
 
 from __future__ import annotations
@@ -42,6 +48,8 @@ HERE = Path(__file__).resolve().parent
 WORKER = r'''
 import json, os, resource, sys, time
 sys.path.insert(0, os.environ["BENCH_DIR"])
+if os.environ.get("BENCH_ROOT"):  # --root: that checkout's package, ahead of the working directory's
+    sys.path.insert(0, os.environ["BENCH_ROOT"])
 t0 = time.perf_counter()
 rows = []
 def mark(phase):
@@ -55,6 +63,7 @@ mark("first JAX operation")
 import ibvs_jax as ij
 from ibvs_jax import _compile, batch
 mark("import ibvs_jax")
+assert ij.__file__.startswith(os.environ.get("BENCH_ROOT") or ""), ij.__file__
 what, reps = sys.argv[1], int(os.environ["BENCH_REPS"])
 
 def eqns(j):
@@ -68,6 +77,29 @@ def eqns(j):
                 if hasattr(inner, "eqns"):
                     n += eqns(inner)
     return n
+
+def _count_passes():
+    """Wrap JAX's batch_jaxpr / jvp_jaxpr (internal API: vmap's and jvp's passes over a jaxpr, e.g. a
+    scan body per fixpoint round) to count the outermost calls and their time during one trace;
+    returns a function that restores them and gives {name: [calls, seconds]}."""
+    from jax._src.interpreters import ad, batching
+    stats, saved = {}, []
+    for mod, name in ((batching, "batch_jaxpr"), (ad, "jvp_jaxpr")):
+        orig = getattr(mod, name); depth = [0]
+        def wrapped(*a, _orig=orig, _name=name, _depth=depth, **k):
+            t = time.perf_counter(); _depth[0] += 1
+            try:
+                return _orig(*a, **k)
+            finally:
+                _depth[0] -= 1
+                if _depth[0] == 0:
+                    s = stats.setdefault(_name, [0, 0.0]); s[0] += 1; s[1] += time.perf_counter() - t
+        saved.append((mod, name, orig)); setattr(mod, name, wrapped)
+    def done():
+        for mod, name, orig in saved:
+            setattr(mod, name, orig)
+        return stats
+    return done
 
 def timed(f, args):
     jax.block_until_ready(f(*args)); ts = []
@@ -99,7 +131,10 @@ else:
         base = f._options(args) if hasattr(f, "_options") else _compile.cpu_compiler_options()
         opts = dict(base, **json.loads(os.environ.get("BENCH_XLA", "{}")))
         g = jax.jit(getattr(f, "__wrapped__", f), compiler_options=opts or None)
+        passes = _count_passes() if os.environ.get("BENCH_PASSES") else None
         t = time.perf_counter(); tr = g.trace(*args); out["trace_s"] = time.perf_counter() - t
+        if passes is not None:
+            out["passes"] = passes()
         t = time.perf_counter(); lo = tr.lower(); out["lower_s"] = time.perf_counter() - t
         t = time.perf_counter(); c = lo.compile(); out["xla_s"] = time.perf_counter() - t
         out["jaxpr_eqns"] = eqns(tr.jaxpr.jaxpr)
@@ -131,6 +166,10 @@ def main(argv=None) -> int:
     ap.add_argument("--xla", action="append", default=[],
                     help="KEY=VALUE: an XLA DebugOptions field added to the programs' compiler_options "
                          "(e.g. xla_llvm_disable_expensive_passes=true; repeatable)")
+    ap.add_argument("--passes", action="store_true",
+                    help="count vmap's and jvp's passes over jaxprs while tracing (JAX internals)")
+    ap.add_argument("--root", default=None,
+                    help="a checkout whose ibvs_jax the workers import (e.g. a worktree of the previous main)")
     ap.add_argument("--out", default="results/bench_phases.json")
     a = ap.parse_args(argv)
     env_extra = {}
@@ -147,6 +186,12 @@ def main(argv=None) -> int:
         xla[k] = {"true": True, "false": False}.get(v.lower(), int(v) if v.lstrip("-").isdigit() else v)
     if xla:
         env_extra["BENCH_XLA"] = json.dumps(xla)
+    if a.passes:
+        env_extra["BENCH_PASSES"] = "1"
+    if a.root is not None:
+        if not (Path(a.root) / "ibvs_jax" / "__init__.py").is_file():
+            ap.error(f"--root must be a checkout of ibvs_jax (with ibvs_jax/__init__.py); got {a.root!r}")
+        env_extra["BENCH_ROOT"] = str(Path(a.root).resolve())
     if a.batch is not None:
         if a.batch < 1:
             ap.error(f"--batch must be >= 1; got {a.batch}")
@@ -166,6 +211,8 @@ def main(argv=None) -> int:
                       f"| **{out['ratio']:.2f}×** |", flush=True)
                 continue
             ph = " · ".join(f"{x['phase']} {x['rss_mb']:.0f}/{x['peak_mb']:.0f}" for x in out["phases"])
+            if "passes" in out:
+                ph = " · ".join(f"{k} {n}× {t:.2f} s" for k, (n, t) in out["passes"].items()) + " | " + ph
             print(f"| {what} | trace {out['trace_s']:.2f} s | lower {out['lower_s']:.2f} s | XLA {out['xla_s']:.2f} s "
                   f"| {out['jaxpr_eqns']} eqns | run {out['run_s'] * 1e3:.0f} ms | RSS MB now/peak: {ph} |", flush=True)
     write_json(a.out, dict(machine=platform.processor() or platform.machine(), cpus=os.cpu_count(),

@@ -31,12 +31,14 @@ def seed_scalar(key: jax.Array) -> jax.Array:
 def loop_ref(key: jax.Array, params, dtype) -> jax.Array:
     """A ``dtype`` scalar batched wherever ``key`` is, with a tangent wherever any inexact
     leaf of the pytree ``params`` has one, and that tangent batched like the key too: the
-    seed (as a number) times the sum of each leaf's first element. The reference
+    seed (as a number) times the sum of all their elements. The reference
     :func:`batched_like` ties the closed loop's initial values to; its value is never used
     (a select never picks it, so an overflow to inf is harmless)."""
     seed = seed_scalar(key).astype(dtype)
-    parts = [jnp.ravel(x)[0].astype(dtype) for x in jax.tree_util.tree_leaves(params)
-             if jnp.issubdtype(jnp.result_type(x), jnp.inexact) and jnp.size(x) > 0]
+    # One equation or two per leaf (most are scalars): the sum of each leaf, in its dtype.
+    parts = [x if jnp.ndim(x) == 0 else jnp.sum(x) for x in jax.tree_util.tree_leaves(params)
+             if jnp.issubdtype(jnp.result_type(x), jnp.inexact)]
+    parts = [p if p.dtype == dtype else p.astype(dtype) for p in map(jnp.asarray, parts)]
     return seed * sum(parts[1:], parts[0]) if parts else seed
 
 
