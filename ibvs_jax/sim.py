@@ -859,7 +859,7 @@ def _loop(sc: Scenario, key: jax.Array) -> _Loop:
     )
     # The state starts from the scenario alone: tied to the seed and the scenario, so that vmap
     # batches and jvp differentiates the step in one pass (ibvs_jax._batching).
-    ref = _batching.loop_ref(key, sc, dtype)
+    ref = _batching.loop_ref(key, sc.replace(path=None), dtype)  # not the path: data, no gradient (above)
     carry0 = _batching.batched_like(carry0, ref)
 
     def inner(js, tau_prev, qd_cmd):
