@@ -32,7 +32,7 @@ del _before_the_backend
 from . import camera, contour, controllers, feedrate, interpolator, metrics, observer, ph_spline, robot  # noqa: F401
 from . import checks, schedules, tuning  # noqa: F401
 from .batch import evaluate_checked, monte_carlo_checked, simulate_checked  # noqa: F401
-from .batch import loss, monte_carlo, seed_keys, sharded_value_and_grad  # noqa: F401
+from .batch import jit, loss, monte_carlo, seed_keys, sharded_value_and_grad  # noqa: F401
 from .camera import CameraParams, NoiseParams, make_camera, make_noise  # noqa: F401
 from .checks import (  # noqa: F401
     NonFiniteError,
@@ -71,7 +71,7 @@ __all__ = [
     "RobotParams", "default_robot", "make_robot",
     # running it
     "Rollout", "simulate", "Metrics", "evaluate",
-    "loss", "monte_carlo", "seed_keys", "sharded_value_and_grad",
+    "jit", "loss", "monte_carlo", "seed_keys", "sharded_value_and_grad",
     "TuneResult", "tune",
     # checks
     "NonFiniteError", "check_metrics", "check_rollout", "check_scenario",

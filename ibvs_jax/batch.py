@@ -119,6 +119,22 @@ def _rollout_online(sc: Scenario, key: jax.Array, window: int) -> tuple[Metrics,
 _batched = _jit(jax.vmap(rollout_metrics, in_axes=(None, 0)), cache_key="batch._batched", seeds_arg=1)
 
 
+def jit(fun, *, seeds_arg: int | None = None, **jit_kwargs):
+    """``jax.jit(fun, **jit_kwargs)`` compiled with the XLA options of the package's own
+    closed-loop programs on the CPU: LLVM at -O1 and XLA:CPU's fusion emitters off up to
+    2048 seeds per device (on above, when ``seeds_arg`` names the argument whose leading axis
+    is the seeds; :func:`ibvs_jax._compile.cpu_compiler_options`). For your own
+    transformations of the package's functions, e.g.
+    ``ij.jit(jax.value_and_grad(lambda smc: ij.loss(sc.replace(smc=smc), keys)))``:
+    a plain ``jax.jit`` compiles them with XLA's defaults — that gradient, 16 seeds, a first
+    call of 5.6–5.7 s instead of 7.8–8.6 s and 38–45 instead of 54–59 ms a call; unjitted,
+    9.2–9.7 s and 60–94 ms (``python benchmarks/bench_user_jit.py``, BENCHMARKS.md eleventh
+    pass). Other backends keep XLA's defaults; under
+    another transformation (``jit``, ``grad``, ``vmap``) it is the plain ``jax.jit``, since
+    JAX takes compiler options only at the top level. ``IBVS_JAX_XLA_OPT_LEVEL`` applies."""
+    return _jit(fun, seeds_arg=seeds_arg, **jit_kwargs)
+
+
 def _rollout_metrics_tip(sc: Scenario, key: jax.Array) -> tuple[Metrics, jax.Array]:
     """:func:`rollout_metrics` (window 10) and the tip positions ``f`` [T, 2] px it scored:
     what :func:`monte_carlo` runs, so that a seed whose windowed search may have missed is

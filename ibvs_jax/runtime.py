@@ -207,3 +207,4 @@ def enable_compile_cache() -> str | None:
 
         _trace_cache.set_dir(os.path.join(d, "traced"))
     return d
+

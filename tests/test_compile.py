@@ -73,6 +73,26 @@ def test_the_fusion_emitters_follow_the_seeds_per_device():
     assert set(f._top) == {False, True}
 
 
+def test_ij_jit_compiles_a_users_transformation_with_the_librarys_options():
+    """``ibvs_jax.jit``: the library's options on the CPU (emitters by ``seeds_arg``),
+    the plain ``jax.jit`` (no options) under another transformation, the same values."""
+    n = _compile.FUSION_EMITTERS_MIN_SEEDS
+    g = lambda x: jnp.sum(jnp.sin(x) ** 2)  # noqa: E731
+    f = ij.jit(jax.value_and_grad(g))
+    x = jnp.linspace(0.0, 3.0, 7)
+    assert f._options((x,)) == _compile.cpu_compiler_options(False)
+    v, dv = f(x)
+    v0, dv0 = jax.value_and_grad(g)(x)
+    np.testing.assert_allclose(float(v), float(v0), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(dv), np.asarray(dv0), rtol=1e-6, atol=1e-7)
+    assert set(f._top) == {False}  # the top-level program, with compiler options
+    np.testing.assert_allclose(np.asarray(jax.vmap(lambda y: f(y)[0])(jnp.stack([x, 2 * x]))), [float(v0), float(g(2 * x))],
+                               rtol=1e-6)  # nested under vmap: the plain jit, no options error
+    big = ij.jit(lambda k: jax.vmap(jax.random.uniform)(k), seeds_arg=0)
+    assert big._options((ij.seed_keys(0, n),))["xla_cpu_use_fusion_emitters"]
+    assert not big._options((ij.seed_keys(0, 4),))["xla_cpu_use_fusion_emitters"]
+
+
 @pytest.mark.parametrize("var, value, message", [
     ("IBVS_JAX_XLA_OPT_LEVEL", "fast", "IBVS_JAX_XLA_OPT_LEVEL must be 0, 1, 2, 3 or empty"),
     ("IBVS_JAX_SMALL_LOOP_BYTES", "big", "IBVS_JAX_SMALL_LOOP_BYTES must be a non-negative integer"),
