@@ -131,8 +131,16 @@ def jit(fun, *, seeds_arg: int | None = None, **jit_kwargs):
     9.2–9.7 s and 60–94 ms (``python benchmarks/bench_user_jit.py``, BENCHMARKS.md eleventh
     pass). Other backends keep XLA's defaults; under
     another transformation (``jit``, ``grad``, ``vmap``) it is the plain ``jax.jit``, since
-    JAX takes compiler options only at the top level. ``IBVS_JAX_XLA_OPT_LEVEL`` applies."""
-    return _jit(fun, seeds_arg=seeds_arg, **jit_kwargs)
+    JAX takes compiler options only at the top level. ``IBVS_JAX_XLA_OPT_LEVEL`` applies.
+    A ``fun`` that is not callable or a ``seeds_arg`` that is not a non-negative integer is a
+    ``TypeError`` / ``ValueError`` here, not at the first call."""
+    if not callable(fun):
+        raise TypeError(f"jit: fun must be callable; got {type(fun).__name__} {fun!r:.60}.")
+    if seeds_arg is not None and (isinstance(seeds_arg, bool) or not isinstance(seeds_arg, (int, np.integer))
+                                  or seeds_arg < 0):
+        raise ValueError(f"jit: seeds_arg must be None or the index (an integer >= 0) of the seed-batched "
+                         f"positional argument; got {seeds_arg!r}.")
+    return _jit(fun, seeds_arg=None if seeds_arg is None else int(seeds_arg), **jit_kwargs)
 
 
 def _rollout_metrics_tip(sc: Scenario, key: jax.Array) -> tuple[Metrics, jax.Array]:

@@ -207,4 +207,3 @@ def enable_compile_cache() -> str | None:
 
         _trace_cache.set_dir(os.path.join(d, "traced"))
     return d
-

@@ -88,6 +88,11 @@ def test_ij_jit_compiles_a_users_transformation_with_the_librarys_options():
     assert set(f._top) == {False}  # the top-level program, with compiler options
     np.testing.assert_allclose(np.asarray(jax.vmap(lambda y: f(y)[0])(jnp.stack([x, 2 * x]))), [float(v0), float(g(2 * x))],
                                rtol=1e-6)  # nested under vmap: the plain jit, no options error
+    with pytest.raises(TypeError, match="jit: fun must be callable; got int"):
+        ij.jit(3)
+    for bad in (-1, 1.5, True, "0"):
+        with pytest.raises(ValueError, match="jit: seeds_arg must be None or the index"):
+            ij.jit(g, seeds_arg=bad)
     big = ij.jit(lambda k: jax.vmap(jax.random.uniform)(k), seeds_arg=0)
     assert big._options((ij.seed_keys(0, n),))["xla_cpu_use_fusion_emitters"]
     assert not big._options((ij.seed_keys(0, 4),))["xla_cpu_use_fusion_emitters"]
