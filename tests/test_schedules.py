@@ -62,12 +62,23 @@ def test_gain_multipliers_follow_the_formula(sc):
 
 @pytest.mark.long  # ~20 s (two float64 compilations); pytest -m long
 def test_zero_gain_weights_are_todays_loop_exactly(sc):
+    # Zero weights: every per-step multiplier is exactly 1, so the scheduled loop is today's maths.
+    # The two rollouts are two compiled programs: with XLA:CPU's small-loop option the whole loop is
+    # one LLVM function, whose FMA contractions depend on the surrounding code, so they agree to
+    # round-off (tip ≤ 1e-15 relative, torque ≤ 5e-13 A: the 1 kHz velocity estimate amplifies it),
+    # not bit for bit. Weights of 1e-9 on K_s (the gain × (1 + 1e-9)) move v_c and τ by 4e-10 and
+    # 2e-9 of their peak: 40–160× the tolerance below.
     key = jax.random.key(4)
     short = sc.replace(n_steps=80, truncated=True)
+    scheduled = S.apply(short, kind="gains", n_steps=80)
+    s = jnp.linspace(0.0, 3.0 * float(sim.profile(short).length), 500)
+    for name, m in S.gain_multipliers(scheduled, s).items():
+        assert np.array_equal(np.asarray(m), np.ones(s.shape)), name
     r0 = sim.simulate(short, key)
-    r1 = sim.simulate(S.apply(short, kind="gains", n_steps=80), key)
+    r1 = sim.simulate(scheduled, key)
     for f in ("f", "q", "v_c", "tau"):
-        np.testing.assert_array_equal(np.asarray(getattr(r1, f)), np.asarray(getattr(r0, f)), err_msg=f)
+        a, b = np.asarray(getattr(r1, f)), np.asarray(getattr(r0, f))
+        np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-11 * np.abs(b).max(), err_msg=f)
 
 
 def test_zero_feed_weights_are_the_s_curve(sc):
