@@ -180,7 +180,7 @@ def enable_compile_cache() -> str | None:
     ``$IBVS_JAX_CACHE_DIR`` (``""`` turns it off), default
     ``~/.cache/ibvs_jax/xla``; a cache the user configured
     (``JAX_COMPILATION_CACHE_DIR``) is left alone. Returns the directory used
-    (None: off). Library users: see README ("Speed").
+    (None: off). Library users call it themselves (docs/speed.md).
 
     Also turns on the package's cache of traced programs
     (:mod:`ibvs_jax._trace_cache`, in the subdirectory ``traced`` of a local
