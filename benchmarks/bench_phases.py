@@ -18,8 +18,9 @@ ibvs_jax of another checkout (a worktree of the previous main) with this script'
 
 ``--leaves``: the whole-Scenario gradient ``jax.value_and_grad(batch._loss)`` with respect to one
 group of the scenario's leaves at a time (``smc``, ``robot``, ``path``, ...) at ``--seeds`` seeds,
-its run time over the forward's: which leaves make the Scenario-shaped gradient dearer than the
-gains' one. ``--env NAME=VALUE`` (repeatable) sets a variable in the workers (e.g.
+its run time over the forward's and both compile times (``lower().compile()``, tracing included),
+jitted as the README has users do it (``ij.jit``, the library's XLA options; plain ``jax.jit`` until
+the twelfth pass of issue 12): which leaves make the Scenario-shaped gradient dearer than the gains' one. ``--env NAME=VALUE`` (repeatable) sets a variable in the workers (e.g.
 ``MALLOC_ARENA_MAX=1``); ``--xla KEY=VALUE`` (repeatable) adds an XLA option to the programs'
 ``compiler_options`` (``--xla xla_cpu_use_fusion_emitters=true``: the emitters the library turns off
 up to 2048 seeds per device). Nothing here is asserted in a test.
@@ -112,15 +113,19 @@ if what.startswith("leaves:"):
     group, B = what[7:].split("@")
     sc, keys = ij.make_scenario(), ij.seed_keys(0, int(B))
     mark("scenario")
+    # As users build it (the README): ij.jit, the library's XLA options; the seeds are argument 1.
     if group == "all":
-        vg = jax.jit(jax.value_and_grad(batch._loss))
+        vg = ij.jit(jax.value_and_grad(batch._loss), seeds_arg=1)
         g_args = (sc, keys)
     else:
         part = {f: getattr(sc, f) for f in group.split("+")}
-        vg = jax.jit(jax.value_and_grad(lambda p, k: batch._loss(sc.replace(**p), k)))
+        vg = ij.jit(jax.value_and_grad(lambda p, k: batch._loss(sc.replace(**p), k)), seeds_arg=1)
         g_args = (part, keys)
-    out["fwd_s"] = timed(jax.jit(batch._loss), (sc, keys))
-    out["grad_s"] = timed(vg, g_args)
+    fwd = ij.jit(batch._loss, seeds_arg=1)
+    t = time.perf_counter(); fwd_c = fwd.lower(sc, keys).compile(); out["fwd_compile_s"] = time.perf_counter() - t
+    t = time.perf_counter(); vg_c = vg.lower(*g_args).compile(); out["grad_compile_s"] = time.perf_counter() - t
+    out["fwd_s"] = timed(fwd_c, (sc, keys))
+    out["grad_s"] = timed(vg_c, g_args)
     out["ratio"] = out["grad_s"] / out["fwd_s"]
 else:
     from _programs import build
@@ -208,7 +213,8 @@ def main(argv=None) -> int:
                 continue
             if what.startswith("leaves:"):
                 print(f"| {what[7:]} | forward {out['fwd_s'] * 1e3:.0f} ms | gradient {out['grad_s'] * 1e3:.0f} ms "
-                      f"| **{out['ratio']:.2f}×** |", flush=True)
+                      f"| **{out['ratio']:.2f}×** | compile forward {out['fwd_compile_s']:.1f} s, "
+                      f"gradient {out['grad_compile_s']:.1f} s |", flush=True)
                 continue
             ph = " · ".join(f"{x['phase']} {x['rss_mb']:.0f}/{x['peak_mb']:.0f}" for x in out["phases"])
             if "passes" in out:

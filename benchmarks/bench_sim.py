@@ -14,8 +14,12 @@ Measures, on the default scenario (2 laps, ~35 s, Tv = 20 ms, Tj = 1 ms):
   ``jax.checkpoint`` on the inner (joint-rate) scan, and the sharded variant
   ``batch.sharded_value_and_grad`` on N devices.
 
-Compile time is timed on its own (``jax.jit(f).lower(*args).compile()``, as in
-MJX); the run time is the minimum over ``timeit.repeat`` calls with
+Every program is jitted with ``ibvs_jax.jit`` (``ij.jit``: ``jax.jit`` with the XLA options of the
+library's own programs — on the CPU LLVM -O1 and XLA:CPU's fusion emitters off up to 2048 seeds per
+device; on other backends exactly ``jax.jit``), i.e. what ``monte_carlo`` runs and what the README
+tells users to wrap their own transformations in; ``--plain-jit`` uses ``jax.jit`` with XLA's
+defaults instead (what this script measured until the twelfth pass of issue 12). Compile time is
+timed on its own (``jit(f).lower(*args).compile()``, as in MJX); the run time is the minimum over ``timeit.repeat`` calls with
 ``block_until_ready`` after one warm-up call (diffrax). Each configuration
 runs in a fresh subprocess of this script (the dtype, the host-device count
 and the checkpoint switch are fixed when JAX starts), which also makes its
@@ -35,6 +39,7 @@ Writes a JSON file (``--out``) and prints ready-to-paste markdown tables.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -111,6 +116,8 @@ def _worker(cfg: dict) -> dict:
     from ibvs_jax import batch, sim
 
     ckpt_how = _set_inner_checkpoint(sim, cfg.get("checkpoint", True))
+    # The seeds are argument 1 of every program below (they decide XLA:CPU's fusion emitters).
+    jit = jax.jit if cfg.get("plain_jit") else functools.partial(ij.jit, seeds_arg=1)
     t0 = time.perf_counter()
     sc = ij.default_scenario()
     setup_s = time.perf_counter() - t0
@@ -127,7 +134,7 @@ def _worker(cfg: dict) -> dict:
 
     if cfg["kind"] == "fwd":
         sc_r = jax.device_put(sc, repl)
-        f = jax.jit(jax.vmap(batch.rollout_metrics, in_axes=(None, 0)))
+        f = jit(jax.vmap(batch.rollout_metrics, in_axes=(None, 0)))
         rows = []
         for B in cfg["batches"]:
             if B % n_dev:
@@ -150,7 +157,7 @@ def _worker(cfg: dict) -> dict:
         if cfg["sharded"]:
             keys = jax.device_put(keys1, seed_sh)
             sc_r = jax.device_put(sc, repl)
-            fwd = jax.jit(batch._loss)
+            fwd = jit(batch._loss)
             fwd_c, fwd_compile, fwd_mem = _compile(fwd, sc_r, keys)
             # The program and argument layout of batch.sharded_value_and_grad, so
             # that its own call below hits this compiled executable.
@@ -159,8 +166,8 @@ def _worker(cfg: dict) -> dict:
             call_grad = lambda: batch.sharded_value_and_grad(sc, keys1)  # noqa: E731
         else:
             keys, sc_r = keys1, sc
-            fwd_c, fwd_compile, fwd_mem = _compile(jax.jit(batch._loss), sc, keys)
-            vg_c, grad_compile, grad_mem = _compile(jax.jit(jax.value_and_grad(batch._loss)), sc, keys)
+            fwd_c, fwd_compile, fwd_mem = _compile(jit(batch._loss), sc, keys)
+            vg_c, grad_compile, grad_mem = _compile(jit(jax.value_and_grad(batch._loss)), sc, keys)
             call_fwd = lambda: fwd_c(sc, keys)  # noqa: E731
             call_grad = lambda: vg_c(sc, keys)  # noqa: E731
         rss_compile = _rss_mb()
@@ -311,6 +318,8 @@ def main() -> None:
                     help="gradient configurations (default: all; --quick: single sharded)")
     ap.add_argument("--only", choices=("fwd", "grad"), default=None, help="run only one part")
     ap.add_argument("--timeout", type=float, default=1800.0, help="per-configuration timeout, s")
+    ap.add_argument("--plain-jit", action="store_true",
+                    help="jax.jit with XLA's default options instead of ibvs_jax.jit (the library's)")
     ap.add_argument("--out", default=str(DEFAULT_OUT), help="JSON output file")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -344,7 +353,8 @@ def main() -> None:
             for nd in dev_counts:
                 bs = [b for b in batches if nd == 1 or b % nd == 0]
                 if bs:
-                    r = _run(dict(kind="fwd", dtype=dt, devices=nd, batches=bs, repeats=reps), nd, args.timeout)
+                    r = _run(dict(kind="fwd", dtype=dt, devices=nd, batches=bs, repeats=reps,
+                                 plain_jit=args.plain_jit), nd, args.timeout)
                     fwd.append(r)
     if args.only in (None, "grad"):
         for dt in gdtypes:
@@ -355,7 +365,7 @@ def main() -> None:
                     print(f"[bench_sim] skipping {name}: needs --devices > 1 dividing {gB}", file=sys.stderr)
                     continue
                 cfg = dict(kind="grad", dtype=dt, devices=nd, B=gB, sharded=sharded, checkpoint=ck,
-                           repeats=reps, grad_repeats=grad_reps)
+                           repeats=reps, grad_repeats=grad_reps, plain_jit=args.plain_jit)
                 grad.append(_run(cfg, nd, args.timeout))
     machine["loadavg_end"] = os.getloadavg()
     ok = [r for r in fwd + grad if "error" not in r]
@@ -376,6 +386,7 @@ def main() -> None:
         f"Default scenario: {machine.get('n_steps', '?')} visual steps × {machine.get('joint_steps_per_visual', '?')} "
         f"joint steps (2 laps); a worker's RSS after importing JAX and building it (setup): "
         f"{machine.get('rss_setup_mb', float('nan')):.0f} MB. Run time = min of {reps} calls after a warm-up; "
+        f"programs jitted with {'`jax.jit` (XLA defaults)' if args.plain_jit else '`ij.jit` (the library options)'}; "
         "compile = `lower().compile()`; "
         "peak RSS = the configuration's own process (includes JAX start-up, building the scenario and "
         "compilation); XLA temp = the executable's scratch buffers (`memory_analysis()`, per device).",
@@ -395,9 +406,10 @@ def main() -> None:
                targets=dict(fwd_rate=TARGET_FWD_RATE, grad_ratio=TARGET_GRAD_RATIO, grad_rss_mb=TARGET_GRAD_RSS_MB,
                             compile_fwd_s=TARGET_COMPILE_FWD_S, compile_grad_s=TARGET_COMPILE_GRAD_S),
                forward=fwd, gradient=grad, markdown="\n".join(lines))
+    from ibvs_jax._io import write_json  # atomic; the workers are separate processes
+
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as fh:
-        json.dump(out, fh, indent=2)
+    write_json(args.out, out)
     print(f"\nwrote {args.out}", file=sys.stderr)
 
 
