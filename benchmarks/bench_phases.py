@@ -20,8 +20,8 @@ ibvs_jax of another checkout (a worktree of the previous main) with this script'
 group of the scenario's leaves at a time (``smc``, ``robot``, ``path``, ...) at ``--seeds`` seeds,
 its run time over the forward's and both compile times (``lower().compile()``, tracing included),
 jitted as the README has users do it (``ij.jit``, the library's XLA options; plain ``jax.jit`` until
-the twelfth pass of issue 12): which leaves make the Scenario-shaped gradient dearer than the gains' one. ``--env NAME=VALUE`` (repeatable) sets a variable in the workers (e.g.
-``MALLOC_ARENA_MAX=1``); ``--xla KEY=VALUE`` (repeatable) adds an XLA option to the programs'
+the twelfth pass of issue 12): which leaves make the Scenario-shaped gradient dearer than the
+gains' one. ``--env NAME=VALUE`` (repeatable) sets a variable in the workers (e.g. ``MALLOC_ARENA_MAX=1``); ``--xla KEY=VALUE`` (repeatable) adds an XLA option to the programs'
 ``compiler_options`` (``--xla xla_cpu_use_fusion_emitters=true``: the emitters the library turns off
 up to 2048 seeds per device). Nothing here is asserted in a test.
 

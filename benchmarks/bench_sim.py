@@ -19,8 +19,8 @@ library's own programs — on the CPU LLVM -O1 and XLA:CPU's fusion emitters off
 device; on other backends exactly ``jax.jit``), i.e. what ``monte_carlo`` runs and what the README
 tells users to wrap their own transformations in; ``--plain-jit`` uses ``jax.jit`` with XLA's
 defaults instead (what this script measured until the twelfth pass of issue 12). Compile time is
-timed on its own (``jit(f).lower(*args).compile()``, as in MJX); the run time is the minimum over ``timeit.repeat`` calls with
-``block_until_ready`` after one warm-up call (diffrax). Each configuration
+timed on its own (``jit(f).lower(*args).compile()``, as in MJX); the run time is the minimum over
+``timeit.repeat`` calls with ``block_until_ready`` after one warm-up call (diffrax). Each configuration
 runs in a fresh subprocess of this script (the dtype, the host-device count
 and the checkpoint switch are fixed when JAX starts), which also makes its
 peak RSS (``getrusage(RUSAGE_SELF).ru_maxrss``) its own; RSS includes the

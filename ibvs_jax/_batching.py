@@ -44,8 +44,8 @@ def loop_ref(key: jax.Array, params, dtype) -> jax.Array:
 
 def batched_like(tree, ref):
     """``tree`` with every array leaf unchanged in value and in tangent, but seen by ``vmap``
-    as batched wherever the scalar ``ref`` is, and by ``jvp`` as differentiated wherever
-    ``ref`` is.
+    as batched wherever ``ref`` (a scalar, or an array of the leaves' shape) is, and by ``jvp``
+    as differentiated wherever ``ref`` is.
 
     Each leaf ``x`` becomes ``select(True, x, ref)``: exactly ``x``, whose tangent is exactly
     ``x``'s (the select picks it; ``ref``'s is only *there*, for the fixpoints in the module
