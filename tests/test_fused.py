@@ -80,7 +80,8 @@ LEAN_CASES = {
 @pytest.mark.parametrize("case", list(LEAN_CASES))
 def test_lean_visual_step_equals_the_readable_step(case):
     """sim.LEAN_STEP (ibvs_jax._lean) vs the composition of the component
-    functions: every Rollout field, float64, quantisation off, to 1e-10."""
+    functions: every Rollout field, float64, quantisation off, to 1e-10 of its peak
+    (the round-off between the two programs: ≤ 3.2e-12 of it on an AVX-512 CPU)."""
     sc = ij.make_scenario(feed_rate=240.0, laps=1, n_steps=90, quantize_encoders=False, **LEAN_CASES[case])
     key = jax.random.key(4)
     lean, ref = jax.jit(under_switch(sim, "LEAN_STEP", sim._simulate))(sc, key)  # both steps, one program
@@ -89,8 +90,10 @@ def test_lean_visual_step_equals_the_readable_step(case):
         a, b = np.asarray(getattr(lean, name)), np.asarray(getattr(ref, name))
         if a.dtype.kind in "biu":
             np.testing.assert_array_equal(a, b, err_msg=name)
-        else:
-            np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12, err_msg=name)
+        else:  # 1e-10 of the field's peak: a sample near zero keeps the others' round-off (AVX-512
+            # machines contract other FMAs: 3.4e-10 of a 0.0067 sample, 3e-12 of the peak)
+            np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10 * max(float(np.max(np.abs(b))), 1e-2),
+                                       err_msg=name)
 
 
 def test_runtime_one_is_exactly_one_and_staging_is_exact():
