@@ -105,7 +105,7 @@ def main(argv=None) -> int:
         draw = camera.draw_measurement
 
         def given_draws(s, d):  # the same rollout with its noise draws computed outside the program
-            sim._camera.draw_measurement = lambda key, n, dtype: d  # benchmark-only: read while tracing
+            sim._camera.draw_measurement = lambda key, n, dtype, noise=None: d  # benchmark-only: read while tracing
             try:
                 return jnp.sum(sim._simulate(s, jax.random.key(0)).q)
             finally:
@@ -118,7 +118,7 @@ def main(argv=None) -> int:
                 for tj in (0.01, 0.0005):  # 2 and 40 joint steps per 20 ms visual step
                     s2 = ij.make_scenario(Tj=tj, n_steps=200)
                     if rng == "outside":
-                        args = (s2, jax.jit(jax.vmap(lambda k: draw(k, s2.n_steps, jnp.float32)))(kb))
+                        args = (s2, jax.jit(jax.vmap(lambda k: draw(k, s2.n_steps, jnp.float32, s2.noise)))(kb))
                         fn = given_draws
                     else:
                         args, fn = (s2, kb), (lambda s, k: jnp.sum(sim._simulate(s, k).q))
@@ -129,8 +129,8 @@ def main(argv=None) -> int:
                 tv = t1 - n1 * tj_
                 print(f"B = {b:5d}, noise drawn {rng}: joint step {tj_ * 1e9:7.0f} ns ({tj_ / b * 1e9:5.1f} ns/seed), "
                       f"visual step {tv * 1e9:8.0f} ns ({tv / b * 1e9:5.0f} ns/seed)")
-            d = jax.jit(jax.vmap(lambda k: draw(k, 200, jnp.float32))).lower(kb).compile()
-            print(f"B = {b:5d}, the noise draws alone (camera.draw_measurement, threefry): "
+            d = jax.jit(jax.vmap(lambda k: draw(k, 200, jnp.float32, sc.noise))).lower(kb).compile()
+            print(f"B = {b:5d}, the noise draws alone (camera.draw_measurement for the scenario's noise, threefry): "
                   f"{best(d, kb) / 200 / b * 1e9:5.0f} ns per seed and visual step")
         return 0
     if a.hlo:

@@ -137,9 +137,10 @@ def make_step(sc, cam_m, rob_m, n_sub: int, d: int, measured_obs: bool, filtered
 
     def step(c, xs):
         f_star, f_star_dot, f_ref, draw, g, fx = xs
-        # A 1.0 that XLA cannot fold (see _fusion.stage), from this step's noise draw: the
-        # scenario may be a compile-time constant (the tuner closes over it), the draws never are.
-        one = runtime_one(draw.drop_u + 1.0).astype(dtype) if STAGES else None
+        # A 1.0 that XLA cannot fold (see _fusion.stage), from this step's Gaussian draw: the
+        # scenario may be a compile-time constant (the tuner closes over it), the Gaussian draws
+        # never are (the drop and outlier draws are constants when the scenario has none).
+        one = runtime_one(jnp.abs(draw.gauss[0]) + 1.0).astype(dtype) if STAGES else None
         joint = c[:12]
         q1, q2, qd1, qd2 = joint[0], joint[1], joint[2], joint[3]
         qe1, qe2 = joint[6], joint[7]

@@ -320,22 +320,45 @@ class MeasurementDraws(NamedTuple):
     outlier_dir: jax.Array
 
 
-def draw_measurement(key: jax.Array, n: int, dtype=None) -> MeasurementDraws:
+def draw_measurement(key: jax.Array, n: int, dtype=None, noise: NoiseParams | None = None) -> MeasurementDraws:
     """Standard random draws for ``n`` frames from one PRNG key.
 
     Scaling by ``sigma_px`` etc. happens in :func:`measure`, so the noise level
     stays a differentiable parameter with the randomness fixed by the key.
+
+    ``noise``: the model the draws are for. Given, the drop uniforms are drawn only when
+    ``drop_prob > 0`` and the outlier uniforms and directions only when ``outlier_prob > 0``
+    (a ``lax.cond``, decided at run time, so a traced or batched probability works); otherwise
+    they are 1.0 and 0.0, which :func:`measure` never turns into a drop or an outlier
+    (``1.0 < p`` is false for every ``p <= 0``). Each kind has its own key, so the Gaussian
+    noise — and, when they are drawn, the others — are the same numbers either way: the
+    measurements are bit for bit those of the full draws. The default scenario (no drops, no
+    outliers) then draws 2 of the 6 words per frame (issue 12: the threefry bits were most of
+    the visual step; ``python benchmarks/bench_draws.py``).
     """
     dtype = dtype or as_float(0.0).dtype
     k1, k2, k3, k4 = jax.random.split(key, 4)
     # Drawn in float32 whatever the simulation dtype, so a seed means the same
     # noise realisation in float32 and float64 runs (comparable per seed).
     f32 = jnp.float32
+
+    def drops():
+        return jax.random.uniform(k2, (n,), f32)
+
+    def outliers():
+        return jax.random.uniform(k3, (n,), f32), jax.random.normal(k4, (n, 2), f32)
+
+    if noise is None:
+        drop_u, (outlier_u, outlier_dir) = drops(), outliers()
+    else:
+        drop_u = jax.lax.cond(noise.drop_prob > 0, drops, lambda: jnp.ones((n,), f32))
+        outlier_u, outlier_dir = jax.lax.cond(noise.outlier_prob > 0, outliers,
+                                              lambda: (jnp.ones((n,), f32), jnp.zeros((n, 2), f32)))
     return MeasurementDraws(
         gauss=jax.random.normal(k1, (n, 2), f32).astype(dtype),
-        drop_u=jax.random.uniform(k2, (n,), f32).astype(dtype),
-        outlier_u=jax.random.uniform(k3, (n,), f32).astype(dtype),
-        outlier_dir=jax.random.normal(k4, (n, 2), f32).astype(dtype),
+        drop_u=drop_u.astype(dtype),
+        outlier_u=outlier_u.astype(dtype),
+        outlier_dir=outlier_dir.astype(dtype),
     )
 
 

@@ -817,7 +817,7 @@ def _loop(sc: Scenario, key: jax.Array) -> _Loop:
     # Curvature-scheduled gains at the command's arc length (issue 15): per-step multipliers, data of the scan.
     gmul = (_schedules.gain_multipliers(sc, prof.distance(jnp.arange(T, dtype=dtype) * sc.Tv))
             if sc.schedule is not None and sc.schedule.on_gains else {})
-    draws = _camera.draw_measurement(key, T, dtype)
+    draws = _camera.draw_measurement(key, T, dtype, sc.noise)  # only the kinds of noise the model has
     f_ref_all = cmd.f_star
     if sc.compare_delayed and d > 0:
         f_ref_all = jnp.concatenate([jnp.repeat(cmd.f_star[:1], d, axis=0), cmd.f_star[:-d]], axis=0)

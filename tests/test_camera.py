@@ -279,6 +279,37 @@ def test_draws_determinism_and_dtype():
     assert not np.allclose(m1.f_meas, m3.f_meas)
 
 
+def test_draws_for_a_noise_model_skip_only_what_it_cannot_use():
+    """draw_measurement(..., noise): the drop / outlier draws only when their probability is > 0,
+    decided at run time (jit, vmap over the probability); the measurements are the full draws'."""
+    key, n = jax.random.key(7), 4096
+    full = cm.draw_measurement(key, n)
+    for drop, outl in ((0.0, 0.0), (0.2, 0.0), (0.0, 0.1), (0.3, 0.05)):
+        noise = cm.make_noise(sigma_px=0.5, drop_prob=drop, outlier_prob=outl)
+        part = jax.jit(cm.draw_measurement, static_argnums=1)(key, n, None, noise)
+        np.testing.assert_array_equal(part.gauss, full.gauss)  # same key, same Gaussian noise
+        if drop > 0:
+            np.testing.assert_array_equal(part.drop_u, full.drop_u)
+        else:
+            np.testing.assert_array_equal(part.drop_u, np.ones(n))
+        if outl > 0:
+            np.testing.assert_array_equal(part.outlier_u, full.outlier_u)
+            np.testing.assert_array_equal(part.outlier_dir, full.outlier_dir)
+        else:
+            np.testing.assert_array_equal(part.outlier_u, np.ones(n))
+            np.testing.assert_array_equal(part.outlier_dir, np.zeros((n, 2)))
+        cam = cm.default_camera()
+        meas = jax.vmap(lambda d: cm.measure(cam, noise, F_TRUE, F_PREV, d))
+        for x, y in zip(meas(part), meas(full)):
+            np.testing.assert_array_equal(x, y)
+    # A traced, batched probability: each row as if drawn on its own.
+    noise = cm.make_noise(sigma_px=0.5)
+    rows = jax.vmap(lambda p: cm.draw_measurement(key, n, None, noise.replace(drop_prob=p)).drop_u)(
+        jnp.asarray([0.0, 0.4]))
+    np.testing.assert_array_equal(rows[0], np.ones(n))
+    np.testing.assert_array_equal(rows[1], full.drop_u)
+
+
 def test_measure_under_jit_and_grad_wrt_sigma():
     cam, d = cm.default_camera(), jax.tree_util.tree_map(lambda x: x[0], cm.draw_measurement(jax.random.key(0), 1))
     noise = cm.make_noise(sigma_px=0.5)
