@@ -175,7 +175,7 @@ class _Runner:
                    for d in self.devices]
         for t in threads:
             t.start()
-        alive, error = len(threads), None
+        alive, error, handing = len(threads), None, None
         try:
             while alive:
                 kind, cid, val = results.get()
@@ -185,9 +185,14 @@ class _Runner:
                     stop.set()
                     error = error or val
                 else:
+                    handing = (cid, val)
                     on_result(cid, val)
+                    handing = None
         except BaseException:
             stop.set()
+            if handing is not None:  # a Ctrl-C inside on_result (mid-write): that chunk is done, keep it
+                with contextlib.suppress(Exception):
+                    on_result(*handing)
             while alive:  # keep what the workers finish while they stop
                 kind, cid, val = results.get()
                 if kind == "done":

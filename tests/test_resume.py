@@ -269,3 +269,29 @@ def test_atomic_write_keeps_the_old_file_on_interrupt(tmp_path, monkeypatch):
             open(tmp, "w").write("{")
             raise KeyboardInterrupt
     assert os.listdir(tmp_path) == ["metrics.npz"]
+
+
+def test_a_ctrl_c_while_a_chunk_is_handed_over_keeps_that_chunk():
+    """stream._Runner.run: a KeyboardInterrupt inside ``on_result`` (a Ctrl-C while the main thread
+    writes chunk 1) still hands chunk 1 over, then re-raises: the chunk was computed, so it is kept
+    (the long SIGINT test above once lost exactly this chunk: 0 and 2 on disk, 1 recomputed)."""
+    from ibvs_jax import stream
+
+    class Dev:
+        id = 0
+
+    runner = object.__new__(stream._Runner)  # only run()'s own state: one device, a toy compute
+    runner.devices = [Dev()]
+    runner.compute = lambda cid, dev: 10 * cid
+    kept, calls = {}, []
+
+    def on_result(cid, val):
+        calls.append(cid)
+        if cid == 1 and calls.count(1) == 1:
+            raise KeyboardInterrupt  # mid-write, before anything is kept
+        kept[cid] = val
+
+    with pytest.raises(KeyboardInterrupt):
+        runner.run(range(6), on_result)
+    assert calls.count(1) == 2 and kept[1] == 10  # handed over again after the interrupt
+    assert kept[0] == 0 and all(kept[c] == 10 * c for c in kept)

@@ -323,8 +323,12 @@ def _min_time_run(eps):
 @pytest.mark.long  # ~20-30 s (two tuner compiles); CI runs dual_update's closed form above
 def test_min_lap_time_multiplier_drops_under_a_loose_bound_and_the_lap_gets_faster():
     # A bound far above the error: λ drops to ~0 after one dual step (λ ← max(0, λ + mean max/ε − 1))
-    # and the lap gets faster (selected on validation).
-    s, loose = _min_time_run(1e5)
+    # and the lap gets faster (selected on validation). ε = 1e9, not 1e5: at 240 px/s the loop's
+    # contour max is not smooth in the feed rate (float64, quantised encoders: central differences
+    # at h = 1e-2 … 1e-5 give 1.8e4, 1.4e3, −3.2e5, 4.4e4 px per unit log v), and on an AVX-512 CPU
+    # the first step's λ₀ = 1 term, 1e-5 of a per-seed gradient of ~3e6, outweighed the lap's −0.67:
+    # Adam's momentum then slowed the feed for both steps.
+    s, loose = _min_time_run(1e9)
     lam = loose.history["multiplier"]
     assert lam[0] < 1e-2 and all(x >= 0 for x in lam)
     assert float(S.lap_time(loose.scenario)) < float(S.lap_time(s)) and loose.best_step > 0
