@@ -791,6 +791,13 @@ def joint_hold(p: RobotParams, state: JointState, tau_prev: jax.Array, qd_cmd: j
 #: Materialise the torques, sincos and joint-space forces once per joint step (``_lean._stage``).
 HOLD_STAGES = True
 
+#: Rematerialise each joint step in a reverse pass (``jax.checkpoint`` of the fused hold's scan
+#: body): the backward of a visual step then recomputes its 20 joint steps from their carries
+#: instead of storing every intermediate — 27 instead of 86 kernels in that recompute loop (HLO
+#: of the arm's gradient, B = 64). The tuner's reverse gradient 13-20 % and the arm's 17 % faster,
+#: float64 equal to 5e-15 (BENCHMARKS.md, thirteenth pass). No effect on a forward run.
+REMAT_JOINT_STEP = True
+
 
 def joint_hold_flat(p: RobotParams, flat: tuple, c1: jax.Array, c2: jax.Array, dt: float, n: int,
                     quantize_encoders: bool = True, one=None) -> tuple:
@@ -863,5 +870,7 @@ def joint_hold_flat(p: RobotParams, flat: tuple, c1: jax.Array, c2: jax.Array, d
     # state's value only (with a tangent it would be carried as one).
     z = jnp.zeros((), dtype)
     zt, zn = batched_like(z, flat[0]), batched_like(z, lax.stop_gradient(flat[0]))
+    if REMAT_JOINT_STEP:  # prevent_cse=False: inside a scan there is nothing to protect (JAX's advice)
+        body = jax.checkpoint(body, prevent_cse=False)
     c, _ = lax.scan(body, tuple(flat) + (zt, zt, zt, zt, zt, zn), None, length=n)
     return c
