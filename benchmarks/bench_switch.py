@@ -1,0 +1,132 @@
+"""A/B of one module-level switch of the package, in one process (issue 12, thirteenth pass).
+
+On a shared machine two processes run minutes apart see different loads; here each variant of a
+program is compiled once in the same process (the switch set before it is traced: the package reads
+its upper-case switches at trace time), then all are timed *interleaved*, round after round, and the
+minimum of each is kept, so a drift of the machine's load hits every variant alike. Also printed:
+each variant's compile time, its outputs' largest difference from the first variant (relative to
+each output's peak: a switch that should not change the maths shows round-off only, in float64
+~1e-15), and, for gradients, the ratio to the forward pass (``batch._batched``) of the same batch,
+timed in the same rounds.
+
+Programs (``--programs``, comma-separated):
+
+* ``forward``: ``batch._batched`` (what ``monte_carlo`` runs);
+* ``tuner`` / ``tuner-forward``: the tuner's per-seed value and gradient over the 8 default gains
+  (``tuning.make_objective``), reverse / forward mode;
+* ``leaves:GROUP``: ``jax.value_and_grad(batch._loss)`` with respect to the Scenario fields
+  ``GROUP`` (``robot``, ``smc+pi``, ...; ``all``: every leaf), jitted with ``ij.jit``.
+
+Usage::
+
+    python benchmarks/bench_switch.py --switch robot.REMAT_JOINT_STEP=0,1 --programs tuner,leaves:robot --B 16
+    python benchmarks/bench_switch.py --switch _lean.STAGES=1,0 --programs forward --B 256 --x64
+
+Nothing here is asserted in a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import time
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--switch", required=True, metavar="MODULE.NAME=V1,V2,...",
+                    help="a module-level switch of ibvs_jax and its values (0/1 for booleans)")
+    ap.add_argument("--programs", default="tuner", help="forward, tuner, tuner-forward, leaves:GROUP")
+    ap.add_argument("--B", type=int, default=16, help="seeds")
+    ap.add_argument("--rounds", type=int, default=12, help="interleaved timing rounds (min is reported)")
+    ap.add_argument("--x64", action="store_true", help="float64")
+    a = ap.parse_args(argv)
+    import jax
+
+    if a.x64:
+        jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+
+    import ibvs_jax as ij
+    from ibvs_jax import batch
+    from ibvs_jax import tuning as T
+
+    target, _, values = a.switch.partition("=")
+    modname, _, attr = target.rpartition(".")
+    mod = importlib.import_module(f"ibvs_jax.{modname}")
+    if not hasattr(mod, attr) or not values:
+        ap.error(f"--switch: ibvs_jax.{modname} has no switch {attr!r}, or no values given ({a.switch!r})")
+    cur = getattr(mod, attr)
+    conv = (lambda s: s.lower() in ("1", "true", "on")) if isinstance(cur, bool) else type(cur)
+    vals = [conv(v) for v in values.split(",")]
+
+    sc, keys = ij.make_scenario(), ij.seed_keys(0, a.B)
+    ukeys = jax.random.split(jax.random.key(1), a.B)
+    names = T.default_gains(sc)
+    theta = {n: jnp.log(T.get_path(sc, n)) for n in names}
+
+    def build(prog):
+        if prog == "forward":
+            return batch._batched, (sc, keys)
+        if prog in ("tuner", "tuner-forward"):
+            vg, _ = T.make_objective(sc, names, None, "mean", 0.25,
+                                     grad_mode="forward" if prog == "tuner-forward" else "reverse")
+            return vg.per_seed, (theta, keys, ukeys)
+        if prog.startswith("leaves:"):
+            group = prog[7:]
+            if group == "all":
+                return ij.jit(jax.value_and_grad(batch._loss), seeds_arg=1), (sc, keys)
+            part = {f: getattr(sc, f) for f in group.split("+")}
+            return ij.jit(jax.value_and_grad(lambda p, k: batch._loss(sc.replace(**p), k)), seeds_arg=1), (part, keys)
+        ap.error(f"--programs: unknown program {prog!r}")
+
+    setattr(mod, attr, cur)
+    fwd = batch._batched.lower(sc, keys).compile()
+    progs = {}
+    for prog in a.programs.split(","):
+        for v in vals:
+            setattr(mod, attr, v)
+            f, args = build(prog)
+            t = time.perf_counter()
+            c = f.lower(*args).compile()
+            progs[(prog, v)] = (c, args, time.perf_counter() - t)
+    setattr(mod, attr, cur)
+
+    diff = {}
+    for prog in a.programs.split(","):
+        ref = jax.tree.leaves(progs[(prog, vals[0])][0](*progs[(prog, vals[0])][1]))
+        for v in vals:
+            out = jax.tree.leaves(progs[(prog, v)][0](*progs[(prog, v)][1]))
+            d = [float(np.max(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64)))
+                       / max(float(np.max(np.abs(np.asarray(y, np.float64)))), 1e-300))
+                 for x, y in zip(out, ref) if jnp.issubdtype(jnp.result_type(y), jnp.floating) and np.size(y)]
+            diff[(prog, v)] = max(d) if d else 0.0
+
+    best = {k: np.inf for k in progs}
+    best_fwd = np.inf
+    for _ in range(a.rounds):
+        t = time.perf_counter()
+        jax.block_until_ready(fwd(sc, keys))
+        best_fwd = min(best_fwd, time.perf_counter() - t)
+        for k, (c, args, _) in progs.items():
+            t = time.perf_counter()
+            jax.block_until_ready(c(*args))
+            best[k] = min(best[k], time.perf_counter() - t)
+
+    import os
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"\n{'float64' if a.x64 else 'float32'}, B = {a.B}, one process, {a.rounds} interleaved rounds (min); "
+          f"load average {load:.1f}; {time.strftime('%Y-%m-%d %H:%M')}. Forward (batch._batched): "
+          f"{best_fwd * 1e3:.1f} ms.\n")
+    print(f"| program | {attr} | compile s | run ms | / forward | vs first value | max diff / peak |")
+    print("|---|---|---|---|---|---|---|")
+    for (prog, v), (_, _, ct) in progs.items():
+        first = best[(prog, vals[0])]
+        print(f"| {prog} | {v} | {ct:.1f} | {best[(prog, v)] * 1e3:.1f} | {best[(prog, v)] / best_fwd:.2f}× | "
+              f"{first / best[(prog, v)]:.2f}× | {diff[(prog, v)]:.1e} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
