@@ -334,7 +334,7 @@ def draw_measurement(key: jax.Array, n: int, dtype=None, noise: NoiseParams | No
     noise — and, when they are drawn, the others — are the same numbers either way: the
     measurements are bit for bit those of the full draws. The default scenario (no drops, no
     outliers) then draws 2 of the 6 words per frame (issue 12: the threefry bits were most of
-    the visual step; ``python benchmarks/bench_draws.py``).
+    the visual step; ``python benchmarks/bench_parts.py --slope 256``).
     """
     dtype = dtype or as_float(0.0).dtype
     k1, k2, k3, k4 = jax.random.split(key, 4)

@@ -794,8 +794,10 @@ HOLD_STAGES = True
 #: Rematerialise each joint step in a reverse pass (``jax.checkpoint`` of the fused hold's scan
 #: body): the backward of a visual step then recomputes its 20 joint steps from their carries
 #: instead of storing every intermediate — 27 instead of 86 kernels in that recompute loop (HLO
-#: of the arm's gradient, B = 64). The tuner's reverse gradient 13-20 % and the arm's 17 % faster,
-#: float64 equal to 5e-15 (BENCHMARKS.md, thirteenth pass). No effect on a forward run.
+#: of the arm's gradient, B = 64). At 16 seeds the tuner's reverse gradient 1.13x faster (float64
+#: 1.24x, equal to 5e-15), the arm's leaves 1.32x, every leaf 1.23x (1.11x at 256 seeds;
+#: ``python benchmarks/bench_switch.py --switch robot.REMAT_JOINT_STEP=0,1``, BENCHMARKS.md
+#: thirteenth pass). A forward run compiles to the same program.
 REMAT_JOINT_STEP = True
 
 
