@@ -110,3 +110,20 @@ def test_runtime_one_is_exactly_one_and_staging_is_exact():
     assert np.array_equal(np.asarray(staged), np.asarray(v))
     g = jax.grad(lambda a: jnp.sum(_fusion.stage((a * a,), _fusion.runtime_one(a[0]))[0]))(v)
     np.testing.assert_array_equal(np.asarray(g), np.asarray(2 * v))
+
+
+@pytest.mark.long  # ~13 s (two full gradients); CI's gradient-vs-finite-difference tests run with the remat on
+def test_rematerialised_joint_step_gives_the_same_gradient():
+    """robot.REMAT_JOINT_STEP (jax.checkpoint of the fused hold's scan body) changes what a reverse
+    pass stores, not what it computes: the gradient of the loss w.r.t. the arm and the SMC gains,
+    float64, quantisation off, on and off in one program, to 1e-9 relative (the backward's summation
+    order: 5e-11 seen; and not all zero)."""
+    sc = ij.make_scenario(feed_rate=240.0, laps=1, n_steps=40, quantize_encoders=False)
+    keys = ij.seed_keys(0, 2)
+    f = jax.grad(lambda p, k: batch._loss(sc.replace(robot=p["robot"], smc=p["smc"]), k))
+    on, off = jax.jit(under_switch(robot, "REMAT_JOINT_STEP", f))({"robot": sc.robot, "smc": sc.smc}, keys)
+    leaves_on, leaves_off = jax.tree.leaves(on), jax.tree.leaves(off)
+    assert any(float(jnp.max(jnp.abs(x))) > 0 for x in leaves_off)
+    for a, b in zip(leaves_on, leaves_off):
+        peak = float(jnp.max(jnp.abs(b)))
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-12 * max(peak, 1e-30))
