@@ -11,7 +11,8 @@ timed in the same rounds.
 
 Programs (``--programs``, comma-separated):
 
-* ``forward``: ``batch._batched`` (what ``monte_carlo`` runs);
+* ``forward``: ``vmap(batch.rollout_metrics)`` under ``ij.jit`` (``batch._batched``, what ``monte_carlo``
+  runs, built anew for each value);
 * ``tuner`` / ``tuner-forward``: the tuner's per-seed value and gradient over the 8 default gains
   (``tuning.make_objective``), reverse / forward mode;
 * ``leaves:GROUP``: ``jax.value_and_grad(batch._loss)`` with respect to the Scenario fields
@@ -67,8 +68,8 @@ def main(argv=None) -> int:
     theta = {n: jnp.log(T.get_path(sc, n)) for n in names}
 
     def build(prog):
-        if prog == "forward":
-            return batch._batched, (sc, keys)
+        if prog == "forward":  # a new jit per value (batch._batched would reuse its first build)
+            return ij.jit(jax.vmap(batch.rollout_metrics, in_axes=(None, 0)), seeds_arg=1), (sc, keys)
         if prog in ("tuner", "tuner-forward"):
             vg, _ = T.make_objective(sc, names, None, "mean", 0.25,
                                      grad_mode="forward" if prog == "tuner-forward" else "reverse")
