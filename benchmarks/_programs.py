@@ -18,9 +18,15 @@ PROGRAMS = ("forward", "fwdgrad", "reverse")
 
 def build(what: str, B: int | None = None):
     """``(program, args)``; ``B`` overrides the batch (default 256, ``fwdgrad`` 16)."""
-    if what not in PROGRAMS:
-        raise SystemExit(f"program must be one of {PROGRAMS}; got {what!r}")
+    if what not in PROGRAMS and not what.startswith("leaves:"):
+        raise SystemExit(f"program must be one of {PROGRAMS} or leaves:GROUP; got {what!r}")
     sc = ij.make_scenario()
+    if what.startswith("leaves:"):
+        group, keys = what[7:], ij.seed_keys(0, B or 64)
+        if group == "all":
+            return ij.jit(jax.value_and_grad(batch._loss), seeds_arg=1), (sc, keys)
+        part = {f: getattr(sc, f) for f in group.split("+")}
+        return ij.jit(jax.value_and_grad(lambda p, k: batch._loss(sc.replace(**p), k)), seeds_arg=1), (part, keys)
     if what == "forward":
         return batch._batched, (sc, ij.seed_keys(0, B or 256))
     B = B or (16 if what == "fwdgrad" else 256)

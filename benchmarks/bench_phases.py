@@ -110,17 +110,12 @@ def timed(f, args):
 
 out = {}
 if what.startswith("leaves:"):
+    from _programs import build
     group, B = what[7:].split("@")
-    sc, keys = ij.make_scenario(), ij.seed_keys(0, int(B))
-    mark("scenario")
     # As users build it (the README): ij.jit, the library's XLA options; the seeds are argument 1.
-    if group == "all":
-        vg = ij.jit(jax.value_and_grad(batch._loss), seeds_arg=1)
-        g_args = (sc, keys)
-    else:
-        part = {f: getattr(sc, f) for f in group.split("+")}
-        vg = ij.jit(jax.value_and_grad(lambda p, k: batch._loss(sc.replace(**p), k)), seeds_arg=1)
-        g_args = (part, keys)
+    vg, g_args = build(f"leaves:{group}", int(B))
+    sc, keys = ij.make_scenario(), g_args[-1]
+    mark("scenario")
     fwd = ij.jit(batch._loss, seeds_arg=1)
     t = time.perf_counter(); fwd_c = fwd.lower(sc, keys).compile(); out["fwd_compile_s"] = time.perf_counter() - t
     t = time.perf_counter(); vg_c = vg.lower(*g_args).compile(); out["grad_compile_s"] = time.perf_counter() - t

@@ -30,7 +30,11 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
+import sys
 import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # benchmarks/_programs.py
 
 
 def main(argv=None) -> int:
@@ -51,36 +55,37 @@ def main(argv=None) -> int:
 
     import ibvs_jax as ij
     from ibvs_jax import batch
-    from ibvs_jax import tuning as T
 
+    if a.B < 1 or a.rounds < 1:
+        ap.error(f"--B and --rounds must be >= 1; got {a.B} and {a.rounds}")
     target, _, values = a.switch.partition("=")
     modname, _, attr = target.rpartition(".")
-    mod = importlib.import_module(f"ibvs_jax.{modname}")
+    try:
+        mod = importlib.import_module(f"ibvs_jax.{modname}")
+    except ImportError:
+        ap.error(f"--switch: no module ibvs_jax.{modname} ({a.switch!r}; e.g. robot.REMAT_JOINT_STEP=0,1)")
     if not hasattr(mod, attr) or not values:
         ap.error(f"--switch: ibvs_jax.{modname} has no switch {attr!r}, or no values given ({a.switch!r})")
     cur = getattr(mod, attr)
     conv = (lambda s: s.lower() in ("1", "true", "on")) if isinstance(cur, bool) else type(cur)
-    vals = [conv(v) for v in values.split(",")]
+    try:
+        vals = [conv(v) for v in values.split(",")]
+    except ValueError:
+        ap.error(f"--switch: {values!r} are not values of {attr} (a {type(cur).__name__})")
+
+    from _programs import build as _build  # the programs the other benchmarks time
 
     sc, keys = ij.make_scenario(), ij.seed_keys(0, a.B)
-    ukeys = jax.random.split(jax.random.key(1), a.B)
-    names = T.default_gains(sc)
-    theta = {n: jnp.log(T.get_path(sc, n)) for n in names}
+    names = {"forward": "forward", "tuner": "reverse", "tuner-forward": "fwdgrad"}
 
     def build(prog):
-        if prog == "forward":  # a new jit per value (batch._batched would reuse its first build)
-            return ij.jit(jax.vmap(batch.rollout_metrics, in_axes=(None, 0)), seeds_arg=1), (sc, keys)
-        if prog in ("tuner", "tuner-forward"):
-            vg, _ = T.make_objective(sc, names, None, "mean", 0.25,
-                                     grad_mode="forward" if prog == "tuner-forward" else "reverse")
-            return vg.per_seed, (theta, keys, ukeys)
-        if prog.startswith("leaves:"):
-            group = prog[7:]
-            if group == "all":
-                return ij.jit(jax.value_and_grad(batch._loss), seeds_arg=1), (sc, keys)
-            part = {f: getattr(sc, f) for f in group.split("+")}
-            return ij.jit(jax.value_and_grad(lambda p, k: batch._loss(sc.replace(**p), k)), seeds_arg=1), (part, keys)
-        ap.error(f"--programs: unknown program {prog!r}")
+        if prog not in names and not prog.startswith("leaves:"):
+            ap.error(f"--programs: unknown program {prog!r} (forward, tuner, tuner-forward, leaves:GROUP)")
+        f, args = _build(names.get(prog, prog), a.B)
+        if prog == "forward":  # a new function per value: batch._batched (and a jit of the same
+            # function) would reuse its first trace, made under the first value
+            f = ij.jit(jax.vmap(batch.rollout_metrics, in_axes=(None, 0)), seeds_arg=1)
+        return f, args
 
     setattr(mod, attr, cur)
     fwd = batch._batched.lower(sc, keys).compile()
@@ -115,7 +120,6 @@ def main(argv=None) -> int:
             jax.block_until_ready(c(*args))
             best[k] = min(best[k], time.perf_counter() - t)
 
-    import os
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"\n{'float64' if a.x64 else 'float32'}, B = {a.B}, one process, {a.rounds} interleaved rounds (min); "
           f"load average {load:.1f}; {time.strftime('%Y-%m-%d %H:%M')}. Forward (batch._batched): "
