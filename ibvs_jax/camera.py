@@ -336,6 +336,9 @@ def draw_measurement(key: jax.Array, n: int, dtype=None, noise: NoiseParams | No
     outliers) then draws 2 of the 6 words per frame (issue 12: the threefry bits were most of
     the visual step; ``python benchmarks/bench_parts.py --slope 256``).
     """
+    if noise is not None and not isinstance(noise, NoiseParams):
+        raise TypeError(f"draw_measurement: noise must be a NoiseParams (camera.make_noise) or None; "
+                        f"got {type(noise).__name__} {noise!r:.60}.")
     dtype = dtype or as_float(0.0).dtype
     k1, k2, k3, k4 = jax.random.split(key, 4)
     # Drawn in float32 whatever the simulation dtype, so a seed means the same

@@ -308,6 +308,8 @@ def test_draws_for_a_noise_model_skip_only_what_it_cannot_use():
         jnp.asarray([0.0, 0.4]))
     np.testing.assert_array_equal(rows[0], np.ones(n))
     np.testing.assert_array_equal(rows[1], full.drop_u)
+    with pytest.raises(TypeError, match=r"noise must be a NoiseParams .* got dict"):
+        cm.draw_measurement(key, n, None, {"drop_prob": 0.1})
 
 
 def test_measure_under_jit_and_grad_wrt_sigma():
