@@ -46,9 +46,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from . import _hold
 from ._batching import batched_like
 from ._fusion import runtime_one
-from ._fusion import stage as _stage
 from ._trig import sincos
 from ._pytree import (
     as_float,
@@ -791,25 +791,33 @@ def joint_hold(p: RobotParams, state: JointState, tau_prev: jax.Array, qd_cmd: j
 #: Materialise the torques, sincos and joint-space forces once per joint step (``_lean._stage``).
 HOLD_STAGES = True
 
-#: Rematerialise each joint step in a reverse pass (``jax.checkpoint`` of the fused hold's scan
-#: body): the backward of a visual step then recomputes its 20 joint steps from their carries
-#: instead of storing every intermediate — 27 instead of 86 kernels in that recompute loop (HLO
-#: of the arm's gradient, B = 64). At 16 seeds the tuner's reverse gradient 1.13x faster (float64
-#: 1.24x, equal to 5e-15), the arm's leaves 1.32x, every leaf 1.23x (1.11x at 256 seeds;
-#: ``python benchmarks/bench_switch.py --switch robot.REMAT_JOINT_STEP=0,1``, BENCHMARKS.md
-#: thirteenth pass). A forward run compiles to the same program.
+#: Differentiate the fused hold by its closed-form Jacobian (``ibvs_jax._hold``: a ``jax.custom_jvp``
+#: per joint step and one per hold, which JAX transposes for reverse mode) instead of autodiff of
+#: its arithmetic: per joint step a reverse pass reads the step's stored partial derivatives and
+#: multiplies (40 kernels, 537 fused operations per seed, against autodiff's 78 + its recompute's 27,
+#: 1,351 + 248), and the hold constants' cotangents add up per seed over the hold, summed over the
+#: seeds once per visual step. Measured (``python benchmarks/bench_switch.py --switch
+#: robot.HOLD_STEP_JVP=0,1``, BENCHMARKS.md fourteenth pass): see there. A forward run is the same
+#: arithmetic, bit for bit (tests/test_hold_jvp.py).
+HOLD_STEP_JVP = True
+
+#: With ``HOLD_STEP_JVP`` off: rematerialise each joint step in a reverse pass (``jax.checkpoint``
+#: of the fused hold's scan body): the backward of a visual step then recomputes its 20 joint steps
+#: from their carries instead of storing every intermediate — 27 instead of 86 kernels in that
+#: recompute loop (HLO of the arm's gradient, B = 64). At 16 seeds the tuner's reverse gradient
+#: 1.13x faster (float64 1.24x), the arm's leaves 1.32x, every leaf 1.23x (1.11x at 256 seeds;
+#: ``python benchmarks/bench_switch.py --switch robot.HOLD_STEP_JVP=0 --switch
+#: robot.REMAT_JOINT_STEP=0,1``, BENCHMARKS.md thirteenth pass).
 REMAT_JOINT_STEP = True
 
 
-def joint_hold_flat(p: RobotParams, flat: tuple, c1: jax.Array, c2: jax.Array, dt: float, n: int,
-                    quantize_encoders: bool = True, one=None) -> tuple:
-    """:func:`joint_hold` on a flat tuple of per-joint scalars (what the lean
-    closed loop carries): ``flat = (q1, q2, q̇1, q̇2, q_m,prev 1, 2, q̇_est 1, 2,
-    e_int 1, 2, τ_prev 1, 2)`` and the held command ``(c1, c2)``; returns those
-    12 updated, then ``(Στ1, Στ2, peak1, peak2, dtau, n_saturated)``. ``one``: the
-    run-time 1.0 of :func:`ibvs_jax._fusion.stage` (default: from ``p.tau_max``)."""
-    dtype = flat[0].dtype
-    res = joint_resolution(p).astype(jnp.result_type(flat[0], p.G))
+def hold_constants(p: RobotParams, dt: float, dtype) -> tuple[tuple, tuple]:
+    """What the fused hold's step (``ibvs_jax._hold.step_parts``) keeps fixed over a hold:
+    ``(th, aux)``, the 22 constants of ``ibvs_jax._hold.CONSTANTS`` (encoder resolution, filter
+    gain α = T_j/(τ_v + T_j), PI gains, anti-windup gain min(T_j/T_t, 1) and the safe K_i, torque
+    limits, the mass-matrix constants, viscous and Coulomb friction at the joint, ε) and ``(has_i1,
+    has_i2, tsat1, tsat2)``."""
+    res = joint_resolution(p).astype(jnp.result_type(dtype, p.G))
     alpha = dt / (p.vel_filter_tau + dt)
     kp, ki, tmax = p.Kp, p.Ki, p.tau_max
     has_i = ki > 0
@@ -823,56 +831,40 @@ def joint_hold_flat(p: RobotParams, flat: tuple, c1: jax.Array, c2: jax.Array, d
     G = jnp.abs(p.G)
     fv = G * G * p.B
     fc = G * p.Tc
-    eps = p.coulomb_eps
     tsat = tmax * (1.0 - 1e-6)
+    th = (res[0], res[1], alpha, kp[0], kp[1], ki[0], ki[1], ki_safe[0], ki_safe[1], aw_gain[0], aw_gain[1],
+          tmax[0], tmax[1], base1, kk, m12c, m22, fv[0], fv[1], fc[0], fc[1], p.coulomb_eps)
+    return th, (has_i[0], has_i[1], tsat[0], tsat[1])
 
-    def enc(q, r):
-        if not quantize_encoders:
-            return q
-        x = q / r
-        return r * (x + lax.stop_gradient(jnp.floor(x + 0.5) - x))
 
+def joint_hold_flat(p: RobotParams, flat: tuple, c1: jax.Array, c2: jax.Array, dt: float, n: int,
+                    quantize_encoders: bool = True, one=None) -> tuple:
+    """:func:`joint_hold` on a flat tuple of per-joint scalars (what the lean
+    closed loop carries): ``flat = (q1, q2, q̇1, q̇2, q_m,prev 1, 2, q̇_est 1, 2,
+    e_int 1, 2, τ_prev 1, 2)`` and the held command ``(c1, c2)``; returns those
+    12 updated, then ``(Στ1, Στ2, peak1, peak2, dtau, n_saturated)``. ``one``: the
+    run-time 1.0 of :func:`ibvs_jax._fusion.stage` (default: from ``p.tau_max``)."""
+    dtype = flat[0].dtype
+    th, aux = hold_constants(p, dt, dtype)
     if HOLD_STAGES and one is None:  # a 1.0 XLA cannot fold, for _stage (folded if p is a constant)
         one = runtime_one(p.tau_max[0])
-
-    def pi(cmd, qe, ei, j):
-        e = cmd - qe
-        eb = ei + dt * e
-        raw = kp[j] * e + ki[j] * eb
-        tau = jnp.clip(raw, -tmax[j], tmax[j])
-        return tau, eb + jnp.where(has_i[j], aw_gain[j] * (tau - raw) / ki_safe[j], 0.0)
-
-    def body(c, _):
-        q1, q2, qd1, qd2, qp1, qp2, qe1, qe2, ei1, ei2, tp1, tp2, ts1, ts2, pk1, pk2, dtau, nsat = c
-        qm1, qm2 = enc(q1, res[0]), enc(q2, res[1])
-        qe1 = qe1 + alpha * ((qm1 - qp1) / dt - qe1)
-        qe2 = qe2 + alpha * ((qm2 - qp2) / dt - qe2)
-        t1, ei1 = pi(c1, qe1, ei1, 0)
-        t2, ei2 = pi(c2, qe2, ei2, 1)
-        s2, cq2 = sincos(q2)
-        if HOLD_STAGES:
-            t1, t2, s2, cq2 = _stage((t1, t2, s2, cq2), one)
-        m11 = base1 + 2.0 * kk * cq2
-        m12 = m12c + kk * cq2
-        h = kk * s2
-        r1 = (t1 - (-h * (2.0 * qd1 * qd2 + qd2 * qd2))) - (fv[0] * qd1 + fc[0] * jnp.tanh(qd1 / eps))
-        r2 = (t2 - h * qd1 * qd1) - (fv[1] * qd2 + fc[1] * jnp.tanh(qd2 / eps))
-        inv_det = 1.0 / (m11 * m22 - m12 * m12)
-        if HOLD_STAGES:
-            r1, r2 = _stage((r1, r2), one)
-        qd1 = qd1 + dt * ((m22 * r1 - m12 * r2) * inv_det)
-        qd2 = qd2 + dt * ((m11 * r2 - m12 * r1) * inv_det)
-        sat = ((jnp.abs(t1) >= tsat[0]) | (jnp.abs(t2) >= tsat[1])).astype(dtype)
-        return (q1 + dt * qd1, q2 + dt * qd2, qd1, qd2, qm1, qm2, qe1, qe2, ei1, ei2, t1, t2, ts1 + t1, ts2 + t2,
-                jnp.maximum(pk1, jnp.abs(t1)), jnp.maximum(pk2, jnp.abs(t2)),
-                dtau + (jnp.abs(t1 - tp1) + jnp.abs(t2 - tp2)), nsat + sat), None
+    one_ = one if HOLD_STAGES else None
+    q = bool(quantize_encoders)
 
     # The statistics start at zero, tied to the state (one vmap and jvp pass of the body,
     # ibvs_jax._batching); the saturation count has no derivative, so it is tied to the
     # state's value only (with a tangent it would be carried as one).
     z = jnp.zeros((), dtype)
     zt, zn = batched_like(z, flat[0]), batched_like(z, lax.stop_gradient(flat[0]))
+    x0 = tuple(flat) + (zt, zt, zt, zt, zt, zn)
+    if HOLD_STEP_JVP:  # the count's tangent (an instantiated zero) dropped here
+        out = _hold.hold(dt, q, n, th, aux, c1, c2, x0, one_)
+        return out[:17] + (lax.stop_gradient(out[17]),)
+
+    def body(c, _):
+        return _hold.step_parts(dt, q, th, aux, c1, c2, c, one_)[0], None
+
     if REMAT_JOINT_STEP:  # prevent_cse=False: inside a scan there is nothing to protect (JAX's advice)
         body = jax.checkpoint(body, prevent_cse=False)
-    c, _ = lax.scan(body, tuple(flat) + (zt, zt, zt, zt, zt, zn), None, length=n)
+    c, _ = lax.scan(body, x0, None, length=n)
     return c

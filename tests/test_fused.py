@@ -112,12 +112,13 @@ def test_runtime_one_is_exactly_one_and_staging_is_exact():
     np.testing.assert_array_equal(np.asarray(g), np.asarray(2 * v))
 
 
-@pytest.mark.long  # ~13 s (two full gradients); CI's gradient-vs-finite-difference tests run with the remat on
-def test_rematerialised_joint_step_gives_the_same_gradient():
-    """robot.REMAT_JOINT_STEP (jax.checkpoint of the fused hold's scan body) changes what a reverse
-    pass stores, not what it computes: the gradient of the loss w.r.t. the arm and the SMC gains,
-    float64, quantisation off, on and off in one program, to 1e-9 relative (the backward's summation
-    order: 5e-11 seen; and not all zero)."""
+@pytest.mark.long  # ~13 s (two full gradients); the remat is the autodiff path's (robot.HOLD_STEP_JVP off)
+def test_rematerialised_joint_step_gives_the_same_gradient(monkeypatch):
+    """robot.REMAT_JOINT_STEP (jax.checkpoint of the fused hold's scan body, autodiff of the hold:
+    ``HOLD_STEP_JVP`` off) changes what a reverse pass stores, not what it computes: the gradient of
+    the loss w.r.t. the arm and the SMC gains, float64, quantisation off, on and off in one program,
+    to 1e-9 relative (the backward's summation order: 5e-11 seen; and not all zero)."""
+    monkeypatch.setattr(robot, "HOLD_STEP_JVP", False)
     sc = ij.make_scenario(feed_rate=240.0, laps=1, n_steps=40, quantize_encoders=False)
     keys = ij.seed_keys(0, 2)
     f = jax.grad(lambda p, k: batch._loss(sc.replace(robot=p["robot"], smc=p["smc"]), k))
