@@ -22,6 +22,10 @@ Usage::
 
     python benchmarks/bench_switch.py --switch robot.REMAT_JOINT_STEP=0,1 --programs tuner,leaves:robot --B 16
     python benchmarks/bench_switch.py --switch _lean.STAGES=1,0 --programs forward --B 256 --x64
+    python benchmarks/bench_switch.py --switch robot.HOLD_STEP_JVP=0,1,1 --switch robot.REMAT_JOINT_STEP=1,1,0
+
+Several ``--switch`` options are set together: the i-th variant sets every switch to its i-th value
+(each must list as many values).
 
 Nothing here is asserted in a test.
 """
@@ -39,8 +43,9 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # benchmarks/_pr
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--switch", required=True, metavar="MODULE.NAME=V1,V2,...",
-                    help="a module-level switch of ibvs_jax and its values (0/1 for booleans)")
+    ap.add_argument("--switch", required=True, action="append", metavar="MODULE.NAME=V1,V2,...",
+                    help="a module-level switch of ibvs_jax and its values (0/1 for booleans); repeat it to "
+                         "set several together (the i-th values form the i-th variant)")
     ap.add_argument("--programs", default="tuner", help="forward, tuner, tuner-forward, leaves:GROUP")
     ap.add_argument("--B", type=int, default=16, help="seeds")
     ap.add_argument("--rounds", type=int, default=12, help="interleaved timing rounds (min is reported)")
@@ -58,20 +63,29 @@ def main(argv=None) -> int:
 
     if a.B < 1 or a.rounds < 1:
         ap.error(f"--B and --rounds must be >= 1; got {a.B} and {a.rounds}")
-    target, _, values = a.switch.partition("=")
-    modname, _, attr = target.rpartition(".")
-    try:
-        mod = importlib.import_module(f"ibvs_jax.{modname}")
-    except ImportError:
-        ap.error(f"--switch: no module ibvs_jax.{modname} ({a.switch!r}; e.g. robot.REMAT_JOINT_STEP=0,1)")
-    if not hasattr(mod, attr) or not values:
-        ap.error(f"--switch: ibvs_jax.{modname} has no switch {attr!r}, or no values given ({a.switch!r})")
-    cur = getattr(mod, attr)
-    conv = (lambda s: s.lower() in ("1", "true", "on")) if isinstance(cur, bool) else type(cur)
-    try:
-        vals = [conv(v) for v in values.split(",")]
-    except ValueError:
-        ap.error(f"--switch: {values!r} are not values of {attr} (a {type(cur).__name__})")
+    switches = []  # (module, attribute, current value, values)
+    for sw in a.switch:
+        target, _, values = sw.partition("=")
+        modname, _, attr = target.rpartition(".")
+        try:
+            mod = importlib.import_module(f"ibvs_jax.{modname}")
+        except ImportError:
+            ap.error(f"--switch: no module ibvs_jax.{modname} ({sw!r}; e.g. robot.REMAT_JOINT_STEP=0,1)")
+        if not hasattr(mod, attr) or not values:
+            ap.error(f"--switch: ibvs_jax.{modname} has no switch {attr!r}, or no values given ({sw!r})")
+        cur = getattr(mod, attr)
+        conv = (lambda s: s.lower() in ("1", "true", "on")) if isinstance(cur, bool) else type(cur)
+        try:
+            switches.append((mod, attr, cur, [conv(v) for v in values.split(",")]))
+        except ValueError:
+            ap.error(f"--switch: {values!r} are not values of {attr} (a {type(cur).__name__})")
+    if len({len(s[3]) for s in switches}) != 1:
+        ap.error(f"--switch: every switch needs as many values; got {[len(s[3]) for s in switches]} ({a.switch})")
+    vals = [" ".join(str(s[3][i]) for s in switches) for i in range(len(switches[0][3]))]
+
+    def set_variant(i):  # i = None: every switch back to its current value
+        for mod, attr, cur, vs in switches:
+            setattr(mod, attr, cur if i is None else vs[i])
 
     from _programs import build as _build  # the programs the other benchmarks time
 
@@ -87,17 +101,17 @@ def main(argv=None) -> int:
             f = ij.jit(jax.vmap(batch.rollout_metrics, in_axes=(None, 0)), seeds_arg=1)
         return f, args
 
-    setattr(mod, attr, cur)
+    set_variant(None)
     fwd = batch._batched.lower(sc, keys).compile()
     progs = {}
     for prog in a.programs.split(","):
-        for v in vals:
-            setattr(mod, attr, v)
+        for i, v in enumerate(vals):
+            set_variant(i)
             f, args = build(prog)
             t = time.perf_counter()
             c = f.lower(*args).compile()
             progs[(prog, v)] = (c, args, time.perf_counter() - t)
-    setattr(mod, attr, cur)
+    set_variant(None)
 
     diff = {}
     for prog in a.programs.split(","):
@@ -124,7 +138,7 @@ def main(argv=None) -> int:
     print(f"\n{'float64' if a.x64 else 'float32'}, B = {a.B}, one process, {a.rounds} interleaved rounds (min); "
           f"load average {load:.1f}; {time.strftime('%Y-%m-%d %H:%M')}. Forward (batch._batched): "
           f"{best_fwd * 1e3:.1f} ms.\n")
-    print(f"| program | {attr} | compile s | run ms | / forward | vs first value | max diff / peak |")
+    print(f"| program | {' '.join(s[1] for s in switches)} | compile s | run ms | / forward | vs first value | max diff / peak |")
     print("|---|---|---|---|---|---|---|")
     for (prog, v), (_, _, ct) in progs.items():
         first = best[(prog, vals[0])]
