@@ -2,9 +2,11 @@
 closed-form derivative (issue 12).
 
 Autodiff of the step is right but dear in a reverse pass: XLA:CPU emits one kernel per
-cotangent of the transposed step (18 carried scalars and 22 hold constants) and fuses into
-each the whole primal expression it needs, so the backward joint step ran 1,351 fused
-operations per seed against the forward's 264 (BENCHMARKS.md, thirteenth pass). Here the
+cotangent of the transposed step (17 carried scalars and 22 hold constants) and fuses into
+each the whole primal expression it needs, so a backward joint step ran 85 kernels and 1,104
+fused operations per seed, plus 27 and 248 to recompute it, against the forward's 17 and 238
+(HLO of the arm's gradient, B = 64; BENCHMARKS.md, fourteenth pass: 40 and 537, plus 60 and 368
+for the stored partial derivatives, with this rule). Here the
 tangent map is written by hand as the sparse Jacobian it is: every partial derivative a
 product of values the step has already computed (no Horner chain of the polynomial sincos
 differentiated, d tanh = 1 − tanh²), with the nodes that several outputs share — the

@@ -793,11 +793,13 @@ HOLD_STAGES = True
 
 #: Differentiate the fused hold by its closed-form Jacobian (``ibvs_jax._hold``: a ``jax.custom_jvp``
 #: per joint step and one per hold, which JAX transposes for reverse mode) instead of autodiff of
-#: its arithmetic: per joint step a reverse pass reads the step's stored partial derivatives and
-#: multiplies (40 kernels, 537 fused operations per seed, against autodiff's 78 + its recompute's 27,
-#: 1,351 + 248), and the hold constants' cotangents add up per seed over the hold, summed over the
-#: seeds once per visual step. Measured (``python benchmarks/bench_switch.py --switch
-#: robot.HOLD_STEP_JVP=0,1``, BENCHMARKS.md fourteenth pass): see there. A forward run is the same
+#: its arithmetic: per joint step a reverse pass reads the step's 41 stored partial derivatives and
+#: multiplies (40 kernels, 537 fused operations per seed, against autodiff's 85 and 1,104 plus its
+#: recompute's 27 and 248; HLO of the arm's gradient, B = 64), and the hold constants' cotangents
+#: add up per seed over the hold, summed over the seeds once per visual step. At 256 seeds the
+#: tuner's gradient 1.31x, the arm's 1.38x, every leaf's 1.33x faster; at 16 the tuner 1.04x, its
+#: forward mode 1.17x, the arm and every leaf 0.92-0.94x (``python benchmarks/bench_switch.py
+#: --switch robot.HOLD_STEP_JVP=0,1``, BENCHMARKS.md fourteenth pass). A forward run is the same
 #: arithmetic, bit for bit (tests/test_hold_jvp.py).
 HOLD_STEP_JVP = True
 
