@@ -179,7 +179,7 @@ def _zeros_out(out, douts):  # a zero tangent instantiated (JAX's linearize of a
     return tuple(jnp.zeros_like(o) if d is None else d for o, d in zip(out, douts))
 
 
-@_step.defjvp
+@partial(_step.defjvp, symbolic_zeros=True)
 def _step_jvp(dt, quantize, primals, tangents):
     th, aux, c1, c2, x, one = primals
     dth, _, dc1, dc2, dx, _ = tangents
@@ -312,7 +312,7 @@ def hold(dt: float, quantize: bool, n: int, th: tuple, aux: tuple, c1, c2, x0: t
     return _scan_steps(dt, quantize, n, False, th, aux, c1, c2, x0, one)
 
 
-@hold.defjvp
+@partial(hold.defjvp, symbolic_zeros=True)
 def _hold_jvp(dt, quantize, n, primals, tangents):
     th, aux, c1, c2, x0, one = primals
     dth, _, dc1, dc2, dx0, _ = tangents
