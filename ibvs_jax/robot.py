@@ -799,8 +799,8 @@ HOLD_STAGES = True
 #: add up per seed over the hold, summed over the seeds once per visual step. At 256 seeds the
 #: tuner's gradient 1.31x, the arm's 1.38x, every leaf's 1.33x faster; at 16 the tuner 1.04x, its
 #: forward mode 1.17x, the arm and every leaf 0.92-0.94x (``python benchmarks/bench_switch.py
-#: --switch robot.HOLD_STEP_JVP=0,1``, BENCHMARKS.md fourteenth pass). A forward run is the same
-#: arithmetic, bit for bit (tests/test_hold_jvp.py).
+#: --switch robot.HOLD_STEP_JVP=0,1``, BENCHMARKS.md fourteenth pass). A forward run computes the
+#: same arithmetic: bit for bit with the switch on or off (tests/test_hold_jvp.py).
 HOLD_STEP_JVP = True
 
 #: With ``HOLD_STEP_JVP`` off: rematerialise each joint step in a reverse pass (``jax.checkpoint``
