@@ -425,11 +425,12 @@ GRAD_MODES = ("auto", "reverse", "forward")
 #: checkpointed backward pass per seed (~2-3× the forward pass). Measured with the
 #: loops compiled into one function (``runtime.set_small_loop_option``;
 #: ``python benchmarks/bench_gradmode.py``, float32, default scenario, one device):
-#: 8 gains, B = 1: forward 9.1 ms vs reverse 15.0 ms; 8 gains, B = 16: forward 95 ms
-#: vs reverse 56 ms; 1 gain, B = 16: 26 vs 64 ms; 2 gains, B = 16: 107 vs 43 ms; about
-#: even at P × B = 32 (8 gains, B = 4: 30 vs 38 ms, auto's worst pick in that run; an
-#: earlier run 32 vs 33 ms). On the thunk runtime, before, reverse mode cost 10.9× the
-#: forward pass at B = 16 and this was 512.
+#: 8 gains, B = 1: forward 5.5 ms vs reverse 8.7 ms; 8 gains, B = 16: forward 53.7 ms
+#: vs reverse 27.3 ms; 1 gain, B = 16: 19.7 vs 34.1 ms; close at P × B = 32 (8 gains,
+#: B = 4: 16.8 vs 19.8 ms, auto's worst pick; 17.7 vs 26.6 ms before the joint step's
+#: closed-form derivative) and reverse ahead at 64 (32.0 vs 23.3 ms; BENCHMARKS.md fourteenth
+#: pass). On the thunk runtime, before, reverse mode cost 10.9× the forward pass at B = 16
+#: and this was 512.
 FORWARD_MAX_WORK = 16
 
 
