@@ -808,7 +808,7 @@ HOLD_STEP_JVP = True
 #: from their carries instead of storing every intermediate — 27 instead of 86 kernels in that
 #: recompute loop (HLO of the arm's gradient, B = 64). At 16 seeds the tuner's reverse gradient
 #: 1.13x faster (float64 1.24x), the arm's leaves 1.32x, every leaf 1.23x (1.11x at 256 seeds;
-#: ``python benchmarks/bench_switch.py --switch robot.HOLD_STEP_JVP=0 --switch
+#: ``python benchmarks/bench_switch.py --switch robot.HOLD_STEP_JVP=0,0 --switch
 #: robot.REMAT_JOINT_STEP=0,1``, BENCHMARKS.md thirteenth pass).
 REMAT_JOINT_STEP = True
 
