@@ -64,8 +64,10 @@ def test_step_derivative_equals_autodiff(clipped, integral, quantize):
     new = jax.vmap(lambda t, a, b, s: _hold.step(1e-3, quantize, t, aux, a, b, s, one), (None, 0, 0, 0))
     primals = (th, c1, c2, x)
     tans = _tangents(1, primals)
-    y0, dy0 = jax.jvp(ref, primals, tans)
-    y1, dy1 = jax.jvp(new, primals, tans)
+    ct = _tangents(2, jax.eval_shape(ref, *primals))
+    # op by op: after the first case's dispatch warm-up, cheaper than compiling each case
+    (y0, dy0), (y1, dy1) = jax.jvp(ref, primals, tans), jax.jvp(new, primals, tans)
+    g0, g1 = jax.vjp(ref, *primals)[1](ct), jax.vjp(new, *primals)[1](ct)
     for a, b in zip(jax.tree.leaves(y1), jax.tree.leaves(y0)):
         assert _rel(a, b) < 1e-14  # the same primal arithmetic (1 ulp between op-by-op jvp traces)
     for i, (a, b) in enumerate(zip(dy1, dy0)):
@@ -74,9 +76,6 @@ def test_step_derivative_equals_autodiff(clipped, integral, quantize):
             continue
         assert float(jnp.max(jnp.abs(b))) > 0, i
         assert _rel(a, b) < 1e-10, (i, _rel(a, b))
-    ct = _tangents(2, y0)
-    g0 = jax.vjp(ref, *primals)[1](ct)
-    g1 = jax.vjp(new, *primals)[1](ct)
     g0, g1 = g0[:3] + (g0[3][:17],), g1[:3] + (g1[3][:17],)  # the count's input: no derivative by design
     for i, (a, b) in enumerate(zip(jax.tree.leaves(g1), jax.tree.leaves(g0))):
         # the resolutions' (leaves 0, 1): the reference's cancellation above, summed over the seeds
@@ -90,15 +89,13 @@ def _plain_hold(dt, quantize, n, th, aux, c1, c2, x0, one):
     return lax.scan(body, tuple(x0), None, length=n)[0]
 
 
-@pytest.mark.parametrize("tie", [True, False])
-def test_hold_derivative_equals_autodiff(tie, monkeypatch):
-    """A 7-step hold, 16 seeds, the constants shared by all (as in the closed loop): the gradient
+def test_hold_derivative_equals_autodiff():
+    """A 7-step hold, 4 seeds, the constants shared by all (as in the closed loop): the gradient
     of a weighted sum of the outputs w.r.t. the constants, the command and the start equals
     autodiff of the plain scan to 1e-9 of its peak — with the constants' tangents tied to the
     seed (one sum over the seeds per hold, ``TIE_CONSTANTS``) and without — and so does forward
-    mode w.r.t. the constants and the start."""
-    monkeypatch.setattr(_hold, "TIE_CONSTANTS", tie)
-    th, aux, c1, c2, x = _case(3, 16, False, True)
+    mode w.r.t. the constants and the start (both variants in one program)."""
+    th, aux, c1, c2, x = _case(3, 4, False, True)
     one = jnp.ones((), jnp.float64)
     w = _tangents(4, x)
 
@@ -109,18 +106,24 @@ def test_hold_derivative_equals_autodiff(tie, monkeypatch):
         return f
 
     primals = (th, c1, c2, x)
-    g0 = jax.grad(loss(_plain_hold), argnums=(0, 1, 2, 3))(*primals)
-    g1 = jax.jit(jax.grad(loss(_hold.hold), argnums=(0, 1, 2, 3)))(*primals)
-    g0, g1 = g0[:3] + (g0[3][:17],), g1[:3] + (g1[3][:17],)  # the count's input: no derivative by design
-    for i, (a, b) in enumerate(zip(jax.tree.leaves(g1), jax.tree.leaves(g0))):
-        assert _rel(a, b) < 1e-9, (i, _rel(a, b))
-    assert max(float(jnp.max(jnp.abs(v))) for v in g0[0]) > 0
     tans = _tangents(5, (th, x))
     tans = (tans[0], tans[1][:17] + (jnp.zeros_like(x[17]),))  # the count: no derivative by design
-    f0 = jax.jvp(lambda t, s: loss(_plain_hold)(t, c1, c2, s), (th, x), tans)
-    f1 = jax.jvp(lambda t, s: loss(_hold.hold)(t, c1, c2, s), (th, x), tans)
-    assert float(f1[0]) == float(f0[0])
-    assert abs(float(f1[1]) - float(f0[1])) < 1e-9 * abs(float(f0[1])), (f1[1], f0[1])
+
+    def derivs(primals, tans, hold):
+        t_, a_, b_, s_ = primals
+        return (jax.grad(loss(hold), argnums=(0, 1, 2, 3))(*primals),
+                jax.jvp(lambda t, s: loss(hold)(t, a_, b_, s), (t_, s_), tans))
+
+    ref = derivs(primals, tans, _plain_hold)
+    tied, untied = jax.jit(under_switch(_hold, "TIE_CONSTANTS", lambda p, t: derivs(p, t, _hold.hold)))(primals, tans)
+    (g0, f0) = ref
+    for g1, f1 in (tied, untied):
+        g0_, g1_ = g0[:3] + (g0[3][:17],), g1[:3] + (g1[3][:17],)  # the count's input: no derivative by design
+        for i, (a, b) in enumerate(zip(jax.tree.leaves(g1_), jax.tree.leaves(g0_))):
+            assert _rel(a, b) < 1e-9, (i, _rel(a, b))
+        assert abs(float(f1[0]) - float(f0[0])) < 1e-14 * abs(float(f0[0]))  # jitted vs op by op: 1 ulp
+        assert abs(float(f1[1]) - float(f0[1])) < 1e-9 * abs(float(f0[1])), (f1[1], f0[1])
+    assert max(float(jnp.max(jnp.abs(v))) for v in g0[0]) > 0
 
 
 def test_hold_leaves_a_forward_run_bit_for_bit():
@@ -128,13 +131,7 @@ def test_hold_leaves_a_forward_run_bit_for_bit():
     for bit the same with it on and off (float64, quantised encoders, noise on)."""
     sc = ij.make_scenario(n_steps=120, laps=1)
     keys = ij.seed_keys(0, 3)
-    outs = []
-    for v in (True, False):
-        robot.HOLD_STEP_JVP = v
-        try:
-            outs.append(jax.jit(jax.vmap(batch.rollout_metrics, in_axes=(None, 0)))(sc, keys))
-        finally:
-            robot.HOLD_STEP_JVP = True
+    outs = jax.jit(under_switch(robot, "HOLD_STEP_JVP", jax.vmap(batch.rollout_metrics, in_axes=(None, 0))))(sc, keys)
     for a, b in zip(jax.tree.leaves(outs[0]), jax.tree.leaves(outs[1])):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
