@@ -63,7 +63,7 @@ def step_parts(dt: float, quantize: bool, th: tuple, aux: tuple, c1, c2, x: tupl
     """
     res1, res2, alpha, kp1, kp2, ki1, ki2, kis1, kis2, aw1, aw2, tmax1, tmax2, base1, kk, m12c, m22, fv1, fv2, \
         fc1, fc2, eps = th
-    has_i1, has_i2, tsat1, tsat2 = aux
+    has_i1, has_i2 = aux[0], aux[1]
     q1, q2, qd1, qd2, qp1, qp2, qe1, qe2, ei1, ei2, tp1, tp2, ts1, ts2, pk1, pk2, dtau, nsat = x
     dtype = q1.dtype
     P = {}
@@ -110,7 +110,7 @@ def step_parts(dt: float, quantize: bool, th: tuple, aux: tuple, c1, c2, x: tupl
     n2 = m11 * r2 - m12 * r1
     qd1n = qd1 + dt * (n1 * inv_det)
     qd2n = qd2 + dt * (n2 * inv_det)
-    sat = ((jnp.abs(t1) >= tsat1) | (jnp.abs(t2) >= tsat2)).astype(dtype)
+    sat = _saturated(t1, t2, aux, dtype)
     a1, a2 = jnp.abs(t1), jnp.abs(t2)
     pk1n, pk2n = jnp.maximum(pk1, a1), jnp.maximum(pk2, a2)
     out = (q1 + dt * qd1n, q2 + dt * qd2n, qd1n, qd2n, qm1, qm2, qe1, qe2, ei1n, ei2n, t1, t2, ts1 + t1, ts2 + t2,
@@ -124,8 +124,12 @@ def step(dt: float, quantize: bool, th: tuple, aux: tuple, c1, c2, x: tuple, one
     """:func:`step_parts`' updated carry, differentiated by :func:`_step_jvp` (the saturation
     count, which has no derivative, outside it: a custom rule's zero would be a carried one)."""
     out = _step(dt, quantize, th, aux, c1, c2, x[:17] + (lax.stop_gradient(x[17]),), one)
-    sat = (jnp.abs(out[10]) >= aux[2]) | (jnp.abs(out[11]) >= aux[3])
-    return out + (lax.stop_gradient(x[17]) + sat.astype(x[17].dtype),)
+    return out + (lax.stop_gradient(x[17]) + _saturated(out[10], out[11], aux, x[17].dtype),)
+
+
+def _saturated(t1, t2, aux, dtype):
+    """1 where either joint's torque is at its limit (``aux``'s thresholds), else 0."""
+    return ((jnp.abs(t1) >= aux[2]) | (jnp.abs(t2) >= aux[3])).astype(dtype)
 
 
 @partial(jax.custom_jvp, nondiff_argnums=(0, 1))

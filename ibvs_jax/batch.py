@@ -127,9 +127,9 @@ def jit(fun, *, seeds_arg: int | None = None, **jit_kwargs):
     transformations of the package's functions, e.g.
     ``ij.jit(jax.value_and_grad(lambda smc: ij.loss(sc.replace(smc=smc), keys)))``:
     a plain ``jax.jit`` compiles them with XLA's defaults — that gradient, 16 seeds, a first
-    call of 5.4–5.6 s instead of 8.3–8.9 s and 25–29 instead of 40–52 ms a call; unjitted,
-    9.2–9.5 s and 38–41 ms (``python benchmarks/bench_user_jit.py --rounds 2``, BENCHMARKS.md
-    thirteenth pass). Other backends keep XLA's defaults; under
+    call of 4.3–6.0 s instead of 5.2–7.1 s and 23 instead of 31–52 ms a call; unjitted,
+    7.5–7.7 s and 41–51 ms (``python benchmarks/bench_user_jit.py --rounds 2``, BENCHMARKS.md
+    fourteenth pass). Other backends keep XLA's defaults; under
     another transformation (``jit``, ``grad``, ``vmap``) it is the plain ``jax.jit``, since
     JAX takes compiler options only at the top level. ``IBVS_JAX_XLA_OPT_LEVEL`` applies.
     A ``fun`` that is not callable or a ``seeds_arg`` that is not a non-negative integer is a
