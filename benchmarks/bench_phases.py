@@ -11,6 +11,11 @@ value-and-gradient, forward mode B = 16 / reverse mode B = 256; ``benchmarks/_pr
 ``forward+reverse`` runs both in one process, one after the other (the times printed are the
 last one's). ``IBVS_JAX_MALLOC_TRIM=0`` in ``--env`` turns the package's trim after compiles off.
 
+``--llvm`` reads XLA:CPU's own timers (``TF_CPP_VMODULE``, see :data:`LLVM_VMODULE`): per compiled
+program its HLO passes, its whole XLA compile and the LLVM compile of each kernel module, the
+largest named (a program's loops compiled into one function by the small-loop option are one
+module each: ``call.N_computation_kernel_module``).
+
 ``--passes`` counts, while tracing, the outermost calls of JAX's ``batch_jaxpr`` and ``jvp_jaxpr``
 (vmap's and jvp's passes over a jaxpr: a scan body once per round of their carry fixpoints; JAX
 internals, a benchmark's business only) and their time. ``--root DIR`` has the workers import the
@@ -30,7 +35,7 @@ up to 2048 seeds per device). Nothing here is asserted in a test.
     python benchmarks/bench_phases.py [--programs forward,reverse,forward+reverse] [--rounds 2] \\
         [--env IBVS_JAX_MALLOC_TRIM=0] [--env MALLOC_ARENA_MAX=1]
     python benchmarks/bench_phases.py --programs forward --batch 4096 [--xla xla_cpu_use_fusion_emitters=false]
-    python benchmarks/bench_phases.py --leaves smc,robot,camera,path,all [--seeds 64]
+    python benchmarks/bench_phases.py --leaves smc,robot,camera,path,all [--seeds 64] [--llvm]
     python benchmarks/bench_phases.py --programs forward,reverse,fwdgrad --passes [--root /tmp/wt_prev]
 """
 
@@ -40,6 +45,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -169,14 +175,53 @@ def _worker_flags(env_extra: dict) -> str:
         os.environ.update(saved)
 
 
-def _cell(what: str, reps: int, env_extra: dict) -> dict:
+#: XLA:CPU's own timers (``XLA_SCOPED_LOGGING_TIMER``, logged at these VLOG levels): the HLO passes
+#: and the whole compile of each program, and the LLVM compile of each of its kernel modules.
+LLVM_VMODULE = "ir_compiler=2,cpu_compiler=1"
+_TIMER = re.compile(r"\] (Running HLO passes on|Compiling|Compiled LLVM module:) \[?([^\] ]+)\]?.*? time: ([0-9.]+) (us|ms|s)\b")
+
+
+def _llvm_split(log: str) -> list[dict]:
+    """XLA's timer lines (``--llvm``) grouped per compiled program, in compile order: its HLO passes,
+    the whole compile (HLO passes and code generation) and each kernel module's LLVM compile, s.
+    The modules of one program compile in parallel: their sum is CPU time, not wall time."""
+    progs = []
+    for kind, name, t, unit in _TIMER.findall(log):
+        sec = float(t) * {"us": 1e-6, "ms": 1e-3, "s": 1.0}[unit]
+        if kind == "Running HLO passes on":
+            progs.append(dict(program=name, hlo_s=sec, modules=[]))
+        elif progs and kind == "Compiled LLVM module:":
+            progs[-1]["modules"].append((name.removeprefix("__compute_module_"), sec))
+        elif progs and kind == "Compiling":
+            progs[-1]["xla_s"] = sec
+    for p in progs:
+        p["modules"].sort(key=lambda m: -m[1])
+        p["llvm_sum_s"] = sum(m[1] for m in p["modules"])
+    return progs
+
+
+def _llvm_line(progs: list[dict]) -> str:
+    # the programs worth a line: those whose compile took a second or more
+    return " · ".join(
+        f"{p['program']}: XLA {p.get('xla_s', float('nan')):.2f} s = HLO passes {p['hlo_s']:.2f} s + code generation; "
+        f"LLVM {p['llvm_sum_s']:.2f} s CPU over {len(p['modules'])} modules, the largest "
+        + ", ".join(f"{n} {t:.2f} s" for n, t in p["modules"][:2])
+        for p in progs if p.get("xla_s", 0.0) >= 1.0)
+
+
+def _cell(what: str, reps: int, env_extra: dict, llvm: bool = False) -> dict:
     env = dict(os.environ, BENCH_DIR=str(HERE), BENCH_REPS=str(reps), **env_extra)
     env["XLA_FLAGS"] = _worker_flags(env_extra)
+    if llvm:
+        env.update(TF_CPP_MIN_LOG_LEVEL="0", TF_CPP_VMODULE=LLVM_VMODULE)
     p = subprocess.run([sys.executable, "-c", WORKER, what], capture_output=True, text=True, env=env)
     line = next((x for x in p.stdout.splitlines() if x.startswith("@@")), None)
     if p.returncode or line is None:
         return {"failed": (p.stderr or p.stdout)[-400:]}
-    return json.loads(line[2:])
+    out = json.loads(line[2:])
+    if llvm:
+        out["llvm"] = _llvm_split(p.stderr)
+    return out
 
 
 def main(argv=None) -> int:
@@ -193,6 +238,8 @@ def main(argv=None) -> int:
                          "(e.g. xla_llvm_disable_expensive_passes=true; repeatable)")
     ap.add_argument("--passes", action="store_true",
                     help="count vmap's and jvp's passes over jaxprs while tracing (JAX internals)")
+    ap.add_argument("--llvm", action="store_true",
+                    help="XLA's own timers: HLO passes, and LLVM per kernel module (the largest named)")
     ap.add_argument("--root", default=None,
                     help="a checkout whose ibvs_jax the workers import (e.g. a worktree of the previous main)")
     ap.add_argument("--out", default="results/bench_phases.json")
@@ -226,7 +273,7 @@ def main(argv=None) -> int:
     res = []
     for r in range(a.rounds):
         for what in cells:
-            out = _cell(what, a.reps, env_extra)
+            out = _cell(what, a.reps, env_extra, a.llvm)
             res.append(dict(round=r, what=what, **out))
             if "failed" in out:
                 print(f"{what}: failed: {out['failed']}", file=sys.stderr)
@@ -238,12 +285,16 @@ def main(argv=None) -> int:
                       f"XLA {out['grad_xla_s']:.1f} s, XLA's process CPU time {out['grad_xla_cpu_s']:.1f} s) "
                       f"| peak RSS {out['phases'][-1]['peak_mb'] if out['phases'] else float('nan'):.0f} MB |",
                       flush=True)
+                if a.llvm:
+                    print(f"|   | LLVM | {_llvm_line(out['llvm'])} |", flush=True)
                 continue
             ph = " · ".join(f"{x['phase']} {x['rss_mb']:.0f}/{x['peak_mb']:.0f}" for x in out["phases"])
             if "passes" in out:
                 ph = " · ".join(f"{k} {n}× {t:.2f} s" for k, (n, t) in out["passes"].items()) + " | " + ph
             print(f"| {what} | trace {out['trace_s']:.2f} s | lower {out['lower_s']:.2f} s | XLA {out['xla_s']:.2f} s "
                   f"| {out['jaxpr_eqns']} eqns | run {out['run_s'] * 1e3:.0f} ms | RSS MB now/peak: {ph} |", flush=True)
+            if a.llvm:
+                print(f"|   | LLVM | {_llvm_line(out['llvm'])} |", flush=True)
     write_json(a.out, dict(machine=platform.processor() or platform.machine(), cpus=os.cpu_count(),
                            env=env_extra, results=res))
     return 0

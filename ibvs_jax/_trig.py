@@ -5,8 +5,8 @@ XLA:CPU's float32 ``sin``/``cos`` are expensive; the lean visual step
 and visual step for the readable step with XLA's, ``benchmarks/bench_parts.py``). Joint angles are moderate (|q| ≲ 10³
 rad), so a Cody–Waite reduction to r ∈ [−π/4, π/4] and Taylor polynomials
 suffice: |error| ≤ 2 ulp-ish in float64 (terms to r¹⁷/r¹⁸) and in float32
-(terms to r⁹/r¹⁰). Gradients flow through the polynomials (d/dx sin ≈ cos to
-the same accuracy); the quadrant index has zero gradient.
+(terms to r⁹/r¹⁰). The derivative is the closed form (:data:`EXACT_JVP`):
+``d sin = cos dx``, ``d cos = −sin dx`` with the same polynomial values.
 """
 
 from __future__ import annotations
@@ -22,9 +22,21 @@ _PIO2_LO = 6.123233995736766e-17  # π/2 − _PIO2_HI
 _PIO2_32 = (1.5703125, 4.837512969970703125e-4, 7.54978995489188216e-8)
 
 
+#: Differentiate :func:`sincos` by its closed form, ``d sin x = cos x dx`` and ``d cos x = −sin x dx``
+#: (a ``jax.custom_jvp`` whose tangents reuse the two values), instead of through the Horner
+#: polynomials (their derivative is the same to a few ulp, and a reverse pass had to recompute
+#: and transpose each step of both). Read when a program is traced; the forward value is the same
+#: bit for bit either way.
+EXACT_JVP = True
+
+
 def sincos(x: jax.Array) -> tuple[jax.Array, jax.Array]:
     """``(sin x, cos x)`` elementwise, same dtype as ``x`` (float32 or float64)."""
     x = jnp.asarray(x)
+    return _sincos_exact_jvp(x) if EXACT_JVP else _sincos(x)
+
+
+def _sincos(x: jax.Array) -> tuple[jax.Array, jax.Array]:
     f64 = x.dtype == jnp.float64
     n = jnp.floor(x * (2.0 / math.pi) + 0.5)
     if f64:
@@ -45,3 +57,15 @@ def sincos(x: jax.Array) -> tuple[jax.Array, jax.Array]:
     sin = jnp.where(q == 0, s, jnp.where(q == 1, c, jnp.where(q == 2, -s, -c)))
     cos = jnp.where(q == 0, c, jnp.where(q == 1, -s, jnp.where(q == 2, -c, s)))
     return sin, cos
+
+
+@jax.custom_jvp
+def _sincos_exact_jvp(x):
+    return _sincos(x)
+
+
+@_sincos_exact_jvp.defjvp
+def _sincos_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    s, c = _sincos(x)
+    return (s, c), (c * dx, -s * dx)
