@@ -42,6 +42,8 @@ loads the traced program instead of tracing it again.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import os
 
 import jax
@@ -107,6 +109,29 @@ def cpu_compiler_options(fusion_emitters: bool = False) -> dict:
     return opts
 
 
+#: The seeds per device of the program being traced by a :func:`jit` made with ``seeds_arg``
+#: (None outside one, or where the batch is not known): what a trace-time choice that depends
+#: on the batch reads (:func:`trace_seeds`).
+_TRACE_SEEDS: contextvars.ContextVar = contextvars.ContextVar("ibvs_jax_trace_seeds", default=None)
+
+
+def trace_seeds() -> int | None:
+    """Seeds per device of the :func:`jit` program being traced now (its ``seeds_arg``), or None."""
+    return _TRACE_SEEDS.get()
+
+
+@contextlib.contextmanager
+def _tracing_seeds(n):
+    if n is None:  # a program without seeds_arg leaves an enclosing program's count as it is
+        yield
+        return
+    token = _TRACE_SEEDS.set(n)
+    try:
+        yield
+    finally:
+        _TRACE_SEEDS.reset(token)
+
+
 def per_device_seeds(x) -> int:
     """Leading length of the first array leaf of ``x`` over the number of devices it is
     sharded on (0 for no array or a scalar): the seeds each device's program runs."""
@@ -114,7 +139,10 @@ def per_device_seeds(x) -> int:
     shape = getattr(leaves[0], "shape", ()) if leaves else ()
     if not shape:
         return 0
-    sharding = getattr(leaves[0], "sharding", None)
+    try:
+        sharding = getattr(leaves[0], "sharding", None)
+    except Exception:  # a tracer without one
+        sharding = None
     n_dev = len(getattr(sharding, "device_set", ())) or 1
     return int(shape[0]) // n_dev
 
@@ -149,6 +177,10 @@ class _Jit:
         self.__wrapped__ = fun
         self.__doc__ = getattr(fun, "__doc__", None)
 
+    def _seeds(self, args) -> int | None:
+        i = self._seeds_arg
+        return per_device_seeds(args[i]) if i is not None and len(args) > i else None
+
     def _emitters(self, args) -> bool:
         i = self._seeds_arg
         return i is not None and len(args) > i and per_device_seeds(args[i]) >= FUSION_EMITTERS_MIN_SEEDS
@@ -182,7 +214,8 @@ class _Jit:
                 k = _trace_cache.key(name, self._cache_key, opts, in_tree, sig[1], config)
                 loaded = _trace_cache.load(k)
                 if loaded is None:
-                    loaded = _trace_cache.export_flat(self._fun, in_tree, leaves)
+                    with _tracing_seeds(self._seeds(args)):
+                        loaded = _trace_cache.export_flat(self._fun, in_tree, leaves)
                     _trace_cache.store(k, *loaded)
             except Exception as e:  # not exportable (or the trace itself failed): the plain jit for this signature
                 _trace_cache.note_failure(name, e)
@@ -198,6 +231,10 @@ class _Jit:
         return None if hit is False else (*hit, leaves)
 
     def __call__(self, *args, **kwargs):
+        with _tracing_seeds(self._seeds(args)):
+            return self._call(*args, **kwargs)
+
+    def _call(self, *args, **kwargs):
         nested = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((args, kwargs)))
         if not nested:
             if self._cacheable and not kwargs and _trace_cache.usable():
@@ -218,7 +255,12 @@ class _Jit:
         attr = getattr(self._get(), name)
         if not callable(attr):
             return attr
-        return lambda *args, **kwargs: getattr(self._get(args=args), name)(*args, **kwargs)
+
+        def method(*args, **kwargs):
+            with _tracing_seeds(self._seeds(args)):
+                return getattr(self._get(args=args), name)(*args, **kwargs)
+
+        return method
 
 
 def jit(fun, cache_key: str | None = None, seeds_arg: int | None = None, **kwargs):

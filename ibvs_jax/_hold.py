@@ -31,6 +31,7 @@ import jax.numpy as jnp
 from jax import lax
 from jax.custom_derivatives import SymbolicZero
 
+from . import _compile
 from ._batching import batched_like
 from ._fusion import stage as _stage
 from ._trig import sincos
@@ -38,6 +39,24 @@ from ._trig import sincos
 #: The hold constants, in the order of ``th`` (each a scalar of the state's dtype).
 CONSTANTS = ("res1", "res2", "alpha", "kp1", "kp2", "ki1", "ki2", "kis1", "kis2", "aw1", "aw2", "tmax1", "tmax2",
              "base1", "kk", "m12c", "m22", "fv1", "fv2", "fc1", "fc2", "eps")
+
+
+#: Stage the nodes of the tangent map where the hold constants' tangents enter (the encoder
+#: counts, the PI's raw torques, the mass matrix and its determinant, Cramer's numerators) in a
+#: program of at least this many seeds per device (``_compile.trace_seeds``; unknown: staged).
+#: A reverse pass then reads each node's cotangent once instead of re-deriving it in every
+#: constant's accumulator: the transposed joint step of every leaf's gradient has 449 fused
+#: operations per seed instead of 755 (47 kernels instead of 40; B = 256, float32). At 64 and
+#: 256 seeds every leaf's gradient ran 1.05-1.06x faster (float64 1.03x), at 16 seeds 0.93x
+#: (the seven kernels more cost more than the duplicates; BENCHMARKS.md, nineteenth pass).
+STAGE_CONSTANT_MIN_SEEDS = 64
+
+
+def _stage_constant_nodes(dth) -> bool:
+    if not any(t is not None for t in dth):  # the tuner's gradients: nothing enters there
+        return False
+    n = _compile.trace_seeds()
+    return n is None or n >= STAGE_CONSTANT_MIN_SEEDS
 
 
 def step_parts(dt: float, quantize: bool, th: tuple, aux: tuple, c1, c2, x: tuple, one):
@@ -235,6 +254,9 @@ def tangent(dt: float, quantize: bool, th: tuple, aux: tuple, C: dict, one, dth:
     # Encoders and the velocity filter: q̂̇' = q̂̇ + α ((q_m − q_m,prev)/T_j − q̂̇).
     dqm1 = _lin((None, dq1), (C["S1"], d_res1)) if quantize else dq1
     dqm2 = _lin((None, dq2), (C["S2"], d_res2)) if quantize else dq2
+    sk = one if _stage_constant_nodes(dth) else None
+    if quantize:
+        dqm1, dqm2 = _staged((dqm1, dqm2), sk)
     a_dt = alpha / dt
 
     def filt(dqm, dqp, dqe, u):
@@ -247,6 +269,7 @@ def tangent(dt: float, quantize: bool, th: tuple, aux: tuple, C: dict, one, dth:
         de = _lin((None, dcmd), (-1.0, dqe))
         deb = _lin((None, dei), (dt, de))
         draw = _lin((kp, de), (C[f"e{j}"], d_kp), (ki, deb), (C[f"eb{j}"], d_ki))
+        (draw,) = _staged((draw,), sk)
         dtau = _lin((C[f"kr{j}"], draw), (C[f"kt{j}"], d_tmax))
         c_tr = has_i.astype(kis.dtype) * aw / kis
         dei_n = _lin((None, deb), (c_tr, dtau), (-c_tr, draw), (C[f"cw{j}"], d_aw), (C[f"cf{j}"], d_kis))
@@ -266,6 +289,7 @@ def tangent(dt: float, quantize: bool, th: tuple, aux: tuple, C: dict, one, dth:
     dm11 = _lin((None, d_base1), (cq2, sc(2.0, d_kk)), (2.0 * kk, dcq2))
     dm12 = _lin((None, d_m12c), (cq2, d_kk), (kk, dcq2))
     dh = _lin((s2, d_kk), (kk, ds2))
+    dm11, dm12, dh = _staged((dm11, dm12, dh), sk)
     dpc = _lin((qd2, sc(2.0, dqd1)), (qd1, sc(2.0, dqd2)), (qd2, sc(2.0, dqd2)))
     inv_eps = 1.0 / eps
     dr1 = _lin((None, dt1), (C["pc"], dh), (h, dpc), (qd1, sc(-1.0, d_fv1)), (-fv1, dqd1),
@@ -277,6 +301,7 @@ def tangent(dt: float, quantize: bool, th: tuple, aux: tuple, C: dict, one, dth:
     ddet = _lin((m22, dm11), (C["m11"], d_m22), (m12, sc(-2.0, dm12)))
     dn1 = _lin((C["r1"], d_m22), (m22, dr1), (C["r2"], sc(-1.0, dm12)), (m12, sc(-1.0, dr2)))
     dn2 = _lin((C["r2"], dm11), (C["m11"], dr2), (C["r1"], sc(-1.0, dm12)), (m12, sc(-1.0, dr1)))
+    ddet, dn1, dn2 = _staged((ddet, dn1, dn2), sk)
     dqd1n = _lin((None, dqd1), (inv, sc(dt, dn1)), (C["n1"], m(inv, m(inv, sc(-dt, ddet)))))
     dqd2n = _lin((None, dqd2), (inv, sc(dt, dn2)), (C["n2"], m(inv, m(inv, sc(-dt, ddet)))))
     dq1n = _lin((None, dq1), (dt, dqd1n))

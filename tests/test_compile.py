@@ -306,3 +306,28 @@ def test_a_bad_malloc_trim_switch_is_refused_at_the_first_program(monkeypatch):
     assert runtime.install_malloc_trim() is False and runtime._trim is None
     with pytest.raises(ValueError, match="IBVS_JAX_MALLOC_TRIM must be 0 .* got 'maybe'"):
         _compile.cpu_compiler_options()
+
+
+def test_trace_seeds_is_the_traced_programs_seeds_per_device():
+    """``_compile.trace_seeds``: the seeds per device of the ``ij.jit(..., seeds_arg=i)`` program
+    being traced (what ``_hold.STAGE_CONSTANT_MIN_SEEDS`` reads), None outside one; a program
+    without ``seeds_arg`` nested in it leaves the count alone."""
+    from ibvs_jax import _compile
+
+    seen = []
+
+    def inner(x):
+        seen.append(("inner", _compile.trace_seeds()))
+        return x * 2.0
+
+    inner_j = ij.jit(inner)
+
+    def f(x, keys):
+        seen.append(("outer", _compile.trace_seeds()))
+        return inner_j(x) + keys.shape[0]
+
+    keys = ij.seed_keys(0, 12)
+    ij.jit(f, seeds_arg=1)(jnp.ones(3), keys)
+    ij.jit(f, seeds_arg=1).lower(jnp.ones(4), ij.seed_keys(0, 5))  # another x: inner traced again
+    assert seen == [("outer", 12), ("inner", 12), ("outer", 5), ("inner", 5)], seen
+    assert _compile.trace_seeds() is None

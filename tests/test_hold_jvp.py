@@ -93,8 +93,10 @@ def test_hold_derivative_equals_autodiff():
     """A 7-step hold, 4 seeds, the constants shared by all (as in the closed loop): the gradient
     of a weighted sum of the outputs w.r.t. the constants, the command and the start equals
     autodiff of the plain scan to 1e-9 of its peak — with the constants' tangents tied to the
-    seed (one sum over the seeds per hold, ``TIE_CONSTANTS``) and without — and so does forward
-    mode w.r.t. the constants and the start (both variants in one program)."""
+    seed (one sum over the seeds per hold, ``TIE_CONSTANTS``) and without, and with the nodes
+    where they enter staged (``STAGE_CONSTANT_MIN_SEEDS``: traced outside ``ij.jit``, the
+    batch is unknown and they are) and not — and so does forward mode w.r.t. the constants and
+    the start (the variants in one program)."""
     th, aux, c1, c2, x = _case(3, 4, False, True)
     one = jnp.ones((), jnp.float64)
     w = _tangents(4, x)
@@ -115,9 +117,10 @@ def test_hold_derivative_equals_autodiff():
                 jax.jvp(lambda t, s: loss(hold)(t, a_, b_, s), (t_, s_), tans))
 
     ref = derivs(primals, tans, _plain_hold)
-    tied, untied = jax.jit(under_switch(_hold, "TIE_CONSTANTS", lambda p, t: derivs(p, t, _hold.hold)))(primals, tans)
+    staged = under_switch(_hold, "TIE_CONSTANTS", lambda p, t: derivs(p, t, _hold.hold))
+    variants = jax.jit(under_switch(_hold, "STAGE_CONSTANT_MIN_SEEDS", staged, values=(0, 10**9)))(primals, tans)
     (g0, f0) = ref
-    for g1, f1 in (tied, untied):
+    for g1, f1 in (v for pair in variants for v in pair):
         g0_, g1_ = g0[:3] + (g0[3][:17],), g1[:3] + (g1[3][:17],)  # the count's input: no derivative by design
         for i, (a, b) in enumerate(zip(jax.tree.leaves(g1_), jax.tree.leaves(g0_))):
             assert _rel(a, b) < 1e-9, (i, _rel(a, b))
