@@ -19,6 +19,11 @@ core with ``os.sched_setaffinity`` so the other core's load does not leak in):
 * ``--slope B,...``: instead, the joint step's and the visual step's cost per seed from the slope
   of 2 vs 40 joint steps per visual step, once with the noise draws (``camera.draw_measurement``)
   inside the program and once drawn outside it, and the draws alone;
+* ``--grad-slope``: instead, the loss's forward and the gradient with respect to every leaf of
+  the Scenario (B seeds, one process, interleaved) at 20, 10 and 5 joint steps per visual step
+  (``Tj`` = 1, 2, 4 ms): the slope is the joint steps' share of each;
+* ``--hlo-grad``: instead, the loop bodies of every leaf's gradient (as ``--hlo``) with the hold's
+  constant nodes staged and not (``_hold.STAGE_CONSTANT_MIN_SEEDS``);
 * ``--hlo``: instead, the kernels (fusions), copies and fused operations per
   iteration of each while-loop body in the optimised HLO of the B-seed
   forward: ``simulate`` with the lean and the readable step
@@ -75,6 +80,10 @@ def main(argv=None) -> int:
                     help="instead: joint-step and visual-step cost for these batch sizes (2 vs 40 joint steps "
                          "per visual step, 200 visual steps, simulate only), with the noise draws in the "
                          "program and drawn outside it, and the draws alone")
+    ap.add_argument("--grad-slope", action="store_true",
+                    help="instead: the loss and every leaf's gradient at 20, 10 and 5 joint steps per visual step")
+    ap.add_argument("--hlo-grad", action="store_true",
+                    help="instead: loop bodies of every leaf's gradient, the hold's constant nodes staged and not")
     a = ap.parse_args(argv)
     if a.cores:
         os.sched_setaffinity(0, set(a.cores))
@@ -132,6 +141,37 @@ def main(argv=None) -> int:
             d = jax.jit(jax.vmap(lambda k: draw(k, 200, jnp.float32, sc.noise))).lower(kb).compile()
             print(f"B = {b:5d}, the noise draws alone (camera.draw_measurement for the scenario's noise, threefry): "
                   f"{best(d, kb) / 200 / b * 1e9:5.0f} ns per seed and visual step")
+        return 0
+    if a.grad_slope or a.hlo_grad:
+        from ibvs_jax import _hold, batch
+
+        def programs(scn):
+            return (ij.jit(batch._loss, seeds_arg=1).lower(scn, keys).compile(),
+                    ij.jit(jax.value_and_grad(batch._loss), seeds_arg=1).lower(scn, keys).compile())
+
+        if a.hlo_grad:
+            for on in (False, True):
+                _hold.STAGE_CONSTANT_MIN_SEEDS = 64 if on else 10**9
+                txt = programs(sc)[1].as_text()
+                print(f"every leaf's gradient, B = {B}, constant nodes staged = {on}: " + "; ".join(_loop_bodies(txt)))
+            return 0
+        cases = {}
+        for tj in (1e-3, 2e-3, 4e-3):
+            scn = ij.make_scenario(Tj=tj)
+            cases[scn.joint_steps_per_visual] = (scn, *programs(scn))
+        res = {}
+        for _ in range(4):  # interleaved, min
+            for n, (scn, f, g) in cases.items():
+                for name, c in (("loss", f), ("grad", g)):
+                    res[n, name] = min(res.get((n, name), np.inf), best(c, scn, keys, n=1))
+        for n in cases:
+            print(f"B = {B}, {n:2d} joint steps per visual step: loss {res[n, 'loss'] * 1e3:7.1f} ms, every leaf's "
+                  f"gradient {res[n, 'grad'] * 1e3:7.1f} ms ({res[n, 'grad'] / res[n, 'loss']:.2f}x)")
+        (n0, n1) = (min(cases), max(cases))
+        for name in ("loss", "grad"):
+            per = (res[n1, name] - res[n0, name]) / (n1 - n0)
+            print(f"{name}: {per * 1e3:.2f} ms per joint step of the rollout; at {n1} joint steps {per * n1 * 1e3:.0f} ms "
+                  f"of joint steps and {(res[n1, name] - per * n1) * 1e3:.0f} ms of the rest")
         return 0
     if a.hlo:
         from ibvs_jax import _lean, batch

@@ -35,6 +35,10 @@ the CPU has AVX-512F, else XLA's default).
 ``IBVS_JAX_XLA_OPT_LEVEL`` overrides the level on the CPU; ``""``
 keeps XLA's defaults (all three options). The options take part in the persistent cache's key.
 
+While a program made with ``seeds_arg`` is traced, :func:`trace_seeds` gives its seeds per
+device, for choices of the traced program that depend on the batch (the hold's staging,
+``ibvs_jax._hold.STAGE_CONSTANT_MIN_SEEDS``).
+
 A program made with a ``cache_key`` also uses :mod:`ibvs_jax._trace_cache` when
 that is on (:func:`ibvs_jax.runtime.enable_compile_cache`): a second process
 loads the traced program instead of tracing it again.
