@@ -45,10 +45,11 @@ CONSTANTS = ("res1", "res2", "alpha", "kp1", "kp2", "ki1", "ki2", "kis1", "kis2"
 #: counts, the PI's raw torques, the mass matrix and its determinant, Cramer's numerators) in a
 #: program of at least this many seeds per device (``_compile.trace_seeds``; unknown: staged).
 #: A reverse pass then reads each node's cotangent once instead of re-deriving it in every
-#: constant's accumulator: the transposed joint step of every leaf's gradient has 449 fused
-#: operations per seed instead of 755 (47 kernels instead of 40; B = 256, float32). At 64 and
-#: 256 seeds every leaf's gradient ran 1.05-1.06x faster (float64 1.03x), at 16 seeds 0.93x
-#: (the seven kernels more cost more than the duplicates; BENCHMARKS.md, nineteenth pass).
+#: constant's accumulator: the transposed joint step of every leaf's gradient has 322 fused
+#: operations per seed instead of 537 (47 kernels instead of 40; B = 256, float32; ``python
+#: benchmarks/bench_parts.py --hlo-grad``). At 64 and 256 seeds every leaf's gradient ran
+#: 1.01-1.06x faster and compiled 1.2-1.9 s sooner (float64 1.03x), at 16 seeds 0.93x (the seven
+#: kernels more cost more than the duplicates; BENCHMARKS.md, nineteenth pass).
 STAGE_CONSTANT_MIN_SEEDS = 64
 
 

@@ -312,8 +312,6 @@ def test_trace_seeds_is_the_traced_programs_seeds_per_device():
     """``_compile.trace_seeds``: the seeds per device of the ``ij.jit(..., seeds_arg=i)`` program
     being traced (what ``_hold.STAGE_CONSTANT_MIN_SEEDS`` reads), None outside one; a program
     without ``seeds_arg`` nested in it leaves the count alone."""
-    from ibvs_jax import _compile
-
     seen = []
 
     def inner(x):
