@@ -186,8 +186,8 @@ class _Jit:
         return per_device_seeds(args[i]) if i is not None and len(args) > i else None
 
     def _emitters(self, args) -> bool:
-        i = self._seeds_arg
-        return i is not None and len(args) > i and per_device_seeds(args[i]) >= FUSION_EMITTERS_MIN_SEEDS
+        n = self._seeds(args)
+        return n is not None and n >= FUSION_EMITTERS_MIN_SEEDS
 
     def _options(self, args=()):
         return cpu_compiler_options(self._emitters(args)) if jax.default_backend() == "cpu" else {}
