@@ -21,16 +21,17 @@ def atomic_path(path: str | os.PathLike, suffix: str = ""):
     path = os.fspath(path)
     d = os.path.dirname(os.path.abspath(path))
     os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=suffix or os.path.splitext(path)[1])
-    os.close(fd)
-    mask = os.umask(0)  # mkstemp creates 0600; give the result the usual umask permissions
-    os.umask(mask)
-    os.chmod(tmp, 0o666 & ~mask)
-    try:
+    tmp = None
+    try:  # from the file's creation on: a Ctrl-C while it is set up removes it too
+        fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=suffix or os.path.splitext(path)[1])
+        os.close(fd)
+        mask = os.umask(0)  # mkstemp creates 0600; give the result the usual umask permissions
+        os.umask(mask)
+        os.chmod(tmp, 0o666 & ~mask)
         yield tmp
         os.replace(tmp, path)
     finally:
-        if os.path.exists(tmp):
+        if tmp is not None and os.path.exists(tmp):
             os.remove(tmp)
 
 

@@ -169,10 +169,10 @@ _batched_tip = _jit(jax.vmap(_rollout_metrics_tip, in_axes=(None, 0)), cache_key
 _batched_contour = _jit(jax.vmap(_global_contour, in_axes=(None, 0)), cache_key="batch._batched_contour", seeds_arg=1)
 
 
-def _batched_scored(sc: Scenario, keys: jax.Array) -> Metrics:
-    """One chunk of :func:`monte_carlo` in memory: :data:`_batched_tip`, then the far seeds
-    re-scored from their own trajectories (host Metrics)."""
-    m, f = _batched_tip(sc, keys)
+def _rescored(sc: Scenario, out) -> Metrics:
+    """:data:`_batched_tip`'s ``(metrics, tips)`` of a batch → host Metrics, the far seeds
+    re-scored from their own trajectories (what :func:`monte_carlo` keeps of a call)."""
+    m, f = out
     return _stream.rescore_far(sc, Metrics(*(np.asarray(x) for x in m)), f, _batched_contour)
 
 
@@ -181,14 +181,6 @@ def seed_mesh(devices=None) -> Mesh:
     with several processes each shards its own share of the seeds: :mod:`ibvs_jax.cluster`)."""
     devs = jax.local_devices() if devices is None else list(devices)
     return Mesh(np.array(devs), ("seed",))
-
-
-def _pad(keys: jax.Array, multiple: int) -> tuple[jax.Array, int]:
-    n = keys.shape[0]
-    m = -(-n // multiple) * multiple
-    if m == n:
-        return keys, n
-    return jnp.concatenate([keys, jnp.repeat(keys[-1:], m - n, axis=0)], axis=0), n
 
 
 def map_seeds(
@@ -202,9 +194,14 @@ def map_seeds(
     desc: str = "seeds",
     checkpoint_dir: str | os.PathLike | None = None,
     result_type: type = Metrics,
+    finish: Callable | None = None,
 ):
     """Apply a jitted, key-vmapped ``fn(sc, keys)`` chunk by chunk, sharding
     each chunk's key axis over ``devices``; returns the concatenated pytree.
+    A chunk of more than :data:`ibvs_jax.stream.SEED_BLOCK` seeds per device runs as
+    equal calls of at most that many (:func:`ibvs_jax.stream.blocks`; the same per-seed
+    numbers, faster past the forward loop's L1 knee), all dispatched before
+    ``finish(out)`` (default: every leaf to a host array) reads the first.
 
     With ``checkpoint_dir``, every finished chunk is written atomically
     (``chunk_XXXXX.npz``, tagged with a fingerprint of the scenario, the keys
@@ -227,28 +224,64 @@ def map_seeds(
     tag = None
     if checkpoint_dir is not None:
         os.makedirs(checkpoint_dir, exist_ok=True)
-        tag = _io.fingerprint(sc, keys, np.asarray(chunk), np.frombuffer(getattr(fn, "__name__", "fn").encode(), np.uint8))
+        tag = _io.fingerprint(sc, keys, np.asarray(chunk), np.frombuffer(_name(fn).encode(), np.uint8))
+    # Host key rows: slicing them compiles nothing (an eager slice of a jax array compiles one
+    # program per distinct start).
+    rows, impl = _stream._key_rows(keys)
+    # One device: a plain device_put, the same compiled program as the streamed run's (ibvs_jax.stream).
+    target = sharding if n_dev > 1 else mesh.devices.flat[0]
+    # The scenario replicated once, not by every call (its ~50 leaves each re-sharded: ~7 ms a call
+    # on 2 devices, a seventh of a 256-seed chunk).
+    sc = jax.device_put(sc, NamedSharding(mesh, P()) if n_dev > 1 else target)
+    finish = finish or (lambda out: jax.tree_util.tree_map(np.asarray, out))
+    put = lambda x: jax.device_put(x, target)  # noqa: E731
+
+    def complete(p):  # a dispatched chunk's host result, written when checkpointing
+        path, m, calls = p
+        res = jax.tree_util.tree_map(lambda x: x[:m], _stream.finish_blocks(calls, finish))
+        if path:
+            _io.savez(path, _tag=np.asarray(tag), **res._asdict())
+        return res
+
+    def keep(res):
+        outs.append(res)
+        if bar is not None:
+            bar.update(len(jax.tree_util.tree_leaves(res)[0]))
+
+    # One chunk in flight while the one before it is finished on the host (its copies, re-scoring,
+    # checkpoint): the devices do not wait for the host between chunks.
+    pending = None
     for i, start in enumerate(range(0, n, chunk)):
         path = None if tag is None else os.path.join(checkpoint_dir, f"chunk_{i:05d}.npz")
         res = _load_chunk(path, tag, result_type) if path else None
+        new = None
         if res is None:
             # The last chunk is padded to the full chunk: one compiled shape per run (a
-            # smaller last batch cost a second compilation, and XLA's code for another
-            # batch shape can differ in the last bits).
-            part, m = _pad(keys[start:start + chunk], chunk)
-            # One device: a plain device_put, the same compiled program as the streamed run's (ibvs_jax.stream).
-            part = jax.device_put(part, sharding if n_dev > 1 else mesh.devices.flat[0])
-            res = fn(sc, part)
-            res = jax.tree_util.tree_map(lambda x: np.asarray(x)[:m], res)
-            if path:
-                _io.savez(path, _tag=np.asarray(tag), **res._asdict())
-        m = len(jax.tree_util.tree_leaves(res)[0])
-        outs.append(res)
-        if bar is not None:
-            bar.update(m)
+            # smaller last batch cost a second compilation).
+            part = rows[start:start + chunk]
+            m = part.shape[0]
+            part = np.concatenate([part, np.repeat(part[-1:], chunk - m, axis=0)]) if m < chunk else part
+            try:
+                new = (path, m, _stream.dispatch_blocks(fn, sc, part, impl, put, n_dev))
+            except BaseException:  # e.g. Ctrl-C: keep the chunk already computed
+                if pending is not None:
+                    complete(pending)
+                raise
+        if pending is not None:
+            keep(complete(pending))
+        pending = new
+        if res is not None:
+            keep(res)
+    if pending is not None:
+        keep(complete(pending))
     if bar is not None:
         bar.close()
     return jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.concatenate(xs, axis=0)), *outs)
+
+
+def _name(fn) -> str:
+    """A program's name for the checkpoint tag (an ``ij.jit`` program: its function's)."""
+    return getattr(fn, "__name__", None) or getattr(getattr(fn, "__wrapped__", None), "__name__", "fn")
 
 
 def _load_chunk(path, tag, result_type):
@@ -338,8 +371,8 @@ def monte_carlo(
         chunk = keys.shape[0] if chunk_size is None else min(keys.shape[0], _check_count("chunk_size", chunk_size))
         return _stream.gather_in_memory(_batched_tip, _batched_contour, sc, keys, chunk, devices, progress)
     return map_seeds(
-        _batched_scored, sc, keys, chunk_size=chunk_size, devices=devices, progress=progress, desc="monte carlo",
-        checkpoint_dir=checkpoint_dir,
+        _batched_tip, sc, keys, chunk_size=chunk_size, devices=devices, progress=progress, desc="monte carlo",
+        checkpoint_dir=checkpoint_dir, finish=lambda out: _rescored(sc, out),
     )
 
 

@@ -4,13 +4,14 @@ or under ``jax.distributed``).
 
 **Layout.** Seed ``i`` (0 ≤ i < n) always uses key
 ``jax.random.split(jax.random.key(seed), n)[i]``. The seeds are cut into chunks of
-``chunk_size`` consecutive indices, and each chunk is *one* call of the key-vmapped
-program on *one* device with batch ``chunk_size`` (the last chunk padded). The
-chunks go to one worker thread per local device (each compiles its device's
-program, in parallel with the others), and with several processes each process
+``chunk_size`` consecutive indices, and each chunk runs on *one* device as equal calls
+of the key-vmapped program of at most :data:`SEED_BLOCK` seeds (:func:`blocks`; the last
+chunk padded). The chunks go to one worker thread per local device (each compiles its
+device's program, in parallel with the others), and with several processes each process
 takes its share of the chunks. A seed's metrics therefore depend on the chunk
-size only: bit-identical for any number of processes and devices, and a resumed
-run equals an uninterrupted one. (In-memory ``monte_carlo`` in one process
+size and :data:`SEED_BLOCK` only (per-seed arithmetic does not depend on the batch):
+bit-identical for any number of processes and devices, and a resumed run equals an
+uninterrupted one. (In-memory ``monte_carlo`` in one process
 shards each chunk over its devices instead, one SPMD program, which XLA
 partitions differently: the same numbers to round-off, bit for bit only on one
 device.) Seeds whose tip left the contour-search window are re-evaluated with
@@ -33,6 +34,10 @@ power of two so that a chunk's result depends on its own seeds only.
   settings, versions and the throughput of each process.
 
 Memory is bounded by a few chunks whatever n (measured in BENCHMARKS.md).
+
+Size (~620 lines): the chunk layout, its blocks (shared with the in-memory run,
+:func:`ibvs_jax.batch.map_seeds`), the runner and the files that make a run resumable are
+one contract — which seed ran in which call, and where its numbers are kept.
 """
 
 from __future__ import annotations
@@ -66,6 +71,15 @@ CHUNK_DIR = "chunks"
 _OTHER_RESULTS = ("montecarlo_chunks", "montecarlo_metrics.npz")
 FORMAT = 1
 
+#: The most seeds per device in one compiled call of a Monte Carlo chunk (``None``: the whole
+#: chunk in one call). A chunk with more runs as several equal calls of at most this many per
+#: device (:func:`blocks`), dispatched before any is read: the forward loop's cost per seed rises
+#: past ~128-192 seeds per device — its live (B,) vectors outgrow the core's 48 KiB L1 data
+#: cache on the 2-core test VM (BENCHMARKS.md, twentieth pass) — and a seed's numbers do not
+#: depend on the batch it ran in (per-seed arithmetic; bit for bit, ``tests/test_stream.py``).
+#: Read at every call.
+SEED_BLOCK: int | None = 128
+
 
 class OutDirError(ValueError):
     """An output directory that holds another run, or this run without ``resume``; nothing was written."""
@@ -83,6 +97,51 @@ def _key_rows(keys):
 
 def _wrap(rows, impl):
     return jnp.asarray(rows) if impl is None else jax.random.wrap_key_data(rows, impl=impl)
+
+
+#: A call's seeds per device are a multiple of this when a chunk is split (the 512-bit seed loops'
+#: 16 float32 lanes): a seed in a loop's scalar remainder rounds differently, which the quantised
+#: encoders amplify (a 171-seed call changed 21 of 2048 seeds' metrics; 112, 144, 176, 200: bit
+#: for bit).
+LANES = 16
+
+
+def blocks(n: int, n_dev: int = 1, block: int | None = None) -> tuple[int, int]:
+    """``(calls, seeds per call)`` for ``n`` seeds on ``n_dev`` devices with at most ``block``
+    seeds per device in a call (default :data:`SEED_BLOCK`; ``None``: one call): the fewest
+    equal calls covering ``n``, each ``n_dev`` times a multiple of :data:`LANES` (the last
+    padded)."""
+    block = SEED_BLOCK if block is None else block
+    per = -(-n // n_dev)
+    if block is None or per <= block:
+        return 1, per * n_dev
+    k = -(-per // max(block, LANES))
+    return k, -(-(-(-per // k)) // LANES) * LANES * n_dev
+
+
+def dispatch_blocks(fn, sc, rows, impl, put, n_dev: int = 1) -> tuple[list, int]:
+    """``([fn(sc, keys) per block], n)``: every call of the host key ``rows`` [n, k] in
+    :func:`blocks` of equal shape, dispatched and not waited for. ``put`` places a block's keys
+    (a device or a sharding)."""
+    n = rows.shape[0]
+    k, size = blocks(n, n_dev)
+    if k * size > n:
+        rows = np.concatenate([rows, np.repeat(rows[-1:], k * size - n, axis=0)])
+    return [fn(sc, put(_wrap(rows[i * size:(i + 1) * size], impl))) for i in range(k)], n
+
+
+def finish_blocks(pending: tuple[list, int], finish):
+    """``finish(out)`` of each call of :func:`dispatch_blocks`, concatenated on the host (n rows)."""
+    outs, n = pending
+    res = [finish(o) for o in outs]
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs])[:n], *res)
+
+
+def run_blocks(fn, finish, sc, rows, impl, put, n_dev: int = 1):
+    """``finish(fn(sc, keys))`` over the host key ``rows`` [n, k] in :func:`blocks`, concatenated:
+    every call is dispatched before the first is finished, so the host's share (``finish``:
+    copies, the far seeds' re-scoring) overlaps the next call."""
+    return finish_blocks(dispatch_blocks(fn, sc, rows, impl, put, n_dev), finish)
 
 
 def n_chunks(n: int, chunk_size: int) -> int:
@@ -112,7 +171,8 @@ def rescore_far(sc, m: Metrics, f, contour_fn) -> Metrics:
 
 class _Runner:
     """Chunks of ``fn(sc, keys)`` (jitted, key-vmapped) on this process's devices: each
-    chunk a whole one-device call with batch ``chunk_size``, one worker thread per device."""
+    chunk on one device, as :func:`blocks` of at most :data:`SEED_BLOCK` seeds, one worker
+    thread per device."""
 
     def __init__(self, fn, fn_contour, sc, keys, chunk_size: int, devices=None):
         self.fn, self.fn_contour = fn, fn_contour
@@ -134,9 +194,15 @@ class _Runner:
         rows = self.rows[a:b]
         if b - a < self.chunk:  # the last chunk: the same program (batch shape) as the others
             rows = np.concatenate([rows, np.repeat(rows[-1:], self.chunk - (b - a), axis=0)])
-        m, f = self._call(self.fn, dev, jax.device_put(_wrap(rows, self.impl), dev))
-        m = Metrics(*(np.asarray(x)[:b - a] for x in m))
-        return rescore_far(self.sc[dev], m, f, lambda sc, ff: self._call(self.fn_contour, dev, ff))
+
+        def finish(out):
+            m, f = out
+            return rescore_far(self.sc[dev], Metrics(*(np.asarray(x) for x in m)), f,
+                               lambda sc, ff: self._call(self.fn_contour, dev, ff))
+
+        m = run_blocks(lambda sc, x: self._call(self.fn, dev, x), finish, self.sc[dev], rows, self.impl,
+                       lambda x: jax.device_put(x, dev))
+        return Metrics(*(x[:b - a] for x in m))
 
     def _call(self, fn, dev, x):
         """``fn(sc, x)`` on ``dev`` (``x`` already there); a program's first call under the lock."""
