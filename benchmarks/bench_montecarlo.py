@@ -7,7 +7,7 @@ combination of devices, ``chunk_size`` and :data:`ibvs_jax.stream.SEED_BLOCK` (`
 one call, as before the twentieth pass), *interleaved* round after round (the minimum is kept), after
 one warm-up call of each (its time, compiles included, is printed too); in every round the order is
 shuffled and each configuration runs twice in a row, the second timed. Every configuration's metrics
-are checked bit for bit against the first's.
+are checked bit for bit against the first's on as many devices.
 
 Usage::
 
@@ -77,11 +77,11 @@ def main(argv=None) -> int:
     print(f"{a.seeds} seeds, default scenario ({sc.n_steps} visual × {sc.joint_steps_per_visual} joint steps), "
           f"{'streamed (out=DIR)' if a.stream else 'in memory'}; load average {os.getloadavg()[0]:.1f}; "
           f"{time.strftime('%Y-%m-%d %H:%M')}", flush=True)
-    warm, ref, same = {}, None, {}
+    warm, ref, same = {}, {}, {}
     for cfg in cfgs:
         warm[cfg], m = run(cfg)
-        ref = m if ref is None else ref
-        same[cfg] = all(np.array_equal(x, y, equal_nan=True) for x, y in zip(ref, m))
+        r = ref.setdefault(cfg[0], m)  # against the first run on as many devices (SPMD rounds differently)
+        same[cfg] = all(np.array_equal(x, y, equal_nan=True) for x, y in zip(r, m))
         print(f"  warm-up {cfg}: {warm[cfg]:.2f} s", flush=True)
     times = {c: [] for c in cfgs}
     order = random.Random(0)

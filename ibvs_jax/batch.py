@@ -321,10 +321,14 @@ def monte_carlo(
       sc: scenario (validated here, before tracing).
       n_seeds: number of seeds (ignored when ``keys`` is given).
       seed: integer root seed; seed i uses ``jax.random.split(key(seed), n)[i]``.
-      chunk_size: seeds per compiled batch (bounds memory). In one process in
-        memory, rounded up to a multiple of the device count and sharded over the
-        devices; streamed (``out``) or with several processes, one device's batch.
-        Results do not depend on it up to round-off (docs/errors.md §2).
+      chunk_size: seeds per chunk (bounds memory; the unit of checkpoints and of
+        the progress bar). In one process in memory, rounded up to a multiple of the
+        device count and sharded over the devices; streamed (``out``) or with several
+        processes, on one device. A chunk of more than
+        :data:`ibvs_jax.stream.SEED_BLOCK` (128) seeds per device runs as equal
+        compiled calls of at most that many (faster past the loop's L1 knee; the same
+        numbers bit for bit). Results do not depend on it up to round-off
+        (docs/errors.md §2).
       devices: this process's devices to use (default ``jax.local_devices()``).
       progress: show a tqdm bar over seeds (seeds/s; on process 0).
       checkpoint_dir: (in memory, one process) write each finished chunk there

@@ -9,9 +9,9 @@ of the key-vmapped program of at most :data:`SEED_BLOCK` seeds (:func:`blocks`; 
 chunk padded). The chunks go to one worker thread per local device (each compiles its
 device's program, in parallel with the others), and with several processes each process
 takes its share of the chunks. A seed's metrics therefore depend on the chunk
-size and :data:`SEED_BLOCK` only (per-seed arithmetic does not depend on the batch):
-bit-identical for any number of processes and devices, and a resumed run equals an
-uninterrupted one. (In-memory ``monte_carlo`` in one process
+size and :data:`SEED_BLOCK` only (and on those only in a call's last partial vector of
+seeds, see :data:`LANES`): bit-identical for any number of processes and devices, and a
+resumed run equals an uninterrupted one. (In-memory ``monte_carlo`` in one process
 shards each chunk over its devices instead, one SPMD program, which XLA
 partitions differently: the same numbers to round-off, bit for bit only on one
 device.) Seeds whose tip left the contour-search window are re-evaluated with
@@ -74,10 +74,11 @@ FORMAT = 1
 #: The most seeds per device in one compiled call of a Monte Carlo chunk (``None``: the whole
 #: chunk in one call). A chunk with more runs as several equal calls of at most this many per
 #: device (:func:`blocks`), dispatched before any is read: the forward loop's cost per seed rises
-#: past ~128-192 seeds per device — its live (B,) vectors outgrow the core's 48 KiB L1 data
-#: cache on the 2-core test VM (BENCHMARKS.md, twentieth pass) — and a seed's numbers do not
-#: depend on the batch it ran in (per-seed arithmetic; bit for bit, ``tests/test_stream.py``).
-#: Read at every call.
+#: past ~128-192 seeds per device on the 2-core test VM (BENCHMARKS.md, twentieth pass; most
+#: likely the loop's live (B,) vectors outgrowing the core's 48 KiB L1 data cache: the VM has no
+#: hardware counters to confirm it) — and a seed's numbers do not
+#: depend on the batch it ran in while the batch is a multiple of :data:`LANES` (bit for bit,
+#: ``tests/test_blocks.py``). Read at every call.
 SEED_BLOCK: int | None = 128
 
 
