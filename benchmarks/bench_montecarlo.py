@@ -12,7 +12,8 @@ are checked bit for bit against the first's on as many devices.
 Usage::
 
     python benchmarks/bench_montecarlo.py --seeds 2048 --devices 1 2 --chunks 256 1024 --blocks none,128
-    PYTHONPATH=/tmp/wt_prev python benchmarks/bench_montecarlo.py --blocks none   # a main without blocks
+    PYTHONPATH=/tmp/wt_prev python benchmarks/bench_montecarlo.py --blocks none --save /tmp/prev.npz  # a main without blocks
+    python benchmarks/bench_montecarlo.py --against /tmp/prev.npz   # ... and this one's metrics against its
 
 Nothing here is asserted in a test.
 """
@@ -35,6 +36,8 @@ def main(argv=None) -> int:
     ap.add_argument("--blocks", default="none,128", help="SEED_BLOCK values, comma-separated (none: off)")
     ap.add_argument("--rounds", type=int, default=3, help="timed interleaved rounds (min is reported)")
     ap.add_argument("--stream", action="store_true", help="the streamed run (out=DIR, one device per chunk)")
+    ap.add_argument("--save", metavar="NPZ", help="write every configuration's metrics here (e.g. from another checkout)")
+    ap.add_argument("--against", metavar="NPZ", help="compare every configuration's metrics with --save's file, bit for bit")
     a = ap.parse_args(argv)
     import ibvs_jax as ij
 
@@ -78,8 +81,10 @@ def main(argv=None) -> int:
           f"{'streamed (out=DIR)' if a.stream else 'in memory'}; load average {os.getloadavg()[0]:.1f}; "
           f"{time.strftime('%Y-%m-%d %H:%M')}", flush=True)
     warm, ref, same = {}, {}, {}
+    ref_runs = {}
     for cfg in cfgs:
         warm[cfg], m = run(cfg)
+        ref_runs[cfg] = m
         r = ref.setdefault(cfg[0], m)  # against the first run on as many devices (SPMD rounds differently)
         same[cfg] = all(np.array_equal(x, y, equal_nan=True) for x, y in zip(r, m))
         print(f"  warm-up {cfg}: {warm[cfg]:.2f} s", flush=True)
@@ -100,6 +105,19 @@ def main(argv=None) -> int:
         base = min(times[(d, chunk, blocks[0])])
         print(f"| {d} | {chunk} | {block or 'none'} | {warm[cfg]:.2f} | {t:.3f} | {a.seeds * steps / t / 1e6:.1f} | "
               f"{base / t:.2f}× | {'=' if same[cfg] else '≠'} |")
+    metrics = {f"{d}-{chunk}-{block}": np.stack([np.asarray(x, np.float64) for x in ref_runs[(d, chunk, block)]])
+               for d, chunk, block in cfgs}
+    if a.save:
+        np.savez(a.save, **metrics)
+    if a.against:
+        with np.load(a.against) as z:
+            for name, m in metrics.items():
+                d, chunk, _ = name.split("-")
+                other = next((z[k] for k in z.files if k.startswith(f"{d}-{chunk}-")), None)
+                verdict = "no such configuration there" if other is None else (
+                    "bit for bit" if np.array_equal(m, other, equal_nan=True) else
+                    f"differs in {int(np.sum(~((m == other) | (np.isnan(m) & np.isnan(other)))))} values")
+                print(f"{name} against {a.against}: {verdict}")
     print(f"\nload average {os.getloadavg()[0]:.1f} at the end.")
     return 0
 
