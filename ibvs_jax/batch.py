@@ -58,6 +58,26 @@ def _check_count(name: str, n) -> int:
     return int(n)
 
 
+#: ``monte_carlo(chunk_size="auto")``: a chunk of this many seeds, or in memory in one process
+#: :data:`ibvs_jax.stream.SEED_BLOCK` seeds per device if that is more. A fixed 256 sharded over
+#: many devices gives each a small batch: 16 seeds per device ran 1.9-2.0x slower a seed than 128,
+#: 8 seeds 4.4x (two devices, ``benchmarks/bench_montecarlo.py --devices 2 --chunks 16 32 64 256``;
+#: BENCHMARKS.md, twentieth pass).
+AUTO_CHUNK = 256
+
+
+def _chunk_seeds(chunk_size, n: int, n_dev: int = 1) -> int:
+    """The seeds per chunk that ``chunk_size`` (an integer >= 1, None: all ``n``, or ``"auto"``)
+    means for ``n`` seeds sharded over ``n_dev`` devices per chunk (1: a streamed chunk)."""
+    if isinstance(chunk_size, str) and chunk_size == "auto":
+        return min(n, max(AUTO_CHUNK, (_stream.SEED_BLOCK or 0) * n_dev))
+    if chunk_size is None:
+        return n
+    if isinstance(chunk_size, str):
+        raise ValueError(f"chunk_size must be an integer >= 1, None or 'auto'; got {chunk_size!r}.")
+    return min(n, _check_count("chunk_size", chunk_size))
+
+
 #: Accumulate the metrics inside the loop's scan (default) instead of storing
 #: the rollout and evaluating it afterwards (``metrics.evaluate``, the
 #: reference; also what ``window=None`` runs). Read when a function is traced:
@@ -212,7 +232,7 @@ def map_seeds(
     mesh = seed_mesh(devices)
     n_dev = mesh.devices.size
     n = keys.shape[0]
-    chunk = n if chunk_size is None else min(n, _check_count("chunk_size", chunk_size))
+    chunk = _chunk_seeds(chunk_size, n, n_dev)
     chunk = -(-chunk // n_dev) * n_dev
     sharding = NamedSharding(mesh, P("seed"))
     outs = []
@@ -302,7 +322,7 @@ def monte_carlo(
     seed: int = 0,
     *,
     keys: jax.Array | None = None,
-    chunk_size: int | None = 256,
+    chunk_size: int | str | None = "auto",
     devices=None,
     progress: bool = False,
     checkpoint_dir: str | os.PathLike | None = None,
@@ -322,9 +342,10 @@ def monte_carlo(
       n_seeds: number of seeds (ignored when ``keys`` is given).
       seed: integer root seed; seed i uses ``jax.random.split(key(seed), n)[i]``.
       chunk_size: seeds per chunk (bounds memory; the unit of checkpoints and of
-        the progress bar). In one process in memory, rounded up to a multiple of the
-        device count and sharded over the devices; streamed (``out``) or with several
-        processes, on one device. A chunk of more than
+        the progress bar; None: one chunk). In one process in memory, rounded up to a
+        multiple of the device count and sharded over the devices; streamed (``out``) or
+        with several processes, on one device. ``"auto"``: :data:`AUTO_CHUNK` (256), or
+        in memory 128 seeds per device if that is more (many devices). A chunk of more than
         :data:`ibvs_jax.stream.SEED_BLOCK` (128) seeds per device runs as equal
         compiled calls of at most that many (faster past the loop's L1 knee; the same
         numbers bit for bit). Results do not depend on it up to round-off
@@ -363,7 +384,7 @@ def monte_carlo(
             raise TypeError(f"out must be a directory path; got {out!r}.")
         if os.path.exists(out) and not os.path.isdir(out):
             raise ValueError(f"out must be a directory; {os.fspath(out)!r} is an existing file.")
-        chunk = keys.shape[0] if chunk_size is None else min(keys.shape[0], _check_count("chunk_size", chunk_size))
+        chunk = _chunk_seeds(chunk_size, keys.shape[0])
         return _stream.stream(_batched_tip, _batched_contour, sc, keys, seed=None if user_keys else int(seed), out=out,
                               resume=bool(resume), chunk_size=chunk, devices=devices, progress=progress)
     if resume:
@@ -372,7 +393,7 @@ def monte_carlo(
         if checkpoint_dir is not None:
             raise ValueError("checkpoint_dir is for one process; with several processes use out=DIR (streamed, "
                              "resumable).")
-        chunk = keys.shape[0] if chunk_size is None else min(keys.shape[0], _check_count("chunk_size", chunk_size))
+        chunk = _chunk_seeds(chunk_size, keys.shape[0])
         return _stream.gather_in_memory(_batched_tip, _batched_contour, sc, keys, chunk, devices, progress)
     return map_seeds(
         _batched_tip, sc, keys, chunk_size=chunk_size, devices=devices, progress=progress, desc="monte carlo",

@@ -86,6 +86,10 @@ def _int_at_least(name, lo, hi=None):
     return conv
 
 
+def _chunk_arg(s):
+    return "auto" if s == "auto" else _int_at_least("--chunk", 1)(s)
+
+
 def _address(s):
     # (= cluster.parse_address, restated: importing it here would start JAX before --devices is applied)
     host, _, port = s.rpartition(":")
@@ -150,7 +154,8 @@ def build_parser() -> argparse.ArgumentParser:
     m = sub.add_parser("montecarlo", help="metrics over many noise seeds")
     _shared(m, 256)
     _check_option(m)
-    m.add_argument("--chunk", type=_int_at_least("--chunk", 1), default=256, help="seeds per compiled batch")
+    m.add_argument("--chunk", type=_chunk_arg, default="auto",
+                   help="seeds per chunk (memory, checkpoints); auto: 256, or 128 per device in memory if more")
     m.add_argument("--resume", action="store_true",
                    help="continue the run in --out: compute only its missing chunks (after an interruption)")
     _cluster_options(m)

@@ -86,3 +86,13 @@ def test_streamed_blocks_equal_the_in_memory_run(monkeypatch, tmp_path):
         # the CSV holds each float32 with the 9 digits that round-trip it: equal, not close
         x = np.asarray(getattr(mem, name))
         np.testing.assert_array_equal(csv[name].astype(x.dtype), x, err_msg=name)
+
+
+def test_auto_chunk_gives_every_device_a_block(monkeypatch):
+    assert batch._chunk_seeds("auto", 10_000, 1) == batch.AUTO_CHUNK == 256  # streamed, or one device
+    assert batch._chunk_seeds("auto", 10_000, 2) == 256
+    assert batch._chunk_seeds("auto", 10_000, 16) == 16 * stream.SEED_BLOCK  # not 16 seeds per device
+    assert batch._chunk_seeds("auto", 100, 16) == 100
+    assert batch._chunk_seeds(None, 100, 16) == 100 and batch._chunk_seeds(64, 100, 16) == 64
+    monkeypatch.setattr(stream, "SEED_BLOCK", None)
+    assert batch._chunk_seeds("auto", 10_000, 16) == 256
