@@ -15,6 +15,7 @@ The ``ibvs-jax`` CLI does this for you (``--devices``, default: all cores).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import zipfile
 from typing import Callable
@@ -283,9 +284,10 @@ def map_seeds(
             part = np.concatenate([part, np.repeat(part[-1:], chunk - m, axis=0)]) if m < chunk else part
             try:
                 new = (path, m, _stream.dispatch_blocks(fn, sc, part, impl, put, n_dev))
-            except BaseException:  # e.g. Ctrl-C: keep the chunk already computed
+            except BaseException:  # e.g. Ctrl-C: keep the chunk already computed, re-raise this
                 if pending is not None:
-                    complete(pending)
+                    with contextlib.suppress(Exception):
+                        complete(pending)
                 raise
         if pending is not None:
             keep(complete(pending))
