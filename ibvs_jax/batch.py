@@ -71,12 +71,12 @@ def _chunk_seeds(chunk_size, n: int, n_dev: int = 1) -> int:
     """The seeds per chunk that ``chunk_size`` (an integer >= 1, None: all ``n``, or ``"auto"``)
     means for ``n`` seeds sharded over ``n_dev`` devices per chunk (1: a streamed chunk)."""
     if isinstance(chunk_size, str) and chunk_size == "auto":
-        return min(n, max(AUTO_CHUNK, (_stream.SEED_BLOCK or 0) * n_dev))
+        return min(n, max(AUTO_CHUNK, (_stream.seed_block() or 0) * n_dev))
     if chunk_size is None:
         return n
-    if isinstance(chunk_size, str):
+    if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
         raise ValueError(f"chunk_size must be an integer >= 1, None or 'auto'; got {chunk_size!r}.")
-    return min(n, _check_count("chunk_size", chunk_size))
+    return min(n, int(chunk_size))
 
 
 #: Accumulate the metrics inside the loop's scan (default) instead of storing
@@ -220,9 +220,10 @@ def map_seeds(
     """Apply a jitted, key-vmapped ``fn(sc, keys)`` chunk by chunk, sharding
     each chunk's key axis over ``devices``; returns the concatenated pytree.
     A chunk of more than :data:`ibvs_jax.stream.SEED_BLOCK` seeds per device runs as
-    equal calls of at most that many (:func:`ibvs_jax.stream.blocks`; the same per-seed
-    numbers, faster past the forward loop's L1 knee), all dispatched before
-    ``finish(out)`` (default: every leaf to a host array) reads the first.
+    equal calls of at most that many (:func:`ibvs_jax.stream.blocks`; faster past the forward
+    loop's L1 knee; the same per-seed numbers for a chunk of whole lanes,
+    :data:`ibvs_jax.stream.LANES`), all dispatched before ``finish(out)`` (default: every leaf
+    to a host array) reads the first.
 
     With ``checkpoint_dir``, every finished chunk is written atomically
     (``chunk_XXXXX.npz``, tagged with a fingerprint of the scenario, the keys
@@ -230,6 +231,8 @@ def map_seeds(
     recomputed: an interrupted run resumes without losing finished work.
     ``result_type`` is the NamedTuple type ``fn`` returns (for reloading).
     """
+    if finish is not None and not callable(finish):
+        raise TypeError(f"map_seeds: finish must be None or callable; got {type(finish).__name__}.")
     mesh = seed_mesh(devices)
     n_dev = mesh.devices.size
     n = keys.shape[0]
@@ -245,7 +248,9 @@ def map_seeds(
     tag = None
     if checkpoint_dir is not None:
         os.makedirs(checkpoint_dir, exist_ok=True)
-        tag = _io.fingerprint(sc, keys, np.asarray(chunk), np.frombuffer(_name(fn).encode(), np.uint8))
+        # The programs (fn, finish) and a split that moves bits (stream.layout) are part of the tag.
+        label = f"{_name(fn)}|{_name(finish) if finish else ''}|{_stream.layout(chunk, n_dev)}"
+        tag = _io.fingerprint(sc, keys, np.asarray(chunk), np.frombuffer(label.encode(), np.uint8))
     # Host key rows: slicing them compiles nothing (an eager slice of a jax array compiles one
     # program per distinct start).
     rows, impl = _stream._key_rows(keys)
@@ -269,31 +274,32 @@ def map_seeds(
         if bar is not None:
             bar.update(len(jax.tree_util.tree_leaves(res)[0]))
 
-    # One chunk in flight while the one before it is finished on the host (its copies, re-scoring,
-    # checkpoint): the devices do not wait for the host between chunks.
+    # The next chunk is dispatched before the one before it is finished on the host (its copies,
+    # re-scoring, checkpoint).
     pending = None
-    for i, start in enumerate(range(0, n, chunk)):
-        path = None if tag is None else os.path.join(checkpoint_dir, f"chunk_{i:05d}.npz")
-        res = _load_chunk(path, tag, result_type) if path else None
-        new = None
-        if res is None:
-            # The last chunk is padded to the full chunk: one compiled shape per run (a
-            # smaller last batch cost a second compilation).
-            part = rows[start:start + chunk]
-            m = part.shape[0]
-            part = np.concatenate([part, np.repeat(part[-1:], chunk - m, axis=0)]) if m < chunk else part
-            try:
+    try:
+        for i, start in enumerate(range(0, n, chunk)):
+            path = None if tag is None else os.path.join(checkpoint_dir, f"chunk_{i:05d}.npz")
+            res = _load_chunk(path, tag, result_type) if path else None
+            new = None
+            if res is None:
+                # The last chunk is padded to the full chunk: one compiled shape per run (a
+                # smaller last batch cost a second compilation).
+                part = rows[start:start + chunk]
+                m = part.shape[0]
+                part = np.concatenate([part, np.repeat(part[-1:], chunk - m, axis=0)]) if m < chunk else part
                 new = (path, m, _stream.dispatch_blocks(fn, sc, part, impl, put, n_dev))
-            except BaseException:  # e.g. Ctrl-C: keep the chunk already computed, re-raise this
-                if pending is not None:
-                    with contextlib.suppress(Exception):
-                        complete(pending)
-                raise
+            if pending is not None:
+                done, pending = pending, None
+                keep(complete(done))
+            pending = new
+            if res is not None:
+                keep(res)
+    except BaseException:  # e.g. Ctrl-C: keep (write) the chunk already computed, then re-raise this
         if pending is not None:
-            keep(complete(pending))
-        pending = new
-        if res is not None:
-            keep(res)
+            with contextlib.suppress(Exception):
+                complete(pending)
+        raise
     if pending is not None:
         keep(complete(pending))
     if bar is not None:
@@ -350,7 +356,8 @@ def monte_carlo(
         in memory 128 seeds per device if that is more (many devices). A chunk of more than
         :data:`ibvs_jax.stream.SEED_BLOCK` (128) seeds per device runs as equal
         compiled calls of at most that many (faster past the loop's L1 knee; the same
-        numbers bit for bit). Results do not depend on it up to round-off
+        numbers bit for bit for a chunk of a multiple of 16 seeds per device, see
+        :data:`ibvs_jax.stream.LANES`). Results do not depend on it up to round-off
         (docs/errors.md §2).
       devices: this process's devices to use (default ``jax.local_devices()``).
       progress: show a tqdm bar over seeds (seeds/s; on process 0).

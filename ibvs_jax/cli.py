@@ -87,7 +87,15 @@ def _int_at_least(name, lo, hi=None):
 
 
 def _chunk_arg(s):
-    return "auto" if s == "auto" else _int_at_least("--chunk", 1)(s)
+    if s == "auto":
+        return s
+    try:
+        v = int(s)
+    except ValueError:
+        v = 0
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"--chunk must be an integer >= 1 or 'auto'; got {s!r}")
+    return v
 
 
 def _address(s):

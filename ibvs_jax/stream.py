@@ -78,7 +78,8 @@ FORMAT = 1
 #: likely the loop's live (B,) vectors outgrowing the core's 48 KiB L1 data cache: the VM has no
 #: hardware counters to confirm it) — and a seed's numbers do not
 #: depend on the batch it ran in while the batch is a multiple of :data:`LANES` (bit for bit,
-#: ``tests/test_blocks.py``). Read at every call.
+#: ``tests/test_blocks.py``). Read at every call. With blocks, a Monte Carlo call never reaches
+#: ``ibvs_jax._compile.FUSION_EMITTERS_MIN_SEEDS`` (2048 seeds per device; the same bits either way).
 SEED_BLOCK: int | None = 128
 
 
@@ -103,21 +104,43 @@ def _wrap(rows, impl):
 #: A call's seeds per device are a multiple of this when a chunk is split (the 512-bit seed loops'
 #: 16 float32 lanes): a seed in a loop's scalar remainder rounds differently, which the quantised
 #: encoders amplify (a 171-seed call changed 21 of 2048 seeds' metrics; 112, 144, 176, 200: bit
-#: for bit).
+#: for bit). So a chunk whose seeds per device are a multiple of 16 (or at most SEED_BLOCK: one
+#: call, as before) gives the same bits split or not; another chunk's last partial vector of seeds
+#: moves at round-off when it is split, and the streamed run's identity records the split then
+#: (:func:`layout`).
 LANES = 16
 
 
+def seed_block() -> int | None:
+    """:data:`SEED_BLOCK`, checked: None or an integer >= 1."""
+    b = SEED_BLOCK
+    if b is not None and (isinstance(b, bool) or not isinstance(b, (int, np.integer)) or b < 1):
+        raise ValueError(f"ibvs_jax.stream.SEED_BLOCK must be None (a chunk in one call) or an integer >= 1; "
+                         f"got {b!r}.")
+    return None if b is None else int(b)
+
+
 def blocks(n: int, n_dev: int = 1, block: int | None = None) -> tuple[int, int]:
-    """``(calls, seeds per call)`` for ``n`` seeds on ``n_dev`` devices with at most ``block``
-    seeds per device in a call (default :data:`SEED_BLOCK`; ``None``: one call): the fewest
-    equal calls covering ``n``, each ``n_dev`` times a multiple of :data:`LANES` (the last
-    padded)."""
-    block = SEED_BLOCK if block is None else block
+    """``(calls, seeds per call)`` for ``n`` seeds on ``n_dev`` devices. With ``cap`` = ``block``
+    seeds per device rounded up to a multiple of :data:`LANES` (``block`` defaults to
+    :data:`SEED_BLOCK`, whose None means always one call): one call of ``n`` (rounded up to a
+    multiple of ``n_dev``) if that is at most ``cap`` per device, else the fewest calls of at most
+    ``cap`` per device, each the fewest whole lanes that cover ``n`` (the last padded)."""
+    block = seed_block() if block is None else block
     per = -(-n // n_dev)
-    if block is None or per <= block:
+    cap = None if block is None else -(-max(block, 1) // LANES) * LANES
+    if cap is None or per <= cap:
         return 1, per * n_dev
-    k = -(-per // max(block, LANES))
+    k = -(-per // cap)
     return k, -(-(-(-per // k)) // LANES) * LANES * n_dev
+
+
+def layout(n: int, n_dev: int = 1) -> list | None:
+    """The split of an ``n``-seed chunk that its seeds' bits depend on: ``[calls, seeds per
+    call]`` when :func:`blocks` splits it and its seeds per device are not a multiple of
+    :data:`LANES`; None otherwise (the same bits as one call)."""
+    k, size = blocks(n, n_dev)
+    return None if k == 1 or (-(-n // n_dev)) % LANES == 0 else [k, size]
 
 
 def dispatch_blocks(fn, sc, rows, impl, put, n_dev: int = 1) -> tuple[list, int]:
@@ -140,8 +163,8 @@ def finish_blocks(pending: tuple[list, int], finish):
 
 def run_blocks(fn, finish, sc, rows, impl, put, n_dev: int = 1):
     """``finish(fn(sc, keys))`` over the host key ``rows`` [n, k] in :func:`blocks`, concatenated:
-    every call is dispatched before the first is finished, so the host's share (``finish``:
-    copies, the far seeds' re-scoring) overlaps the next call."""
+    every call is dispatched before the first is finished (the host's share — copies, the far
+    seeds' re-scoring — can then overlap the later calls)."""
     return finish_blocks(dispatch_blocks(fn, sc, rows, impl, put, n_dev), finish)
 
 
@@ -331,7 +354,14 @@ def run_settings(sc, n: int, seed, keys, chunk_size: int) -> dict:
             "keys": None if seed is not None else _io.fingerprint(keys), "chunk_size": int(chunk_size),
             "scenario": _io.fingerprint(sc), "x64": bool(jax.config.jax_enable_x64),
             "metrics": list(Metrics._fields), "controller": sc.controller, "depth_mode": sc.depth_mode,
-            "n_steps": int(sc.n_steps)}
+            "n_steps": int(sc.n_steps), **_layout_setting(chunk_size)}
+
+
+def _layout_setting(chunk_size: int) -> dict:
+    # Only a split that moves bits is part of the identity (runs of earlier versions, whose chunks were
+    # one call, stay resumable wherever the split changes nothing).
+    lay = layout(int(chunk_size))
+    return {} if lay is None else {"calls_per_chunk": lay}
 
 
 def _diff(a: dict, b: dict, label_a: str, label_b: str) -> str:

@@ -19,30 +19,47 @@ import ibvs_jax as ij
 from ibvs_jax import batch, stream
 
 FEED = 240.0  # a short horizon: the numbers, not the full run, are the point
-KEYS = ij.seed_keys(3, 40)
+KEYS = ij.seed_keys(3, 56)
 
 
 @pytest.mark.parametrize("n_dev", [1, 2, 4])
 def test_blocks_are_the_fewest_equal_lane_multiple_calls(n_dev):
+    L = stream.LANES
     for per, block in itertools.product(range(1, 300), [1, 16, 40, 128]):
         n = per * n_dev
         k, size = stream.blocks(n, n_dev, block)
+        cap = next(c for c in range(L, 10**4, L) if c >= block)  # the block in whole lanes
         assert size % n_dev == 0 and k * size >= n, (per, block, k, size)
-        if per <= block:
+        if per <= cap:
             assert (k, size) == (1, n)  # one call: the chunk as it is
             continue
         b = size // n_dev
-        assert b % stream.LANES == 0, (per, block, b)
-        # brute force: the fewest calls whose equal share fits the block (a lane's worth at least)
-        assert k == min(c for c in range(1, per + 1) if -(-per // c) <= max(block, stream.LANES))
-        assert b - -(-per // k) < stream.LANES  # padded by less than a lane per device and call
+        # brute force: the fewest calls of at most cap seeds, then the fewest whole lanes per call
+        assert k == next(c for c in range(1, per + 1) if c * cap >= per), (per, block, k)
+        assert b == next(x for x in range(L, cap + 1, L) if k * x >= per), (per, block, b)
+        assert (k - 1) * b < per  # no call is all padding
 
 
-def test_blocks_default_is_seed_block(monkeypatch):
+def test_seed_block_default_and_its_check(monkeypatch):
     monkeypatch.setattr(stream, "SEED_BLOCK", 16)
     assert stream.blocks(40) == (3, 16)
     monkeypatch.setattr(stream, "SEED_BLOCK", None)
-    assert stream.blocks(40) == (1, 40)
+    assert stream.blocks(40) == (1, 40) and stream.blocks(10**6) == (1, 10**6)
+    for bad in (0, -3, 2.5, "128", True):
+        monkeypatch.setattr(stream, "SEED_BLOCK", bad)
+        with pytest.raises(ValueError, match=r"ibvs_jax\.stream\.SEED_BLOCK must be None .* or an integer >= 1; got "):
+            stream.blocks(40)
+
+
+def test_a_split_that_moves_bits_is_part_of_the_run_identity(monkeypatch):
+    sc = ij.default_scenario(feed_rate=FEED)
+    monkeypatch.setattr(stream, "SEED_BLOCK", 16)
+    assert stream.layout(40) == [3, 16]  # 40 is not whole lanes: its last 8 seeds move when split
+    assert stream.run_settings(sc, 100, 0, None, 40)["calls_per_chunk"] == [3, 16]
+    for chunk in (16, 48):  # one call, or whole lanes: the same bits split or not
+        assert stream.layout(chunk) is None and "calls_per_chunk" not in stream.run_settings(sc, 100, 0, None, chunk)
+    monkeypatch.setattr(stream, "SEED_BLOCK", None)
+    assert "calls_per_chunk" not in stream.run_settings(sc, 100, 0, None, 40)  # as before the blocks
 
 
 def _as_dtype(sc, dtype):
@@ -55,12 +72,12 @@ def _equal(a, b, what):
                                       err_msg=f"{what}: {name}")
 
 
-@pytest.mark.parametrize("dtype", [pytest.param(jnp.float64, marks=pytest.mark.long), jnp.float32])  # ~9 s each
-def test_blocked_chunk_equals_one_call_bit_for_bit(monkeypatch, dtype):
+def _whole_and_blocked(monkeypatch, dtype):
+    """56 seeds in chunks of 40 (the second padded): each chunk in one call, then in three of 16."""
     sc = _as_dtype(ij.default_scenario(feed_rate=FEED), dtype)
     monkeypatch.setattr(stream, "SEED_BLOCK", None)
-    whole = ij.monte_carlo(sc, keys=KEYS, chunk_size=40)  # one call of 40 seeds
-    monkeypatch.setattr(stream, "SEED_BLOCK", 16)  # three calls of 16 (the last padded)
+    whole = ij.monte_carlo(sc, keys=KEYS, chunk_size=40)
+    monkeypatch.setattr(stream, "SEED_BLOCK", 16)
     calls = []
     real = batch._batched_tip
 
@@ -70,21 +87,23 @@ def test_blocked_chunk_equals_one_call_bit_for_bit(monkeypatch, dtype):
 
     monkeypatch.setattr(batch, "_batched_tip", counted)
     blocked = ij.monte_carlo(sc, keys=KEYS, chunk_size=40)
-    assert calls == [16, 16, 16]
-    assert blocked.contour_rms.dtype == dtype and blocked.contour_rms.shape == (40,)
-    _equal(whole, blocked, f"{jnp.dtype(dtype).name}: 3 blocks of 16 vs one call of 40")
+    monkeypatch.setattr(batch, "_batched_tip", real)
+    assert calls == [16] * 6
+    return sc, whole, blocked
 
 
-def test_streamed_blocks_equal_the_in_memory_run(monkeypatch, tmp_path):
-    sc = _as_dtype(ij.default_scenario(feed_rate=FEED), jnp.float32)  # the programs of the test above
-    monkeypatch.setattr(stream, "SEED_BLOCK", 16)
-    mem = ij.monte_carlo(sc, keys=KEYS, chunk_size=40)
+@pytest.mark.parametrize("dtype", [pytest.param(jnp.float64, marks=pytest.mark.long), jnp.float32])  # ~9 s each
+def test_blocked_chunks_equal_one_call_each_bit_for_bit(monkeypatch, tmp_path, dtype):
+    sc, whole, blocked = _whole_and_blocked(monkeypatch, dtype)
+    assert blocked.contour_rms.dtype == dtype and blocked.contour_rms.shape == (KEYS.shape[0],)
+    _equal(whole, blocked, f"{jnp.dtype(dtype).name}: 3 calls of 16 vs one of 40, per chunk")
+    # streamed (one device per chunk, the stream's own runner), blocks on, against the one-call run
     ij.monte_carlo(sc, keys=KEYS, chunk_size=40, out=tmp_path / "mc")
     csv = np.genfromtxt(tmp_path / "mc" / "per_seed.csv", delimiter=",", names=True)
-    assert csv.shape == (40,)
-    for name in ("tracking_rms", "contour_rms", "depth_err_final", "n_saturated"):
-        # the CSV holds each float32 with the 9 digits that round-trip it: equal, not close
-        x = np.asarray(getattr(mem, name))
+    assert csv.shape == (KEYS.shape[0],)
+    for name in whole._fields:
+        # the CSV holds each float with the digits that round-trip it: equal, not close
+        x = np.asarray(getattr(whole, name))
         np.testing.assert_array_equal(csv[name].astype(x.dtype), x, err_msg=name)
 
 
