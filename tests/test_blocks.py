@@ -2,13 +2,16 @@
 
 The split is checked against brute force (the fewest calls, lane multiples, enough seeds), and the
 metrics of a chunk run in blocks against the same chunk in one call, bit for bit, in memory and
-streamed, float64 and float32, encoder quantisation on (the setting under which a seed's round-off
+streamed and sharded over two devices (a subprocess), float64 and float32, encoder quantisation on (the setting under which a seed's round-off
 shows most: an encoder count flips).
 """
 
 from __future__ import annotations
 
 import itertools
+import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -115,3 +118,30 @@ def test_auto_chunk_gives_every_device_a_block(monkeypatch):
     assert batch._chunk_seeds(None, 100, 16) == 100 and batch._chunk_seeds(64, 100, 16) == 64
     monkeypatch.setattr(stream, "SEED_BLOCK", None)
     assert batch._chunk_seeds("auto", 10_000, 16) == 256
+
+
+_TWO_DEVICES = r"""
+import jax, numpy as np
+import ibvs_jax as ij
+from ibvs_jax import stream
+assert len(jax.devices()) == 2, jax.devices()
+sc = ij.default_scenario(feed_rate=%r)
+keys = ij.seed_keys(5, 80)
+stream.SEED_BLOCK = None
+whole = ij.monte_carlo(sc, keys=keys, chunk_size=64)   # chunks of 32 seeds per device, one call each
+stream.SEED_BLOCK = 16
+blocked = ij.monte_carlo(sc, keys=keys, chunk_size=64)  # two calls of 16 per device, sharded
+bad = [f for f in whole._fields if not np.array_equal(np.asarray(getattr(whole, f)), np.asarray(getattr(blocked, f)), equal_nan=True)]
+print("DIFFER", bad) if bad else print("EQUAL")
+"""
+
+
+@pytest.mark.long  # ~25 s (a 2-device process compiles its own programs)
+def test_sharded_blocks_equal_one_call_on_two_devices():
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("XLA_", "JAX_"))}
+    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    env["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"
+    p = subprocess.run([sys.executable, "-c", _TWO_DEVICES % FEED], env=env, capture_output=True, text=True,
+                       timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert p.stdout.strip().splitlines()[-1] == "EQUAL", p.stdout[-2000:]
