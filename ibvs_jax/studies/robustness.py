@@ -170,6 +170,9 @@ def section(rb: dict, figs: dict) -> list:
                 for vn, rows_ in d.items()]
         L.append(f"**{sw}** — lap-2 RMS contour error (px):\n")
         L.append(table(rows, ["", *[f"{v:g}" for v in vals]]))
+        if any("—" in row for row in rows):
+            L.append("(— : not run at this level; `reproduce --quick` sweeps the delay for SMC-tanh only, the full "
+                     "run for PI too.)\n")
         for pname, lst in rb["smc_minus_pi"].get(sw, {}).items():
             L.append(f"SMC − PI ({pname}), contour RMS: " + "; ".join(
                 f"{r['value']:g}: {r['contour_rms']['rel_pct']:+.1f} % ({verdict(r['contour_rms'])}"
