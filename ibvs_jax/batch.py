@@ -221,7 +221,7 @@ def map_seeds(
     each chunk's key axis over ``devices``; returns the concatenated pytree.
     A chunk of more than :data:`ibvs_jax.stream.SEED_BLOCK` seeds per device runs as
     equal calls of at most that many (:func:`ibvs_jax.stream.blocks`; faster past the forward
-    loop's L1 knee; the same per-seed numbers for a chunk of whole lanes,
+    loop's knee; the same per-seed numbers for a chunk of whole lanes,
     :data:`ibvs_jax.stream.LANES`), all dispatched before ``finish(out)`` (default: every leaf
     to a host array) reads the first.
 
@@ -355,7 +355,7 @@ def monte_carlo(
         with several processes, on one device. ``"auto"``: :data:`AUTO_CHUNK` (256), or
         in memory 128 seeds per device if that is more (many devices). A chunk of more than
         :data:`ibvs_jax.stream.SEED_BLOCK` (128) seeds per device runs as equal
-        compiled calls of at most that many (faster past the loop's L1 knee; the same
+        compiled calls of at most that many (faster past the loop's knee; the same
         numbers bit for bit for a chunk of a multiple of 16 seeds per device, see
         :data:`ibvs_jax.stream.LANES`). Results do not depend on it up to round-off
         (docs/errors.md §2).

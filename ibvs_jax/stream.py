@@ -74,9 +74,9 @@ FORMAT = 1
 #: The most seeds per device in one compiled call of a Monte Carlo chunk (``None``: the whole
 #: chunk in one call). A chunk with more runs as several equal calls of at most this many per
 #: device (:func:`blocks`), dispatched before any is read: the forward loop's cost per seed rises
-#: past ~128-192 seeds per device on the 2-core test VM (BENCHMARKS.md, twentieth pass; most
-#: likely the loop's live (B,) vectors outgrowing the core's 48 KiB L1 data cache: the VM has no
-#: hardware counters to confirm it) — and a seed's numbers do not
+#: past ~128-192 seeds per device on the 2-core test VM, in float32 and float64 alike
+#: (BENCHMARKS.md, twentieth pass; the cause is not established: the VM has no hardware counters,
+#: and a plain L1-capacity limit would put float64's knee at half the seeds) — and a seed's numbers do not
 #: depend on the batch it ran in while the batch is a multiple of :data:`LANES` (bit for bit,
 #: ``tests/test_blocks.py``). Read at every call. With blocks, a Monte Carlo call never reaches
 #: ``ibvs_jax._compile.FUSION_EMITTERS_MIN_SEEDS`` (2048 seeds per device; the same bits either way).
