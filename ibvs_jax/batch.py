@@ -193,8 +193,7 @@ _batched_contour = _jit(jax.vmap(_global_contour, in_axes=(None, 0)), cache_key=
 def _rescored(sc: Scenario, out) -> Metrics:
     """:data:`_batched_tip`'s ``(metrics, tips)`` of a batch → host Metrics, the far seeds
     re-scored from their own trajectories (what :func:`monte_carlo` keeps of a call)."""
-    m, f = out
-    return _stream.rescore_far(sc, Metrics(*(np.asarray(x) for x in m)), f, _batched_contour)
+    return _stream.rescored(sc, out, _batched_contour)
 
 
 def seed_mesh(devices=None) -> Mesh:
@@ -287,8 +286,7 @@ def map_seeds(
                 # smaller last batch cost a second compilation).
                 part = rows[start:start + chunk]
                 m = part.shape[0]
-                part = np.concatenate([part, np.repeat(part[-1:], chunk - m, axis=0)]) if m < chunk else part
-                new = (path, m, _stream.dispatch_blocks(fn, sc, part, impl, put, n_dev))
+                new = (path, m, _stream.dispatch_blocks(fn, sc, _stream.pad_rows(part, chunk), impl, put, n_dev))
             if pending is not None:
                 done, pending = pending, None
                 keep(complete(done))

@@ -35,7 +35,7 @@ power of two so that a chunk's result depends on its own seeds only.
 
 Memory is bounded by a few chunks whatever n (measured in BENCHMARKS.md).
 
-Size (~620 lines): the chunk layout, its blocks (shared with the in-memory run,
+Size (~670 lines): the chunk layout, its blocks (shared with the in-memory run,
 :func:`ibvs_jax.batch.map_seeds`), the runner and the files that make a run resumable are
 one contract — which seed ran in which call, and where its numbers are kept.
 """
@@ -111,6 +111,16 @@ def _wrap(rows, impl):
 LANES = 16
 
 
+def _cdiv(a: int, b: int) -> int:
+    return -(-a // b)
+
+
+def pad_rows(rows, n: int):
+    """``rows`` [m, ...] padded to ``n`` rows with copies of its last (a batch's fixed shape)."""
+    m = rows.shape[0]
+    return rows if m >= n else np.concatenate([rows, np.repeat(rows[-1:], n - m, axis=0)])
+
+
 def seed_block() -> int | None:
     """:data:`SEED_BLOCK`, checked: None or an integer >= 1."""
     b = SEED_BLOCK
@@ -127,12 +137,12 @@ def blocks(n: int, n_dev: int = 1, block: int | None = None) -> tuple[int, int]:
     multiple of ``n_dev``) if that is at most ``cap`` per device, else the fewest calls of at most
     ``cap`` per device, each the fewest whole lanes that cover ``n`` (the last padded)."""
     block = seed_block() if block is None else block
-    per = -(-n // n_dev)
-    cap = None if block is None else -(-max(block, 1) // LANES) * LANES
+    per = _cdiv(n, n_dev)
+    cap = None if block is None else _cdiv(max(block, 1), LANES) * LANES
     if cap is None or per <= cap:
         return 1, per * n_dev
-    k = -(-per // cap)
-    return k, -(-(-(-per // k)) // LANES) * LANES * n_dev
+    k = _cdiv(per, cap)
+    return k, _cdiv(_cdiv(per, k), LANES) * LANES * n_dev
 
 
 def layout(n: int, n_dev: int = 1) -> list | None:
@@ -140,7 +150,7 @@ def layout(n: int, n_dev: int = 1) -> list | None:
     call]`` when :func:`blocks` splits it and its seeds per device are not a multiple of
     :data:`LANES`; None otherwise (the same bits as one call)."""
     k, size = blocks(n, n_dev)
-    return None if k == 1 or (-(-n // n_dev)) % LANES == 0 else [k, size]
+    return None if k == 1 or _cdiv(n, n_dev) % LANES == 0 else [k, size]
 
 
 def dispatch_blocks(fn, sc, rows, impl, put, n_dev: int = 1) -> tuple[list, int]:
@@ -149,9 +159,15 @@ def dispatch_blocks(fn, sc, rows, impl, put, n_dev: int = 1) -> tuple[list, int]
     (a device or a sharding)."""
     n = rows.shape[0]
     k, size = blocks(n, n_dev)
-    if k * size > n:
-        rows = np.concatenate([rows, np.repeat(rows[-1:], k * size - n, axis=0)])
+    rows = pad_rows(rows, k * size)
     return [fn(sc, put(_wrap(rows[i * size:(i + 1) * size], impl))) for i in range(k)], n
+
+
+def rescored(sc, out, contour_fn) -> Metrics:
+    """A tip program's ``(metrics, tips)`` → host Metrics, the far seeds re-scored with
+    ``contour_fn`` (:func:`rescore_far`): what a Monte Carlo keeps of a call."""
+    m, f = out
+    return rescore_far(sc, Metrics(*(np.asarray(x) for x in m)), f, contour_fn)
 
 
 def finish_blocks(pending: tuple[list, int], finish):
@@ -170,7 +186,7 @@ def run_blocks(fn, finish, sc, rows, impl, put, n_dev: int = 1):
 
 def n_chunks(n: int, chunk_size: int) -> int:
     """Number of chunks of ``chunk_size`` seeds covering ``n`` seeds."""
-    return -(-n // chunk_size)
+    return _cdiv(n, chunk_size)
 
 
 def chunk_range(cid: int, n: int, chunk_size: int) -> tuple[int, int]:
@@ -215,14 +231,10 @@ class _Runner:
         seeds whose windowed search may have missed are re-scored from their own tip
         positions with the global search, :func:`rescore_far`)."""
         a, b = chunk_range(cid, self.n, self.chunk)
-        rows = self.rows[a:b]
-        if b - a < self.chunk:  # the last chunk: the same program (batch shape) as the others
-            rows = np.concatenate([rows, np.repeat(rows[-1:], self.chunk - (b - a), axis=0)])
+        rows = pad_rows(self.rows[a:b], self.chunk)  # the last chunk: the same program (batch shape) as the others
 
         def finish(out):
-            m, f = out
-            return rescore_far(self.sc[dev], Metrics(*(np.asarray(x) for x in m)), f,
-                               lambda sc, ff: self._call(self.fn_contour, dev, ff))
+            return rescored(self.sc[dev], out, lambda sc, ff: self._call(self.fn_contour, dev, ff))
 
         m = run_blocks(lambda sc, x: self._call(self.fn, dev, x), finish, self.sc[dev], rows, self.impl,
                        lambda x: jax.device_put(x, dev))
