@@ -145,3 +145,8 @@ def test_sharded_blocks_equal_one_call_on_two_devices():
                        timeout=600)
     assert p.returncode == 0, p.stderr[-2000:]
     assert p.stdout.strip().splitlines()[-1] == "EQUAL", p.stdout[-2000:]
+
+
+def test_map_seeds_refuses_a_finish_that_is_not_callable():
+    with pytest.raises(TypeError, match=r"map_seeds: finish must be None or callable; got int"):
+        batch.map_seeds(batch._batched_tip, ij.default_scenario(feed_rate=FEED), KEYS, finish=3)
