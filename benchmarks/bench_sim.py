@@ -20,7 +20,10 @@ device; on other backends exactly ``jax.jit``), i.e. what ``monte_carlo`` runs a
 tells users to wrap their own transformations in; ``--plain-jit`` uses ``jax.jit`` with XLA's
 defaults instead (what this script measured until the twelfth pass of issue 12). Compile time is
 timed on its own (``jit(f).lower(*args).compile()``, as in MJX); the run time is the minimum over
-``timeit.repeat`` calls with ``block_until_ready`` after one warm-up call (diffrax). Each configuration
+``timeit.repeat`` calls with ``block_until_ready`` after one warm-up call (diffrax); a gradient and
+its forward are timed in interleaved rounds (one call of each per round, the minimum of each and every
+round's ratio; ``--sequential``: the forward's calls, then the gradient's, as before the twenty-first
+pass of issue 12, which let the load of a shared machine move the ratio). Each configuration
 runs in a fresh subprocess of this script (the dtype, the host-device count
 and the checkpoint switch are fixed when JAX starts), which also makes its
 peak RSS (``getrusage(RUSAGE_SELF).ru_maxrss``) its own; RSS includes the
@@ -44,6 +47,7 @@ import json
 import os
 import platform
 import resource
+import statistics
 import subprocess
 import sys
 import time
@@ -88,6 +92,22 @@ def _time(fn, repeats: int) -> float:
     import jax
 
     return min(timeit.repeat(lambda: jax.block_until_ready(fn()), number=1, repeat=repeats))
+
+
+def _time_pair(fwd, grad, rounds: int) -> tuple[float, float, list[float]]:
+    """Both programs timed in the same rounds, one call of each per round (forward first): the
+    minimum of each over the rounds and each round's gradient/forward ratio. Timed this way a
+    drift of a shared machine's load hits both alike; timed one after the other, the forward's
+    minimum over more calls in one stretch and the gradient's over fewer in another set the ratio."""
+    import jax
+
+    tf, tg = [], []
+    for _ in range(rounds):
+        for fn, ts in ((fwd, tf), (grad, tg)):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn())
+            ts.append(time.perf_counter() - t0)
+    return min(tf), min(tg), [g / f for f, g in zip(tf, tg)]
 
 
 def _compile(jitted, *args):
@@ -173,15 +193,20 @@ def _worker(cfg: dict) -> dict:
         rss_compile = _rss_mb()
         _log(f"compiled (fwd {fwd_compile:.1f} s, grad {grad_compile:.1f} s); running forward")
         loss0 = float(jax.block_until_ready(call_fwd()))
-        fwd_s = _time(call_fwd, cfg["repeats"])
-        _log("running gradient")
-        val, g = jax.block_until_ready(call_grad())
-        grad_s = _time(call_grad, cfg["grad_repeats"])
+        val, g = jax.block_until_ready(call_grad())  # warm-up of both
+        if cfg.get("sequential"):  # the forward's repeats, then the gradient's (this script until the 21st pass)
+            fwd_s = _time(call_fwd, cfg["repeats"])
+            _log("running gradient")
+            grad_s = _time(call_grad, cfg["grad_repeats"])
+            per_round = []
+        else:
+            _log(f"running forward and gradient, {cfg['grad_repeats']} interleaved rounds")
+            fwd_s, grad_s, per_round = _time_pair(call_fwd, call_grad, cfg["grad_repeats"])
         _log("done")
         leaves = jax.tree_util.tree_leaves(g)
         res.update(
             B=B, fwd_compile_s=fwd_compile, grad_compile_s=grad_compile, fwd_s=fwd_s, grad_s=grad_s,
-            ratio=grad_s / fwd_s, loss=loss0, loss_vg=float(val), fwd_xla_mb=fwd_mem, grad_xla_mb=grad_mem,
+            ratio=grad_s / fwd_s, ratio_rounds=per_round, loss=loss0, loss_vg=float(val), fwd_xla_mb=fwd_mem, grad_xla_mb=grad_mem,
             rss_compile_mb=rss_compile,
             grad_finite=bool(all(bool(jnp.all(jnp.isfinite(x))) for x in leaves)),
             grad_smc_k=float(g.smc.k),  # a spot check that both variants agree
@@ -274,6 +299,13 @@ def _fmt_fwd(results: list[dict]) -> list[str]:
     return lines
 
 
+def _rounds(ratios) -> str:
+    """`` (rounds: median M, lo–hi)`` of the per-round ratios, or nothing (sequential timing)."""
+    if not ratios or len(ratios) < 2:
+        return ""
+    return f" (rounds: median {statistics.median(ratios):.2f}, {min(ratios):.2f}–{max(ratios):.2f})"
+
+
 def _fmt_grad(results: list[dict]) -> list[str]:
     lines = [
         "| dtype | devices | variant | inner checkpoint | B | compile fwd / grad s | fwd s | grad s | grad/fwd "
@@ -296,7 +328,7 @@ def _fmt_grad(results: list[dict]) -> list[str]:
         lines.append(
             f"| {r['dtype']} | {r['n_devices']} | {variant} | {ck} | {r['B']} "
             f"| {r['fwd_compile_s']:.1f} / {r['grad_compile_s']:.1f} | {r['fwd_s']:.3f} | {r['grad_s']:.3f} "
-            f"| {r['ratio']:.2f} | {r['rss_setup_mb']:.0f} / {r['rss_compile_mb']:.0f} / {r['rss_mb']:.0f} "
+            f"| {r['ratio']:.2f}{_rounds(r.get('ratio_rounds'))} | {r['rss_setup_mb']:.0f} / {r['rss_compile_mb']:.0f} / {r['rss_mb']:.0f} "
             f"| {_temp(r['grad_xla_mb'])} | {'; '.join(tgt)} |"
         )
     return lines
@@ -318,6 +350,11 @@ def main() -> None:
                     help="gradient configurations (default: all; --quick: single sharded)")
     ap.add_argument("--only", choices=("fwd", "grad"), default=None, help="run only one part")
     ap.add_argument("--timeout", type=float, default=1800.0, help="per-configuration timeout, s")
+    ap.add_argument("--grad-rounds", type=int, default=None,
+                    help="rounds of one forward and one gradient call, interleaved (default 5; --quick: 2)")
+    ap.add_argument("--sequential", action="store_true",
+                    help="time the gradient's forward --repeats calls first, then 3 gradient calls (before the "
+                         "twenty-first pass of issue 12) instead of interleaved rounds")
     ap.add_argument("--plain-jit", action="store_true",
                     help="jax.jit with XLA's default options instead of ibvs_jax.jit (the library's)")
     ap.add_argument("--out", default=str(DEFAULT_OUT), help="JSON output file")
@@ -335,7 +372,9 @@ def main() -> None:
     batches = args.batches or ([1, 16, 256] if args.quick else [1, 16, 256, 1024])
     gB = args.grad_seeds or (32 if args.quick else 256)
     reps = args.repeats or (2 if args.quick else 5)
-    grad_reps = 1 if args.quick else 3
+    grad_reps = 3 if args.sequential else args.grad_rounds or (2 if args.quick else 5)
+    if grad_reps < 1:
+        ap.error(f"--grad-rounds must be >= 1; got {grad_reps}")
     dev_counts = sorted({1, args.devices})
     variants = args.grad_variants or (["single", "sharded"] if args.quick else list(GRAD_VARIANTS))
 
@@ -365,7 +404,8 @@ def main() -> None:
                     print(f"[bench_sim] skipping {name}: needs --devices > 1 dividing {gB}", file=sys.stderr)
                     continue
                 cfg = dict(kind="grad", dtype=dt, devices=nd, B=gB, sharded=sharded, checkpoint=ck,
-                           repeats=reps, grad_repeats=grad_reps, plain_jit=args.plain_jit)
+                           repeats=reps, grad_repeats=grad_reps, plain_jit=args.plain_jit,
+                           sequential=args.sequential)
                 grad.append(_run(cfg, nd, args.timeout))
     machine["loadavg_end"] = os.getloadavg()
     ok = [r for r in fwd + grad if "error" not in r]
@@ -395,8 +435,11 @@ def main() -> None:
     if fwd:
         lines += ["**Forward** (jit ∘ vmap of simulate + evaluate over seeds):", ""] + _fmt_fwd(fwd) + [""]
     if grad:
-        lines += [f"**Gradient** (`value_and_grad` of the loss, B = {gB}, full horizon; grad timed over {grad_reps} "
-                  f"call(s); fwd = the loss alone, same devices):", ""] + _fmt_grad(grad) + [""]
+        how = (f"the loss alone over {reps} calls, then the gradient over {grad_reps}" if args.sequential else
+               f"{grad_reps} rounds of one call of the loss alone and one of the gradient, interleaved; the minimum "
+               f"of each, and the rounds' own ratios")
+        lines += [f"**Gradient** (`value_and_grad` of the loss, B = {gB}, full horizon; fwd = the loss alone, same "
+                  f"devices; timed: {how}):", ""] + _fmt_grad(grad) + [""]
     lines.append(f"Total wall time {time.perf_counter() - t_start:.0f} s.")
     print("\n".join(lines))
 
