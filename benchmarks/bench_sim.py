@@ -229,6 +229,20 @@ def _cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
+def _default_devices() -> int:
+    """All cores (as forced host devices) where JAX's default backend is the CPU; otherwise the
+    accelerator's own device count, since forcing host devices changes nothing there and the
+    multi-device rows would repeat the one-device ones. Asked of a subprocess: this driver does not
+    start JAX (its workers set the device flags before JAX starts)."""
+    probe = "import jax; print(jax.default_backend(), jax.device_count())"
+    try:
+        out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=300).stdout.split()
+        backend, count = out[-2], int(out[-1])
+    except (subprocess.TimeoutExpired, ValueError, IndexError):
+        backend, count = "cpu", 0
+    return (os.cpu_count() or 1) if backend == "cpu" else max(count, 1)
+
+
 def _env(n_dev: int) -> dict:
     env = dict(os.environ)
     flags = [f for f in env.get("XLA_FLAGS", "").split() if not f.startswith("--xla_force_host_platform_device_count")]
@@ -338,8 +352,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true",
                     help="float32 only, B ∈ {1, 16, 256}, 2 repeats, gradient at B = 32 (single, sharded)")
-    ap.add_argument("--devices", type=int, default=os.cpu_count() or 1,
-                    help="host devices for the multi-device runs (default: all cores)")
+    ap.add_argument("--devices", type=int, default=None,
+                    help="devices for the multi-device runs (default: all cores as host devices on a CPU "
+                         "backend; on an accelerator, its devices)")
     ap.add_argument("--dtype", choices=("f32", "f64", "both"), default=None,
                     help="forward dtypes (default: both; --quick: f32)")
     ap.add_argument("--grad-dtype", choices=("f32", "f64", "both"), default="f32", help="gradient dtypes")
@@ -365,6 +380,8 @@ def main() -> None:
         print(_RESULT + json.dumps(_worker(json.loads(args.worker))), flush=True)
         return
 
+    if args.devices is None:
+        args.devices = _default_devices()
     if args.devices < 1:
         ap.error(f"--devices must be >= 1; got {args.devices}")
     dtypes = {"f32": ["f32"], "f64": ["f64"], "both": ["f32", "f64"]}[args.dtype or ("f32" if args.quick else "both")]
