@@ -29,7 +29,9 @@ Usage::
 program instead (e.g. ``env:IBVS_JAX_VECTOR_WIDTH=256,512``; eighteenth pass).
 
 Several ``--switch`` options are set together: the i-th variant sets every switch to its i-th value
-(each must list as many values).
+(each must list as many values). A value may repeat (``=0,1,0,1``): each is its own build and row,
+compiled in the order given — compile times of one program in one process move by seconds with the
+order and the load, so an A/B of compile times repeats the builds both ways round.
 
 Nothing here is asserted in a test.
 """
@@ -127,18 +129,18 @@ def main(argv=None) -> int:
             f, args = build(prog)
             t = time.perf_counter()
             c = f.lower(*args).compile()
-            progs[(prog, v)] = (c, args, time.perf_counter() - t)
+            progs[(prog, i)] = (c, args, time.perf_counter() - t)  # by index: a value may repeat (0,1,0,1)
     set_variant(None)
 
     diff = {}
     for prog in a.programs.split(","):
-        ref = jax.tree.leaves(progs[(prog, vals[0])][0](*progs[(prog, vals[0])][1]))
-        for v in vals:
-            out = jax.tree.leaves(progs[(prog, v)][0](*progs[(prog, v)][1]))
+        ref = jax.tree.leaves(progs[(prog, 0)][0](*progs[(prog, 0)][1]))
+        for i in range(len(vals)):
+            out = jax.tree.leaves(progs[(prog, i)][0](*progs[(prog, i)][1]))
             d = [float(np.max(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64)))
                        / max(float(np.max(np.abs(np.asarray(y, np.float64)))), 1e-300))
                  for x, y in zip(out, ref) if jnp.issubdtype(jnp.result_type(y), jnp.floating) and np.size(y)]
-            diff[(prog, v)] = max(d) if d else 0.0
+            diff[(prog, i)] = max(d) if d else 0.0
 
     best = {k: np.inf for k in progs}
     best_fwd = np.inf
@@ -157,10 +159,10 @@ def main(argv=None) -> int:
           f"{best_fwd * 1e3:.1f} ms.\n")
     print(f"| program | {' '.join(s[1] for s in switches)} | compile s | run ms | / forward | vs first value | max diff / peak |")
     print("|---|---|---|---|---|---|---|")
-    for (prog, v), (_, _, ct) in progs.items():
-        first = best[(prog, vals[0])]
-        print(f"| {prog} | {v} | {ct:.1f} | {best[(prog, v)] * 1e3:.1f} | {best[(prog, v)] / best_fwd:.2f}× | "
-              f"{first / best[(prog, v)]:.2f}× | {diff[(prog, v)]:.1e} |")
+    for (prog, i), (_, _, ct) in progs.items():
+        first, b = best[(prog, 0)], best[(prog, i)]
+        print(f"| {prog} | {vals[i]} | {ct:.1f} | {b * 1e3:.1f} | {b / best_fwd:.2f}× | "
+              f"{first / b:.2f}× | {diff[(prog, i)]:.1e} |")
     return 0
 
 
